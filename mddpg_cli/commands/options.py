@@ -1,0 +1,26 @@
+"""Options shared by several commands."""
+
+from __future__ import annotations
+
+import sys
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+DEFAULT_DB = "runs.db"
+
+DbOption = Annotated[
+    str,
+    typer.Option(
+        "--db",
+        envvar="MDDPG_DB",
+        help="Run database: a file path (SQLite) or any SQLAlchemy URL, e.g. "
+        "postgresql://user@host/db.",
+    ),
+]
+
+
+def stdout_console() -> Console:
+    """Results go to stdout; when piped (scripts, tests), wide enough to never truncate."""
+    return Console(width=None if sys.stdout.isatty() else 200)

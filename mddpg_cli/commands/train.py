@@ -1,0 +1,187 @@
+"""`mddpg train`: one run of one method on one env, stored in the run database.
+
+Its hyper-parameter options are generated from `TrainConfig`'s fields, so the CLI,
+experiment files and the stored config always name the same settings.
+"""
+
+from __future__ import annotations
+
+import inspect
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from mddpg_cli import trainer as training
+from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
+from mddpg_cli.config import FIELDS, build_config, field_type, load_experiment
+from mddpg_cli.errors import DivergedError
+from mddpg_cli.store import Store
+
+HELP = (
+    "Train one run: --algo ddpg | ddpg-param | multi on --env ENV_ID for --steps total "
+    "env steps. Prints the run id and a summary; everything goes to the database."
+)
+
+# Options shown first in --help; the rest are grouped as hyper-parameters.
+_MAIN = ("algo", "env", "steps", "seed", "agents", "device", "threads")
+
+
+def _setting_parameter(name: str) -> inspect.Parameter:
+    f = FIELDS[name]
+    kind = field_type(name)
+    flag = "--" + name.replace("_", "-")
+    decls = (f"{flag}/--no-{flag[2:]}",) if kind is bool else (flag,)
+    option = typer.Option(
+        *decls,
+        help=f"{f.metadata['help']} (default: {f.default})",
+        show_default=False,
+        rich_help_panel="Run" if name in _MAIN else "Hyper-parameters",
+    )
+    return inspect.Parameter(
+        name,
+        inspect.Parameter.KEYWORD_ONLY,
+        default=None,
+        annotation=Annotated[kind | None, option],
+    )  # type: ignore[valid-type]
+
+
+def _fixed_parameters() -> list[inspect.Parameter]:
+    kw = inspect.Parameter.KEYWORD_ONLY
+    return [
+        inspect.Parameter(
+            "config_file",
+            kw,
+            default=None,
+            annotation=Annotated[
+                Path | None,
+                typer.Option(
+                    "--config",
+                    help="Experiment file (TOML) with settings; CLI options override it.",
+                    rich_help_panel="Run",
+                ),
+            ],
+        ),
+        inspect.Parameter("db", kw, default=DEFAULT_DB, annotation=DbOption),
+        inspect.Parameter(
+            "name",
+            kw,
+            default=None,
+            annotation=Annotated[
+                str | None,
+                typer.Option("--name", help="A label stored with the run.", rich_help_panel="Run"),
+            ],
+        ),
+    ]
+
+
+def command() -> Any:
+    """The `train` command function, with one keyword option per config field."""
+
+    def train(**kwargs: Any) -> None:
+        config_file = kwargs.pop("config_file")
+        db = kwargs.pop("db")
+        name = kwargs.pop("name")
+        settings = {k: v for k, v in kwargs.items() if v is not None}
+        run_train(settings, config_file=config_file, db=db, name=name)
+
+    params = _fixed_parameters() + [_setting_parameter(n) for n in FIELDS]
+    train.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    train.__annotations__ = {p.name: p.annotation for p in params}
+    return train
+
+
+def run_train(
+    settings: dict[str, Any],
+    *,
+    config_file: Path | None = None,
+    db: str = DEFAULT_DB,
+    name: str | None = None,
+    quiet: bool = False,
+) -> int:
+    """Resolve the config, train, store; returns the run id. `quiet`: no progress, no table."""
+    values: dict[str, Any] = {}
+    if config_file is not None:
+        values.update(load_experiment(config_file, algo=settings.get("algo")))
+    values.update(settings)
+    config = build_config(values).resolved()
+    err = Console(stderr=True, quiet=quiet)
+    trainer = training.Trainer(config)  # checks the env before anything is written
+    try:
+        store = Store(db)
+        run_id = store.create_run(config.to_dict(), device=str(trainer.device), name=name)
+        err.print(
+            f"run {run_id}: {config.algo} on {config.env}, {config.agents} agent(s), "
+            f"{config.steps} env steps, seed {config.seed} -> {db}"
+        )
+        result = _train_with_progress(trainer, store, run_id, err)
+    finally:
+        trainer.close()
+    if not quiet:
+        _print_summary(run_id, config.algo, config.env, result)
+    return run_id
+
+
+def _train_with_progress(
+    trainer: training.Trainer, store: Store, run_id: int, err: Console
+) -> training.TrainResult:
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("ep {task.fields[episodes]}"),
+        TextColumn("ret {task.fields[ret]}"),
+        TextColumn("sigma {task.fields[sigma]}"),
+        TextColumn("{task.fields[sps]} steps/s"),
+        TimeElapsedColumn(),
+    )
+    with Progress(*columns, console=err, transient=False) as bar:
+        task = bar.add_task(
+            "env steps", total=trainer.config.steps, episodes=0, ret="-", sigma="-", sps="-"
+        )
+
+        def show(p: training.Progress) -> None:
+            bar.update(
+                task,
+                completed=p.env_steps,
+                episodes=p.episodes,
+                ret="-" if p.last_return is None else f"{p.last_return:.1f}",
+                sigma="-" if p.sigma is None else f"{p.sigma:.4f}",
+                sps=f"{p.steps_per_s:.0f}",
+            )
+
+        try:
+            result = trainer.run(store.sink(run_id), progress=show)
+        except DivergedError as exc:
+            store.finish_run(run_id, "diverged", str(exc))
+            raise DivergedError(f"run {run_id} diverged: {exc}") from None
+        except KeyboardInterrupt:
+            store.finish_run(run_id, "interrupted", "interrupted by the user")
+            raise
+        except BaseException as exc:
+            store.finish_run(run_id, "failed", f"{type(exc).__name__}: {exc}")
+            raise
+    store.finish_run(run_id, "finished")
+    return result
+
+
+def _print_summary(run_id: int, algo: str, env: str, r: training.TrainResult) -> None:
+    out = stdout_console()
+    out.print(f"run {run_id}")
+    table = Table(title=f"run {run_id}: {algo} on {env}", show_header=False)
+    fmt = "{:.1f}".format
+    for key, value in (
+        ("run id", str(run_id)),
+        ("env steps", str(r.env_steps)),
+        ("agent steps", str(r.agent_steps)),
+        ("episodes", str(r.episodes)),
+        ("final eval return", "-" if r.final_eval is None else fmt(r.final_eval)),
+        ("best eval return", "-" if r.best_eval is None else fmt(r.best_eval)),
+        ("wall time", f"{r.wall_s:.1f} s"),
+        ("env steps/s", f"{r.env_steps / r.wall_s:.0f}" if r.wall_s > 0 else "-"),
+    ):
+        table.add_row(key, value)
+    out.print(table)

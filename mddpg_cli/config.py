@@ -1,0 +1,239 @@
+"""One typed config for every hyper-parameter of a run.
+
+Each field carries a one-line help text; the CLI builds its `train` options from
+these fields, experiment files (TOML) set them by name, and the resolved config
+is stored with every run. Precedence: field default < experiment file < CLI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+from mddpg_cli.errors import MddpgError
+
+
+class Algo(StrEnum):
+    """The three methods compared by the paper."""
+
+    DDPG = "ddpg"
+    DDPG_PARAM = "ddpg-param"
+    MULTI = "multi"
+
+
+PAPER_ENVS = ("Pendulum-v1", "InvertedPendulum-v5", "InvertedDoublePendulum-v5", "HalfCheetah-v5")
+
+
+def _f(
+    default: Any,
+    help: str,
+    *,
+    minimum: float | None = None,
+    positive: bool = False,
+    choices: tuple[str, ...] | None = None,
+) -> Any:
+    """A config field with its help text and the bounds `validate` checks."""
+    return field(
+        default=default,
+        metadata={"help": help, "minimum": minimum, "positive": positive, "choices": choices},
+    )
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a training run (DESIGN.md section 1)."""
+
+    algo: str = _f(
+        "multi", "Method: ddpg, ddpg-param or multi.", choices=tuple(a.value for a in Algo)
+    )
+    env: str = _f("Pendulum-v1", "Gymnasium env id with a Box action space (module:EnvId works).")
+    steps: int = _f(20_000, "Budget: total environment steps, all agents together.", positive=True)
+    seed: int = _f(0, "Seed of every random generator of the run.", minimum=0)
+    agents: int = _f(0, "Running agents N for multi (0: 3 for multi, 1 otherwise).", minimum=0)
+    device: str = _f("auto", "Torch device: auto, cpu or cuda.", choices=("auto", "cpu", "cuda"))
+    threads: int = _f(0, "Torch CPU threads (0: torch's default).", minimum=0)
+
+    hidden: int = _f(
+        256, "Units in each of the two hidden layers of actor and critic.", positive=True
+    )
+    critic_layer_norm: bool = _f(False, "LayerNorm after the critic's hidden layers too.")
+    final_init: float = _f(
+        3e-3, "Final layers start uniform in +-this (DDPG paper).", positive=True
+    )
+    batch_size: int = _f(256, "Mini-batch size of each agent's update.", positive=True)
+    buffer_size: int = _f(1_000_000, "Replay buffer capacity in transitions.", positive=True)
+    learning_starts: int = _f(1000, "Env steps collected before the first update.", minimum=0)
+    random_warmup: int = _f(
+        0, "Env steps of uniform random actions at the start (paper: 0).", minimum=0
+    )
+    gamma: float = _f(0.99, "Discount factor.", positive=True)
+    tau: float = _f(0.005, "Soft target update rate.", positive=True)
+    actor_lr: float = _f(1e-3, "Adam learning rate of the actor.", positive=True)
+    critic_lr: float = _f(1e-3, "Adam learning rate of the critic.", positive=True)
+
+    ou_theta: float = _f(0.15, "Ornstein-Uhlenbeck mean reversion (ddpg, multi).", minimum=0.0)
+    ou_sigma: float = _f(0.2, "Ornstein-Uhlenbeck scale in [-1, 1] action units.", minimum=0.0)
+    ou_dt: float = _f(1e-2, "Ornstein-Uhlenbeck time step.", positive=True)
+
+    sigma0: float = _f(0.1, "Initial parameter-noise std (paper: 0.1).", positive=True)
+    delta: float = _f(0.2, "Target action-space distance of eq. (5) (paper: 0.2).", positive=True)
+    alpha: float = _f(1.01, "Sigma scaling factor of eq. (5), > 1 (paper: 1.01).", positive=True)
+    sigma_min: float = _f(1e-3, "Lower clamp of sigma.", positive=True)
+    sigma_max: float = _f(1.0, "Upper clamp of sigma (saturated tanh reads d = 0).", positive=True)
+    adapt_every: int = _f(
+        0,
+        "Adapt sigma every this many env steps on a replay batch "
+        "(0: once per episode, as the paper).",
+        minimum=0,
+    )
+    distance_states: str = _f(
+        "episode",
+        "States d is measured on at episode end: the "
+        "episode's (paper) or a replay batch (baselines).",
+        choices=("episode", "replay"),
+    )
+    shared_perturbation: bool = _f(
+        False,
+        "multi: one perturbation for all agents (the "
+        "literal 'perturb the distributor, then copy').",
+    )
+    perturbed_training: bool = _f(
+        False, "multi: train theta + eps itself (literal eq. (3); noise piles up, see DESIGN.md)."
+    )
+
+    max_episode_steps: int = _f(
+        0, "Per-episode step cap, a truncation (0: the env's limit).", minimum=0
+    )
+    eval_every: int = _f(
+        5000, "Evaluate every this many env steps (0: only at the end).", minimum=0
+    )
+    eval_episodes: int = _f(5, "Deterministic episodes per evaluation.", positive=True)
+
+    def resolved(self) -> TrainConfig:
+        """The config with automatic values filled in (agents)."""
+        if self.agents == 0:
+            return dataclasses.replace(self, agents=3 if self.algo == Algo.MULTI else 1)
+        return self
+
+    @property
+    def param_noise(self) -> bool:
+        return self.algo in (Algo.DDPG_PARAM, Algo.MULTI)
+
+    @property
+    def action_noise(self) -> bool:
+        return self.algo in (Algo.DDPG, Algo.MULTI)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+FIELDS: dict[str, dataclasses.Field[Any]] = {f.name: f for f in dataclasses.fields(TrainConfig)}
+
+
+def _check_type(name: str, value: Any, kind: type) -> Any:
+    """Coerce a value read from a file or the CLI to the field's type, or explain."""
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        raise MddpgError(f"{name} must be true or false, got {value!r}.")
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise MddpgError(f"{name} must be a whole number, got {value!r}.")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise MddpgError(f"{name} must be a number, got {value!r}.")
+        if not math.isfinite(value):
+            raise MddpgError(f"{name} must be a finite number, got {value!r}.")
+        return float(value)
+    if not isinstance(value, str):
+        raise MddpgError(f"{name} must be text, got {value!r}.")
+    return value
+
+
+_TYPES = {"bool": bool, "int": int, "float": float, "str": str}
+
+
+def field_type(name: str) -> type:
+    return _TYPES[str(FIELDS[name].type)]
+
+
+def build_config(values: dict[str, Any], base: TrainConfig | None = None) -> TrainConfig:
+    """Apply `values` (by field name) over `base`, checking names, types and bounds."""
+    unknown = sorted(set(values) - set(FIELDS))
+    if unknown:
+        raise MddpgError(
+            f"unknown setting {unknown[0]!r}; valid settings are: {', '.join(FIELDS)}."
+        )
+    checked = {k: _check_type(k, v, field_type(k)) for k, v in values.items()}
+    config = dataclasses.replace(base or TrainConfig(), **checked)
+    validate(config)
+    return config
+
+
+def validate(config: TrainConfig) -> None:
+    """Raise MddpgError naming the first setting that is out of range."""
+    for name, f in FIELDS.items():
+        value = getattr(config, name)
+        meta = f.metadata
+        flag = "--" + name.replace("_", "-")
+        if meta["choices"] and value not in meta["choices"]:
+            raise MddpgError(f"{flag} must be one of {', '.join(meta['choices'])}, got {value!r}.")
+        if meta["positive"] and not value > 0:
+            raise MddpgError(f"{flag} must be greater than 0, got {value!r}.")
+        if meta["minimum"] is not None and value < meta["minimum"]:
+            raise MddpgError(f"{flag} must be at least {meta['minimum']}, got {value!r}.")
+    if config.algo != Algo.MULTI and config.agents not in (0, 1):
+        raise MddpgError(
+            f"--agents {config.agents} applies to multi only; {config.algo} has one agent "
+            "(drop --agents or use --algo multi)."
+        )
+    if not config.env.strip():
+        raise MddpgError("--env is empty; give a Gymnasium env id such as Pendulum-v1.")
+    if config.alpha <= 1.0:
+        raise MddpgError(f"--alpha must be greater than 1, got {config.alpha}.")
+    if config.sigma_min > config.sigma_max:
+        raise MddpgError("--sigma-min is above --sigma-max; make the clamp range non-empty.")
+    if config.gamma > 1.0 or config.tau > 1.0:
+        raise MddpgError("--gamma and --tau must lie in (0, 1].")
+    if config.sigma0 < config.sigma_min or config.sigma0 > config.sigma_max:
+        raise MddpgError("--sigma0 lies outside [--sigma-min, --sigma-max]; widen the clamp.")
+
+
+def load_experiment(path: Path, algo: str | None = None) -> dict[str, Any]:
+    """Read an experiment file: top-level settings, then `[per_algo.NAME]` overrides."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise MddpgError(f"experiment file {path} does not exist; check the path.") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MddpgError(f"cannot read experiment file {path}: {exc}.") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise MddpgError(f"experiment file {path} is not valid TOML: {exc}.") from None
+    per_algo = data.pop("per_algo", {})
+    if not isinstance(per_algo, dict):
+        raise MddpgError(f"{path}: per_algo must be a table such as [per_algo.multi].")
+    values = dict(data)
+    for name, overrides in per_algo.items():
+        if name not in {a.value for a in Algo}:
+            raise MddpgError(
+                f"{path}: unknown [per_algo.{name}] table; use ddpg, ddpg-param or multi."
+            )
+        if not isinstance(overrides, dict):
+            raise MddpgError(f"{path}: [per_algo.{name}] must be a table of settings.")
+    chosen = algo or values.get("algo")
+    if isinstance(chosen, str) and chosen in per_algo:
+        values.update(per_algo[chosen])
+    unknown = sorted(set(values) - set(FIELDS))
+    if unknown:
+        raise MddpgError(
+            f"{path}: unknown setting {unknown[0]!r}; valid settings are: {', '.join(FIELDS)}."
+        )
+    return values

@@ -1,0 +1,79 @@
+"""Exploration noise: Ornstein-Uhlenbeck action noise and adaptive parameter noise.
+
+Parameter noise follows the paper's section III and Plappert et al. (2017):
+`theta~ = theta + N(0, sigma^2 I)` on the actor's linear weights and biases (not
+on LayerNorm), the distance `d(pi, pi~)` of the paper measured in the normalised
+action space, and eq. (5) for sigma, with a clamp the paper lacks (a saturated
+tanh reads d = 0 and would let sigma grow without bound).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from mddpg_cli.networks import StackedMLP
+
+
+class OUNoise:
+    """One Ornstein-Uhlenbeck process per agent: `[E, act_dim]`, reset each episode."""
+
+    def __init__(
+        self,
+        agents: int,
+        act_dim: int,
+        *,
+        theta: float,
+        sigma: float,
+        dt: float,
+        generator: torch.Generator,
+        device: torch.device,
+    ) -> None:
+        self.theta = theta
+        self.scale = sigma * math.sqrt(dt)
+        self.dt = dt
+        self.generator = generator
+        self.state = torch.zeros(agents, act_dim, device=device)
+
+    def reset(self) -> None:
+        self.state.zero_()
+
+    def sample(self) -> Tensor:
+        """Advance every agent's process one step and return it `[E, act_dim]`."""
+        shock = torch.randn(self.state.shape, generator=self.generator, device=self.state.device)
+        self.state += -self.theta * self.state * self.dt + self.scale * shock
+        return self.state
+
+
+def perturb(
+    params: Tensor, mask: Tensor, sigma: float, generator: torch.Generator, *, shared: bool = False
+) -> Tensor:
+    """`theta + eps` with `eps ~ N(0, sigma^2 I)` on the masked entries of each row.
+
+    params `[E, P]`; each row draws its own eps unless `shared`, where one draw is
+    used by every row (the literal "perturb the distributor, then copy").
+    """
+    rows = 1 if shared else params.shape[0]
+    eps = torch.randn((rows, params.shape[1]), generator=generator, device=params.device)
+    return params + sigma * eps * mask  # [E, P]
+
+
+def distance(actor: StackedMLP, theta: Tensor, theta_tilde: Tensor, states: Tensor) -> float:
+    """`sqrt(mean over states and action dims of (pi_theta(s) - pi_theta~(s))^2)`.
+
+    theta, theta_tilde `[1, P]`; states `[G, obs_dim]`.
+    """
+    with torch.no_grad():
+        x = states.unsqueeze(0)  # [1, G, obs]
+        diff = actor(theta, x) - actor(theta_tilde, x)  # [1, G, act]
+        return float(diff.pow(2).mean().sqrt())
+
+
+def adapt_sigma(
+    sigma: float, d: float, *, delta: float, alpha: float, sigma_min: float, sigma_max: float
+) -> float:
+    """Eq. (5): grow sigma by alpha when d < delta, else shrink it; then clamp."""
+    sigma = sigma * alpha if d < delta else sigma / alpha
+    return min(max(sigma, sigma_min), sigma_max)

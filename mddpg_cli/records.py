@@ -1,0 +1,61 @@
+"""What a run reports: per-episode and per-evaluation records and stored policies.
+
+The trainer produces these and hands them to a `MetricsSink`; the store
+implements the sink. Neither side knows the other.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+POLICY_FORMAT = "mddpg-actor-v1"
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    index: int
+    env_steps: int  # all agents, at the episode's end
+    agent_steps: int  # steps of one agent (the paper's x-axis)
+    wall_s: float
+    selected_agent: int
+    sigma: float | None  # the sigma this episode explored with
+    distance: float | None  # d measured at this episode's end
+    critic_loss: float | None  # mean over the episode's updates
+    actor_loss: float | None
+    returns: list[float]  # one per agent
+    lengths: list[int]
+
+
+@dataclass(frozen=True)
+class EvalRecord:
+    index: int
+    env_steps: int
+    agent_steps: int
+    wall_s: float
+    returns: list[float]
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+
+@dataclass(frozen=True)
+class PolicySnapshot:
+    """The unperturbed actor of one agent: what `replay` needs, and nothing else."""
+
+    kind: str  # "final" or "best"
+    env_steps: int
+    eval_return: float | None
+    params: np.ndarray  # [P] float32
+    layout: dict[str, Any]
+
+
+class MetricsSink(Protocol):
+    def episode(self, record: EpisodeRecord) -> None: ...
+
+    def evaluation(self, record: EvalRecord) -> None: ...
+
+    def policy(self, snapshot: PolicySnapshot) -> None: ...

@@ -1,0 +1,429 @@
+"""The run store: SQLAlchemy 2.0 models and the metrics sink that writes them.
+
+SQLite by default (foreign keys on, WAL, a busy timeout, set by a connect
+listener on our engine); any SQLAlchemy URL works. Writes are batched: one short
+transaction per episode (its row and its per-agent rows), per evaluation and
+per stored policy; never one per environment step.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import socket
+import sqlite3
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Float,
+    ForeignKey,
+    ForeignKeyConstraint,
+    Integer,
+    LargeBinary,
+    String,
+    create_engine,
+    event,
+    func,
+    select,
+)
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import ArgumentError, DatabaseError, OperationalError, SQLAlchemyError
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+
+from mddpg_cli.errors import MddpgError
+from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
+
+SCHEMA_VERSION = 1
+RUN_STATUSES = ("running", "finished", "interrupted", "failed", "diverged")
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Meta(Base):
+    __tablename__ = "meta"
+    key: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[str] = mapped_column(String(256))
+
+
+class Run(Base):
+    __tablename__ = "runs"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str | None] = mapped_column(String(200))
+    group_name: Mapped[str | None] = mapped_column(String(200), index=True)
+    algo: Mapped[str] = mapped_column(String(32), index=True)
+    env_id: Mapped[str] = mapped_column(String(200), index=True)
+    seed: Mapped[int] = mapped_column(Integer)
+    agents: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16), index=True)
+    message: Mapped[str | None] = mapped_column(String(2000))
+    config: Mapped[dict[str, Any]] = mapped_column(JSON)
+    versions: Mapped[dict[str, str]] = mapped_column(JSON)
+    device: Mapped[str] = mapped_column(String(32))
+    host: Mapped[str] = mapped_column(String(200))
+    pid: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(DateTime)
+    ended_at: Mapped[datetime | None] = mapped_column(DateTime)
+    budget: Mapped[int] = mapped_column(Integer)
+    env_steps: Mapped[int] = mapped_column(Integer, default=0)
+    agent_steps: Mapped[int] = mapped_column(Integer, default=0)
+    episodes: Mapped[int] = mapped_column(Integer, default=0)
+    wall_s: Mapped[float] = mapped_column(Float, default=0.0)
+    final_return: Mapped[float | None] = mapped_column(Float)
+    best_return: Mapped[float | None] = mapped_column(Float)
+
+
+class Episode(Base):
+    __tablename__ = "episodes"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    index: Mapped[int] = mapped_column("idx", Integer, primary_key=True)
+    env_steps: Mapped[int] = mapped_column(Integer)
+    agent_steps: Mapped[int] = mapped_column(Integer)
+    wall_s: Mapped[float] = mapped_column(Float)
+    selected_agent: Mapped[int] = mapped_column(Integer)
+    episode_return: Mapped[float] = mapped_column(Float)  # the selected agent's
+    length: Mapped[int] = mapped_column(Integer)
+    sigma: Mapped[float | None] = mapped_column(Float)
+    distance: Mapped[float | None] = mapped_column(Float)
+    critic_loss: Mapped[float | None] = mapped_column(Float)
+    actor_loss: Mapped[float | None] = mapped_column(Float)
+
+
+class AgentEpisode(Base):
+    __tablename__ = "agent_episodes"
+    __table_args__ = (
+        ForeignKeyConstraint(
+            ["run_id", "episode"], ["episodes.run_id", "episodes.idx"], ondelete="CASCADE"
+        ),
+    )
+    run_id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode: Mapped[int] = mapped_column(Integer, primary_key=True)
+    agent: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode_return: Mapped[float] = mapped_column(Float)
+    length: Mapped[int] = mapped_column(Integer)
+
+
+class Evaluation(Base):
+    __tablename__ = "evaluations"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    index: Mapped[int] = mapped_column("idx", Integer, primary_key=True)
+    env_steps: Mapped[int] = mapped_column(Integer)
+    agent_steps: Mapped[int] = mapped_column(Integer)
+    wall_s: Mapped[float] = mapped_column(Float)
+    mean_return: Mapped[float] = mapped_column(Float)
+    std_return: Mapped[float] = mapped_column(Float)
+    min_return: Mapped[float] = mapped_column(Float)
+    max_return: Mapped[float] = mapped_column(Float)
+    episodes: Mapped[int] = mapped_column(Integer)
+
+
+class Policy(Base):
+    """An unperturbed actor, stored as raw float32 with its layout (no pickle)."""
+
+    __tablename__ = "policies"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16), primary_key=True)  # final | best
+    env_steps: Mapped[int] = mapped_column(Integer)
+    eval_return: Mapped[float | None] = mapped_column(Float)
+    layout: Mapped[dict[str, Any]] = mapped_column(JSON)
+    params: Mapped[bytes] = mapped_column(LargeBinary)
+
+    def array(self) -> np.ndarray:
+        return np.frombuffer(self.params, dtype=np.float32).copy()
+
+
+def database_url(target: str) -> str:
+    """A path becomes an SQLite URL; anything with `://` is taken as a SQLAlchemy URL."""
+    if "://" in target:
+        return target
+    if not target.strip():
+        raise MddpgError("--db is empty; give a file path such as runs.db or a SQLAlchemy URL.")
+    path = Path(target).expanduser()
+    if path.is_dir():
+        raise MddpgError(f"--db {target} is a directory; give a file path such as {path}/runs.db.")
+    if not path.parent.exists():
+        raise MddpgError(
+            f"the directory of --db {target} does not exist; create {path.parent} first."
+        )
+    return f"sqlite:///{path.resolve()}"
+
+
+def _on_sqlite_connect(dbapi_connection: Any, _record: Any) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA foreign_keys=ON")
+    cursor.execute("PRAGMA busy_timeout=30000")
+    cursor.execute("PRAGMA journal_mode=WAL")
+    cursor.execute("PRAGMA synchronous=NORMAL")
+    cursor.close()
+
+
+def package_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for name in ("mddpg", "torch", "numpy", "gymnasium", "mujoco", "sqlalchemy"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "unknown"
+    return versions
+
+
+def _now() -> datetime:
+    return datetime.now(UTC).replace(tzinfo=None)
+
+
+@dataclass(frozen=True)
+class RunFilter:
+    env_id: str | None = None
+    algo: str | None = None
+    status: str | None = None
+    group: str | None = None
+    limit: int | None = None
+
+
+class Store:
+    """Opens (and if new, creates) a run database."""
+
+    def __init__(self, target: str) -> None:
+        self.url = database_url(target)
+        self.target = target
+        try:
+            self.engine: Engine = create_engine(self.url)
+        except (ArgumentError, SQLAlchemyError, ImportError) as exc:
+            raise MddpgError(
+                f"cannot use --db {target}: {exc}; give a path or a valid SQLAlchemy URL."
+            ) from None
+        if self.engine.dialect.name == "sqlite":
+            event.listen(self.engine, "connect", _on_sqlite_connect)
+        self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._prepare()
+
+    def _prepare(self) -> None:
+        try:
+            Base.metadata.create_all(self.engine)
+            with self.sessions.begin() as session:
+                row = session.get(Meta, "schema_version")
+                if row is None:
+                    session.add(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
+                elif row.value != str(SCHEMA_VERSION):
+                    raise MddpgError(
+                        f"{self.target} has schema version {row.value}, this mddpg reads "
+                        f"version {SCHEMA_VERSION}; use the matching mddpg version."
+                    )
+        except (DatabaseError, sqlite3.DatabaseError) as exc:
+            raise MddpgError(
+                f"cannot open --db {self.target} as a run database ({_short(exc)}); "
+                "point --db at an mddpg database or a new file."
+            ) from None
+        except OperationalError as exc:
+            raise MddpgError(f"cannot open --db {self.target} ({_short(exc)}).") from None
+
+    def session(self) -> Session:
+        return self.sessions()
+
+    # --------------------------------------------------------------- writing
+    def create_run(
+        self,
+        config: dict[str, Any],
+        *,
+        device: str,
+        name: str | None = None,
+        group: str | None = None,
+    ) -> int:
+        run = Run(
+            name=name,
+            group_name=group,
+            algo=config["algo"],
+            env_id=config["env"],
+            seed=config["seed"],
+            agents=config["agents"],
+            status="running",
+            config=config,
+            versions=package_versions(),
+            device=device,
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            started_at=_now(),
+            budget=config["steps"],
+            env_steps=0,
+            agent_steps=0,
+            episodes=0,
+            wall_s=0.0,
+        )
+        with self.sessions.begin() as session:
+            session.add(run)
+        return run.id
+
+    def finish_run(self, run_id: int, status: str, message: str | None = None) -> None:
+        with self.sessions.begin() as session:
+            run = session.get(Run, run_id)
+            if run is None:
+                return
+            run.status = status
+            run.message = message
+            run.ended_at = _now()
+
+    def sink(self, run_id: int) -> RunSink:
+        return RunSink(self, run_id)
+
+    # --------------------------------------------------------------- reading
+    def get_run(self, run_id: int) -> Run:
+        with self.session() as session:
+            run = session.get(Run, run_id)
+        if run is None:
+            raise MddpgError(f"no run with id {run_id} in {self.target}; `mddpg runs` lists them.")
+        return run
+
+    def runs(self, where: RunFilter | None = None) -> list[Run]:
+        f = where or RunFilter()
+        query = select(Run).order_by(Run.id)
+        if f.env_id:
+            query = query.where(Run.env_id == f.env_id)
+        if f.algo:
+            query = query.where(Run.algo == f.algo)
+        if f.status:
+            query = query.where(Run.status == f.status)
+        if f.group:
+            query = query.where(Run.group_name == f.group)
+        if f.limit:
+            query = query.order_by(None).order_by(Run.id.desc()).limit(f.limit)
+        with self.session() as session:
+            rows = list(session.scalars(query))
+        return sorted(rows, key=lambda r: r.id)
+
+    def episodes(self, run_id: int) -> list[Episode]:
+        with self.session() as session:
+            return list(
+                session.scalars(
+                    select(Episode).where(Episode.run_id == run_id).order_by(Episode.index)
+                )
+            )
+
+    def agent_episodes(self, run_id: int) -> list[AgentEpisode]:
+        with self.session() as session:
+            return list(
+                session.scalars(
+                    select(AgentEpisode)
+                    .where(AgentEpisode.run_id == run_id)
+                    .order_by(AgentEpisode.episode, AgentEpisode.agent)
+                )
+            )
+
+    def evaluations(self, run_id: int) -> list[Evaluation]:
+        with self.session() as session:
+            return list(
+                session.scalars(
+                    select(Evaluation).where(Evaluation.run_id == run_id).order_by(Evaluation.index)
+                )
+            )
+
+    def policy(self, run_id: int, kind: str = "final") -> Policy:
+        with self.session() as session:
+            row = session.get(Policy, (run_id, kind))
+        if row is None:
+            raise MddpgError(
+                f"run {run_id} has no stored {kind} policy; it may not have "
+                "finished an evaluation (try --checkpoint best or another run)."
+            )
+        return row
+
+    def count_rows(self, run_id: int) -> dict[str, int]:
+        counts = {}
+        with self.session() as session:
+            for model in (Episode, AgentEpisode, Evaluation, Policy):
+                counts[model.__tablename__] = (
+                    session.scalar(
+                        select(func.count()).select_from(model).where(model.run_id == run_id)
+                    )
+                    or 0
+                )
+        return counts
+
+
+def _short(exc: BaseException) -> str:
+    text = str(getattr(exc, "orig", exc) or exc)
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+class RunSink:
+    """The trainer's metrics sink for one run: one short transaction per record."""
+
+    def __init__(self, store: Store, run_id: int) -> None:
+        self.store = store
+        self.run_id = run_id
+
+    def episode(self, record: EpisodeRecord) -> None:
+        best = record.selected_agent
+        with self.store.sessions.begin() as session:
+            session.add(
+                Episode(
+                    run_id=self.run_id,
+                    index=record.index,
+                    env_steps=record.env_steps,
+                    agent_steps=record.agent_steps,
+                    wall_s=record.wall_s,
+                    selected_agent=best,
+                    episode_return=record.returns[best],
+                    length=record.lengths[best],
+                    sigma=record.sigma,
+                    distance=record.distance,
+                    critic_loss=record.critic_loss,
+                    actor_loss=record.actor_loss,
+                )
+            )
+            session.flush()
+            session.add_all(
+                AgentEpisode(
+                    run_id=self.run_id,
+                    episode=record.index,
+                    agent=i,
+                    episode_return=ret,
+                    length=length,
+                )
+                for i, (ret, length) in enumerate(zip(record.returns, record.lengths, strict=True))
+            )
+            run = session.get_one(Run, self.run_id)
+            run.env_steps = record.env_steps
+            run.agent_steps = record.agent_steps
+            run.episodes = record.index + 1
+            run.wall_s = record.wall_s
+
+    def evaluation(self, record: EvalRecord) -> None:
+        r = np.asarray(record.returns)
+        with self.store.sessions.begin() as session:
+            session.add(
+                Evaluation(
+                    run_id=self.run_id,
+                    index=record.index,
+                    env_steps=record.env_steps,
+                    agent_steps=record.agent_steps,
+                    wall_s=record.wall_s,
+                    mean_return=float(r.mean()),
+                    std_return=float(r.std()),
+                    min_return=float(r.min()),
+                    max_return=float(r.max()),
+                    episodes=len(r),
+                )
+            )
+            run = session.get_one(Run, self.run_id)
+            run.final_return = float(r.mean())
+            if run.best_return is None or r.mean() > run.best_return:
+                run.best_return = float(r.mean())
+
+    def policy(self, snapshot: PolicySnapshot) -> None:
+        with self.store.sessions.begin() as session:
+            row = session.get(Policy, (self.run_id, snapshot.kind))
+            if row is None:
+                row = Policy(run_id=self.run_id, kind=snapshot.kind)
+                session.add(row)
+            row.env_steps = snapshot.env_steps
+            row.eval_return = snapshot.eval_return
+            row.layout = snapshot.layout
+            row.params = snapshot.params.astype(np.float32).tobytes()

@@ -1,0 +1,51 @@
+"""Shared helpers: small real configs and a sink that keeps records in memory."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+import torch
+
+from mddpg_cli.config import TrainConfig, build_config
+from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
+
+torch.set_num_threads(1)
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# Small networks and budgets: real envs, real updates, seconds per run.
+TINY: dict[str, Any] = {
+    "hidden": 32,
+    "batch_size": 32,
+    "learning_starts": 64,
+    "eval_every": 0,
+    "eval_episodes": 1,
+    "threads": 1,
+}
+
+
+def tiny_config(**overrides: Any) -> TrainConfig:
+    return build_config({**TINY, **overrides}).resolved()
+
+
+@dataclass
+class ListSink:
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+    evaluations: list[EvalRecord] = field(default_factory=list)
+    policies: list[PolicySnapshot] = field(default_factory=list)
+
+    def episode(self, record: EpisodeRecord) -> None:
+        self.episodes.append(record)
+
+    def evaluation(self, record: EvalRecord) -> None:
+        self.evaluations.append(record)
+
+    def policy(self, snapshot: PolicySnapshot) -> None:
+        self.policies.append(snapshot)
+
+
+@pytest.fixture
+def sink() -> ListSink:
+    return ListSink()

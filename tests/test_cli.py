@@ -1,0 +1,197 @@
+"""`mddpg train | runs | show` as a user types them, with the database checked row by row."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from mddpg_cli.cli import app
+from mddpg_cli.store import Store
+
+runner = CliRunner()
+TINY_ARGS = ["--hidden", "32", "--batch-size", "32", "--learning-starts", "64",
+             "--eval-episodes", "1", "--threads", "1"]
+
+
+def train(db: Path, *args: str) -> tuple[int, int]:
+    """Run `mddpg train`; returns (exit code, run id or -1)."""
+    result = runner.invoke(app, ["train", "--db", str(db), *TINY_ARGS, *args])
+    lines = [line for line in result.stdout.splitlines() if line.startswith("run ")]
+    run_id = int(lines[0].split()[1]) if result.exit_code == 0 else -1
+    return result.exit_code, run_id
+
+
+def rows(db: Path, sql: str) -> list[tuple]:
+    with sqlite3.connect(db) as con:
+        return con.execute(sql).fetchall()
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "ddpg-param", "multi"])
+def test_train_stores_every_episode_agent_and_evaluation(tmp_path: Path, algo: str) -> None:
+    db = tmp_path / "runs.db"
+    result = runner.invoke(app, ["train", "--db", str(db), *TINY_ARGS, "--algo", algo,
+                                 "--env", "Pendulum-v1", "--steps", "1200",
+                                 "--eval-every", "500", "--name", "smoke"])
+    assert result.exit_code == 0, result.output
+    assert "run 1" in result.stdout and "final eval return" in result.stdout
+    agents = 3 if algo == "multi" else 1
+    (run,) = rows(db, "select algo, env_id, seed, agents, status, env_steps, budget, episodes,"
+                      " final_return, best_return, name from runs")
+    assert run[:7] == (algo, "Pendulum-v1", 0, agents, "finished", 1200, 1200)
+    assert run[10] == "smoke"
+    episodes = rows(db, "select env_steps, agent_steps, selected_agent, episode_return, length,"
+                        " sigma, distance, critic_loss, actor_loss from episodes order by idx")
+    assert len(episodes) == run[7] == 1200 // (200 * agents)
+    assert [e[0] for e in episodes] == [200 * agents * (i + 1) for i in range(len(episodes))]
+    assert [e[1] for e in episodes] == [200 * (i + 1) for i in range(len(episodes))]
+    for e in episodes:
+        assert e[4] == 200 and e[7] is not None and e[8] is not None
+        assert (e[5] is None) == (algo == "ddpg") and (e[6] is None) == (algo == "ddpg")
+    per_agent = rows(db, "select episode, agent, episode_return from agent_episodes")
+    assert len(per_agent) == len(episodes) * agents
+    for (episode, selected_return), best in zip(
+        rows(db, "select idx, episode_return from episodes order by idx"),
+        [max(r for ep, _, r in per_agent if ep == i) for i in range(len(episodes))],
+        strict=True,
+    ):
+        assert selected_return == best, episode
+    evals = rows(db, "select env_steps, mean_return, episodes from evaluations order by idx")
+    # Every 500 env steps (crossed in steps of `agents`), then once at the end.
+    assert [e[0] - e[0] % 500 for e in evals[:-1]] == [500, 1000]
+    assert all(e[0] % 500 < agents for e in evals[:-1]) and evals[-1][0] == 1200
+    assert all(e[2] == 1 for e in evals)
+    assert evals[-1][1] == pytest.approx(run[8])
+    assert max(e[1] for e in evals) == pytest.approx(run[9])
+    kinds = {k for (k,) in rows(db, "select kind from policies")}
+    assert kinds == {"final", "best"}
+    layout = Store(str(db)).policy(1, "final")
+    assert layout.array().size > 0 and layout.layout["obs_dim"] == 3
+
+
+def test_multi_trains_on_a_mujoco_env(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    code, run_id = train(db, "--algo", "multi", "--env", "InvertedPendulum-v5",
+                         "--steps", "900", "--eval-every", "0")
+    assert code == 0
+    ((status, steps, agents),) = rows(db, "select status, env_steps, agents from runs")
+    assert (status, steps, agents) == ("finished", 900, 3)
+    lengths = rows(db, "select sum(length) from agent_episodes")
+    assert lengths == [(900,)]
+    assert rows(db, "select count(*) from evaluations") == [(1,)]  # the final one
+
+
+def test_config_file_sets_values_and_cli_overrides_them(tmp_path: Path) -> None:
+    exp = tmp_path / "exp.toml"
+    exp.write_text('env = "Pendulum-v1"\nsteps = 400\ngamma = 0.9\n'
+                   '[per_algo.multi]\nsigma0 = 0.05\n')
+    db = tmp_path / "runs.db"
+    code, run_id = train(db, "--config", str(exp), "--algo", "multi", "--steps", "600")
+    assert code == 0
+    config = Store(str(db)).get_run(run_id).config
+    assert (config["steps"], config["gamma"], config["sigma0"], config["agents"]) == \
+        (600, 0.9, 0.05, 3)
+
+
+def test_runs_lists_and_filters_and_show_prints_one_run(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0
+    assert train(db, "--algo", "ddpg-param", "--steps", "200")[0] == 0
+    listed = runner.invoke(app, ["runs", "--db", str(db)])
+    assert listed.exit_code == 0, listed.output
+    assert "ddpg-param" in listed.stdout and "2 run(s)" in listed.stdout
+    only = runner.invoke(app, ["runs", "--db", str(db), "--algo", "ddpg-param"])
+    assert "1 run(s)" in only.stdout
+    shown = runner.invoke(app, ["show", "2", "--db", str(db)])
+    assert shown.exit_code == 0, shown.output
+    assert "ddpg-param on Pendulum-v1" in shown.stdout and '"sigma0": 0.1' in shown.stdout
+
+
+def test_mddpg_db_environment_variable_picks_the_database(tmp_path: Path) -> None:
+    db = tmp_path / "env.db"
+    result = runner.invoke(app, ["train", *TINY_ARGS, "--algo", "ddpg", "--steps", "200"],
+                           env={"MDDPG_DB": str(db)})
+    assert result.exit_code == 0, result.output
+    assert rows(db, "select count(*) from runs") == [(1,)]
+
+
+# ------------------------------------------------------------------ bad input
+BAD_TRAIN = [
+    (["--algo", "sac"], "--algo must be one of"),
+    (["--env", "NoSuchEnv-v0"], "unknown env id"),
+    (["--env", "CartPole-v1"], "Discrete action space"),
+    (["--algo", "multi", "--agents", "-1"], "--agents must be at least 0"),
+    (["--steps", "0"], "--steps must be greater than 0"),
+    (["--steps", "-5"], "--steps must be greater than 0"),
+    (["--algo", "multi", "--sigma0", "0"], "--sigma0 must be greater than 0"),
+    (["--algo", "multi", "--alpha", "-1"], "--alpha must be greater than 0"),
+    (["--algo", "multi", "--alpha", "1"], "--alpha must be greater than 1"),
+    (["--algo", "ddpg", "--agents", "3"], "applies to multi only"),
+    (["--algo", "ddpg-param", "--agents", "2"], "applies to multi only"),
+    (["--gamma", "nan"], "finite"),
+    (["--device", "tpu"], "--device must be one of"),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), BAD_TRAIN)
+def test_bad_train_input_is_one_line_and_writes_nothing(tmp_path: Path, args: list[str],
+                                                         message: str) -> None:
+    db = tmp_path / "runs.db"
+    assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0  # an existing good run
+    before = rows(db, "select * from runs")
+    result = runner.invoke(app, ["train", "--db", str(db), *args])
+    assert result.exit_code == 1, result.output
+    assert message in result.stderr
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.output
+    assert rows(db, "select * from runs") == before
+
+
+def test_missing_directory_for_db_is_refused(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["train", "--db", str(tmp_path / "no" / "runs.db"),
+                                 "--steps", "200"])
+    assert result.exit_code == 1
+    assert "does not exist" in result.stderr and result.stderr.count("\n") == 1
+    assert not (tmp_path / "no").exists()
+
+
+def test_a_file_that_is_not_a_database_is_refused_and_left_alone(tmp_path: Path) -> None:
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my precious notes\n" * 100)
+    for command in (["train", "--steps", "200"], ["runs"], ["show", "1"]):
+        result = runner.invoke(app, [*command, "--db", str(notes)])
+        assert result.exit_code == 1, result.output
+        assert "cannot open --db" in result.stderr and result.stderr.count("\n") == 1
+    assert notes.read_text() == "my precious notes\n" * 100
+
+
+def test_unknown_run_id_is_refused(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0
+    result = runner.invoke(app, ["show", "42", "--db", str(db)])
+    assert result.exit_code == 1
+    assert "no run with id 42" in result.stderr
+
+
+def test_bad_experiment_files_are_refused(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    cases = {
+        "unknown.toml": ('learning_rate = 0.1\n', "unknown setting 'learning_rate'"),
+        "broken.toml": ('steps = = 3\n', "not valid TOML"),
+        "wrongtype.toml": ('steps = "many"\n', "steps must be a whole number"),
+    }
+    for name, (text, message) in cases.items():
+        (tmp_path / name).write_text(text)
+        result = runner.invoke(app, ["train", "--db", str(db), "--config", str(tmp_path / name)])
+        assert result.exit_code == 1, result.output
+        assert message in result.stderr, result.stderr
+    result = runner.invoke(app, ["train", "--db", str(db), "--config", str(tmp_path / "no.toml")])
+    assert result.exit_code == 1 and "does not exist" in result.stderr
+    assert not db.exists()
+
+
+def test_bad_runs_filters_are_refused(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    result = runner.invoke(app, ["runs", "--db", str(db), "--status", "sleeping"])
+    assert result.exit_code == 1 and "--status 'sleeping'" in result.stderr

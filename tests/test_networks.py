@@ -1,0 +1,56 @@
+"""The stacked MLP: E = 1 is `nn.Linear` layers; E = N is N independent networks."""
+
+from __future__ import annotations
+
+import torch
+
+from mddpg_cli.networks import StackedMLP
+from tests.reference import mlp_from_stack
+
+
+def _actor() -> StackedMLP:
+    return StackedMLP([5, 16, 16, 3], layer_norm=True, tanh_output=True, final_init=3e-3)
+
+
+def test_stack_of_one_equals_nn_linear_layers() -> None:
+    stack = _actor()
+    params = stack.init(1, torch.Generator().manual_seed(0))
+    params[:, :] += 0.1 * torch.randn_like(params)  # LayerNorm gains away from 1
+    module = mlp_from_stack(stack, params[0])
+    x = torch.randn(1, 64, 5)
+    torch.testing.assert_close(stack(params, x), module(x[0])[None], rtol=1e-6, atol=1e-6)
+
+
+def test_stack_of_three_equals_three_separate_networks() -> None:
+    stack = _actor()
+    params = stack.init(3, torch.Generator().manual_seed(0))
+    x = torch.randn(3, 8, 5)
+    together = stack(params, x)
+    for e in range(3):
+        torch.testing.assert_close(together[e], mlp_from_stack(stack, params[e])(x[e]))
+
+
+def test_critic_without_layer_norm_has_no_norm_parameters() -> None:
+    critic = StackedMLP([8, 16, 16, 1], layer_norm=False, tanh_output=False, final_init=3e-3)
+    assert all(layer.norm_gain is None for layer in critic.layers)
+    assert critic.size == 8 * 16 + 16 + 16 * 16 + 16 + 16 + 1
+    assert bool(critic.noise_mask().all())
+
+
+def test_actor_has_layer_norm_after_each_hidden_layer_only() -> None:
+    stack = _actor()
+    assert [layer.norm_gain is not None for layer in stack.layers] == [True, True, False]
+
+
+def test_final_layer_starts_small_and_hidden_layers_like_nn_linear() -> None:
+    stack = _actor()
+    params = stack.init(1, torch.Generator().manual_seed(0))
+    final, first = stack.layers[-1], stack.layers[0]
+    assert float(final.weight.view(params).abs().max()) <= 3e-3
+    assert float(first.weight.view(params).abs().max()) <= 1 / 5**0.5
+    assert float(first.weight.view(params).abs().max()) > 0.3  # not the small final range
+
+
+def test_members_are_drawn_independently() -> None:
+    params = _actor().init(2, torch.Generator().manual_seed(0))
+    assert not torch.equal(params[0], params[1])

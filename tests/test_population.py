@@ -1,0 +1,158 @@
+"""The batched population: one update of N agents equals N independent DDPG agents."""
+
+from __future__ import annotations
+
+import torch
+
+from mddpg_cli.buffer import Batch
+from mddpg_cli.population import AGENT_TENSORS, Hyper, Population
+from tests.reference import ReferenceDDPG, flat_from_mlp, mlp_from_stack
+
+OBS, ACT, B = 4, 2, 16
+HYPER = Hyper(gamma=0.99, tau=0.05, actor_lr=1e-3, critic_lr=2e-3)
+
+
+def _population(agents: int, seed: int = 0) -> Population:
+    return Population(
+        OBS,
+        ACT,
+        agents,
+        hidden=16,
+        critic_layer_norm=False,
+        final_init=3e-3,
+        hyper=HYPER,
+        generator=torch.Generator().manual_seed(seed),
+        device=torch.device("cpu"),
+    )
+
+
+def _batch(agents: int, seed: int, terminated_rate: float = 0.3) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        obs=torch.randn(agents, B, OBS, generator=g),
+        act=torch.rand(agents, B, ACT, generator=g) * 2 - 1,
+        rew=torch.randn(agents, B, 1, generator=g),
+        next_obs=torch.randn(agents, B, OBS, generator=g),
+        terminated=(torch.rand(agents, B, 1, generator=g) < terminated_rate).float(),
+    )
+
+
+def _row(batch: Batch, e: int) -> Batch:
+    return Batch(*(t[e : e + 1] for t in batch))
+
+
+def test_one_agent_update_equals_textbook_ddpg_with_torch_adam() -> None:
+    pop = _population(1)
+    ref = ReferenceDDPG(
+        mlp_from_stack(pop.actor_net, pop.actor[0]),
+        mlp_from_stack(pop.critic_net, pop.critic[0]),
+        gamma=HYPER.gamma,
+        tau=HYPER.tau,
+        actor_lr=HYPER.actor_lr,
+        critic_lr=HYPER.critic_lr,
+    )
+    for step in range(5):
+        batch = _batch(1, step)
+        pop.update(batch)
+        ref.update(Batch(*(t[0] for t in batch)))
+    for mine, theirs, stack in (
+        (pop.actor, ref.actor, pop.actor_net),
+        (pop.critic, ref.critic, pop.critic_net),
+        (pop.actor_target, ref.actor_target, pop.actor_net),
+        (pop.critic_target, ref.critic_target, pop.critic_net),
+    ):
+        torch.testing.assert_close(mine[0], flat_from_mlp(stack, theirs), rtol=1e-5, atol=1e-6)
+
+
+def test_three_batched_agents_equal_three_independent_agents() -> None:
+    together = _population(3)
+    together.actor.add_(0.01 * torch.randn_like(together.actor))  # make the agents differ
+    alone = [_population(1) for _ in range(3)]
+    for e, single in enumerate(alone):
+        for name in AGENT_TENSORS:
+            getattr(single, name).copy_(getattr(together, name)[e : e + 1])
+    for step in range(4):
+        batch = _batch(3, step)
+        together.update(batch)
+        for e, single in enumerate(alone):
+            single.update(_row(batch, e))
+    for e, single in enumerate(alone):
+        for name in AGENT_TENSORS:
+            torch.testing.assert_close(
+                getattr(together, name)[e], getattr(single, name)[0], rtol=1e-5, atol=1e-6
+            )
+
+
+def test_agents_outside_the_update_keep_parameters_targets_and_optimizer_state() -> None:
+    pop = _population(3)
+    pop.update(_batch(3, 0))  # give every agent non-zero Adam moments
+    before = {name: t.clone() for name, t in pop.tensors().items()}
+    live = torch.tensor([0, 2])
+    pop.update(_batch(2, 1), live)
+    for name in AGENT_TENSORS:
+        assert torch.equal(pop.tensors()[name][1], before[name][1]), name
+        assert not torch.equal(pop.tensors()[name][0], before[name][0]), name
+        assert not torch.equal(pop.tensors()[name][2], before[name][2]), name
+    assert pop.adam_step.flatten().tolist() == [2.0, 1.0, 2.0]
+
+
+def test_subset_update_equals_updating_those_agents_alone() -> None:
+    pop = _population(3)
+    pop.actor.add_(0.01 * torch.randn_like(pop.actor))
+    solo = _population(1)
+    for name in AGENT_TENSORS:
+        getattr(solo, name).copy_(getattr(pop, name)[2:3])
+    batch = _batch(1, 5)
+    pop.update(batch, torch.tensor([2]))
+    solo.update(batch)
+    for name in AGENT_TENSORS:
+        torch.testing.assert_close(getattr(pop, name)[2], getattr(solo, name)[0])
+
+
+def test_broadcast_copies_every_tensor_of_the_selected_agent_to_all() -> None:
+    pop = _population(3)
+    for step in range(2):
+        pop.update(_batch(3, step))
+    pop.update(_batch(1, 9), torch.tensor([1]))  # agent 1 now differs from the others
+    chosen = {name: t[1].clone() for name, t in pop.tensors().items()}
+    pop.broadcast(1)
+    for name, t in pop.tensors().items():
+        for e in range(3):
+            assert torch.equal(t[e], chosen[name]), name
+
+
+def test_termination_stops_the_bootstrap_and_truncation_keeps_it() -> None:
+    pop = _population(1)
+    batch = _batch(1, 0)
+    ended = batch._replace(terminated=torch.ones_like(batch.terminated))
+    going_on = batch._replace(terminated=torch.zeros_like(batch.terminated))
+    y_ended = pop.td_target(pop.actor_target, pop.critic_target, ended)
+    y_going = pop.td_target(pop.actor_target, pop.critic_target, going_on)
+    torch.testing.assert_close(y_ended, batch.rew)
+    next_act = pop.actor_net(pop.actor_target, batch.next_obs)
+    next_q = pop.critic_net(pop.critic_target, torch.cat([batch.next_obs, next_act], -1))
+    torch.testing.assert_close(y_going, batch.rew + HYPER.gamma * next_q)
+
+
+def test_actor_loss_leaves_the_critic_untouched_when_critic_lr_is_tiny() -> None:
+    # The actor's loss must flow through the critic's action input only.
+    pop = Population(
+        OBS,
+        ACT,
+        1,
+        hidden=16,
+        critic_layer_norm=False,
+        final_init=3e-3,
+        hyper=Hyper(gamma=0.99, tau=0.0 + 1e-9, actor_lr=1e-3, critic_lr=1e-3),
+        generator=torch.Generator().manual_seed(0),
+        device=torch.device("cpu"),
+    )
+    batch = _batch(1, 0)
+    y = pop.td_target(pop.actor_target, pop.critic_target, batch)
+    critic = pop.critic.clone().requires_grad_(True)
+    q = pop.critic_net(critic, torch.cat([batch.obs, batch.act], -1))
+    (q - y).pow(2).mean().backward()
+    assert critic.grad is not None
+    expected_m = 0.1 * critic.grad  # Adam's first moment after one step of the critic loss alone
+    pop.update(batch)
+    torch.testing.assert_close(pop.critic_m, expected_m, rtol=1e-5, atol=1e-8)

@@ -12,8 +12,18 @@ from mddpg_cli.cli import app
 from mddpg_cli.store import Store
 
 runner = CliRunner()
-TINY_ARGS = ["--hidden", "32", "--batch-size", "32", "--learning-starts", "64",
-             "--eval-episodes", "1", "--threads", "1"]
+TINY_ARGS = [
+    "--hidden",
+    "32",
+    "--batch-size",
+    "32",
+    "--learning-starts",
+    "64",
+    "--eval-episodes",
+    "1",
+    "--threads",
+    "1",
+]
 
 
 def train(db: Path, *args: str) -> tuple[int, int]:
@@ -32,18 +42,40 @@ def rows(db: Path, sql: str) -> list[tuple]:
 @pytest.mark.parametrize("algo", ["ddpg", "ddpg-param", "multi"])
 def test_train_stores_every_episode_agent_and_evaluation(tmp_path: Path, algo: str) -> None:
     db = tmp_path / "runs.db"
-    result = runner.invoke(app, ["train", "--db", str(db), *TINY_ARGS, "--algo", algo,
-                                 "--env", "Pendulum-v1", "--steps", "1200",
-                                 "--eval-every", "500", "--name", "smoke"])
+    result = runner.invoke(
+        app,
+        [
+            "train",
+            "--db",
+            str(db),
+            *TINY_ARGS,
+            "--algo",
+            algo,
+            "--env",
+            "Pendulum-v1",
+            "--steps",
+            "1200",
+            "--eval-every",
+            "500",
+            "--name",
+            "smoke",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "run 1" in result.stdout and "final eval return" in result.stdout
     agents = 3 if algo == "multi" else 1
-    (run,) = rows(db, "select algo, env_id, seed, agents, status, env_steps, budget, episodes,"
-                      " final_return, best_return, name from runs")
+    (run,) = rows(
+        db,
+        "select algo, env_id, seed, agents, status, env_steps, budget, episodes,"
+        " final_return, best_return, name from runs",
+    )
     assert run[:7] == (algo, "Pendulum-v1", 0, agents, "finished", 1200, 1200)
     assert run[10] == "smoke"
-    episodes = rows(db, "select env_steps, agent_steps, selected_agent, episode_return, length,"
-                        " sigma, distance, critic_loss, actor_loss from episodes order by idx")
+    episodes = rows(
+        db,
+        "select env_steps, agent_steps, selected_agent, episode_return, length,"
+        " sigma, distance, critic_loss, actor_loss from episodes order by idx",
+    )
     assert len(episodes) == run[7] == 1200 // (200 * agents)
     assert [e[0] for e in episodes] == [200 * agents * (i + 1) for i in range(len(episodes))]
     assert [e[1] for e in episodes] == [200 * (i + 1) for i in range(len(episodes))]
@@ -73,8 +105,9 @@ def test_train_stores_every_episode_agent_and_evaluation(tmp_path: Path, algo: s
 
 def test_multi_trains_on_a_mujoco_env(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
-    code, run_id = train(db, "--algo", "multi", "--env", "InvertedPendulum-v5",
-                         "--steps", "900", "--eval-every", "0")
+    code, _run_id = train(
+        db, "--algo", "multi", "--env", "InvertedPendulum-v5", "--steps", "900", "--eval-every", "0"
+    )
     assert code == 0
     ((status, steps, agents),) = rows(db, "select status, env_steps, agents from runs")
     assert (status, steps, agents) == ("finished", 900, 3)
@@ -85,14 +118,19 @@ def test_multi_trains_on_a_mujoco_env(tmp_path: Path) -> None:
 
 def test_config_file_sets_values_and_cli_overrides_them(tmp_path: Path) -> None:
     exp = tmp_path / "exp.toml"
-    exp.write_text('env = "Pendulum-v1"\nsteps = 400\ngamma = 0.9\n'
-                   '[per_algo.multi]\nsigma0 = 0.05\n')
+    exp.write_text(
+        'env = "Pendulum-v1"\nsteps = 400\ngamma = 0.9\n[per_algo.multi]\nsigma0 = 0.05\n'
+    )
     db = tmp_path / "runs.db"
     code, run_id = train(db, "--config", str(exp), "--algo", "multi", "--steps", "600")
     assert code == 0
     config = Store(str(db)).get_run(run_id).config
-    assert (config["steps"], config["gamma"], config["sigma0"], config["agents"]) == \
-        (600, 0.9, 0.05, 3)
+    assert (config["steps"], config["gamma"], config["sigma0"], config["agents"]) == (
+        600,
+        0.9,
+        0.05,
+        3,
+    )
 
 
 def test_runs_lists_and_filters_and_show_prints_one_run(tmp_path: Path) -> None:
@@ -111,8 +149,9 @@ def test_runs_lists_and_filters_and_show_prints_one_run(tmp_path: Path) -> None:
 
 def test_mddpg_db_environment_variable_picks_the_database(tmp_path: Path) -> None:
     db = tmp_path / "env.db"
-    result = runner.invoke(app, ["train", *TINY_ARGS, "--algo", "ddpg", "--steps", "200"],
-                           env={"MDDPG_DB": str(db)})
+    result = runner.invoke(
+        app, ["train", *TINY_ARGS, "--algo", "ddpg", "--steps", "200"], env={"MDDPG_DB": str(db)}
+    )
     assert result.exit_code == 0, result.output
     assert rows(db, "select count(*) from runs") == [(1,)]
 
@@ -136,8 +175,9 @@ BAD_TRAIN = [
 
 
 @pytest.mark.parametrize(("args", "message"), BAD_TRAIN)
-def test_bad_train_input_is_one_line_and_writes_nothing(tmp_path: Path, args: list[str],
-                                                         message: str) -> None:
+def test_bad_train_input_is_one_line_and_writes_nothing(
+    tmp_path: Path, args: list[str], message: str
+) -> None:
     db = tmp_path / "runs.db"
     assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0  # an existing good run
     before = rows(db, "select * from runs")
@@ -149,8 +189,9 @@ def test_bad_train_input_is_one_line_and_writes_nothing(tmp_path: Path, args: li
 
 
 def test_missing_directory_for_db_is_refused(tmp_path: Path) -> None:
-    result = runner.invoke(app, ["train", "--db", str(tmp_path / "no" / "runs.db"),
-                                 "--steps", "200"])
+    result = runner.invoke(
+        app, ["train", "--db", str(tmp_path / "no" / "runs.db"), "--steps", "200"]
+    )
     assert result.exit_code == 1
     assert "does not exist" in result.stderr and result.stderr.count("\n") == 1
     assert not (tmp_path / "no").exists()
@@ -177,8 +218,8 @@ def test_unknown_run_id_is_refused(tmp_path: Path) -> None:
 def test_bad_experiment_files_are_refused(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
     cases = {
-        "unknown.toml": ('learning_rate = 0.1\n', "unknown setting 'learning_rate'"),
-        "broken.toml": ('steps = = 3\n', "not valid TOML"),
+        "unknown.toml": ("learning_rate = 0.1\n", "unknown setting 'learning_rate'"),
+        "broken.toml": ("steps = = 3\n", "not valid TOML"),
         "wrongtype.toml": ('steps = "many"\n', "steps must be a whole number"),
     }
     for name, (text, message) in cases.items():
@@ -195,3 +236,12 @@ def test_bad_runs_filters_are_refused(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
     result = runner.invoke(app, ["runs", "--db", str(db), "--status", "sleeping"])
     assert result.exit_code == 1 and "--status 'sleeping'" in result.stderr
+
+
+@pytest.mark.parametrize("path", sorted(Path("experiments").glob("*.toml")))
+def test_shipped_experiment_files_load(path: Path) -> None:
+    from mddpg_cli.config import build_config, load_experiment
+
+    for algo in ("ddpg", "ddpg-param", "multi"):
+        config = build_config({**load_experiment(path, algo), "algo": algo}).resolved()
+        assert config.env.endswith(("-v1", "-v5")) and config.steps > 0

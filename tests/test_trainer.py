@@ -127,8 +127,7 @@ def test_sigma_adapts_once_per_episode_by_default(sink: ListSink) -> None:
 
 
 def test_adapt_every_adapts_sigma_inside_episodes(sink: ListSink) -> None:
-    trainer = Trainer(tiny_config(algo="ddpg-param", env="Pendulum-v1", steps=200,
-                                  adapt_every=50))
+    trainer = Trainer(tiny_config(algo="ddpg-param", env="Pendulum-v1", steps=200, adapt_every=50))
     distances = _count_adaptations(trainer)
     trainer.run(sink)
     assert len(distances) == 4  # at env steps 50, 100, 150 and 200, none at episode end
@@ -136,8 +135,15 @@ def test_adapt_every_adapts_sigma_inside_episodes(sink: ListSink) -> None:
 
 
 def test_shared_perturbation_gives_every_agent_the_same_behaviour(sink: ListSink) -> None:
-    _train(sink, algo="multi", env="Pendulum-v1", steps=600, shared_perturbation=True,
-           ou_sigma=1e-9, learning_starts=10_000)
+    _train(
+        sink,
+        algo="multi",
+        env="Pendulum-v1",
+        steps=600,
+        shared_perturbation=True,
+        ou_sigma=1e-9,
+        learning_starts=10_000,
+    )
     returns = sink.episodes[0].returns
     # Same perturbed actor, no meaningful OU noise: only the start states differ.
     assert len(set(returns)) == 3  # different env seeds
@@ -159,8 +165,15 @@ def test_evaluation_is_deterministic_for_a_fixed_policy() -> None:
 
 
 def test_perturbed_training_keeps_the_noise_in_the_trained_agent(sink: ListSink) -> None:
-    trainer = Trainer(tiny_config(algo="multi", env="Pendulum-v1", steps=600,
-                                  perturbed_training=True, learning_starts=10_000))
+    trainer = Trainer(
+        tiny_config(
+            algo="multi",
+            env="Pendulum-v1",
+            steps=600,
+            perturbed_training=True,
+            learning_starts=10_000,
+        )
+    )
     start = trainer.population.actor[0].clone()
     trainer.run(sink)
     # No updates ran, so the distributor differs from its start only by the kept noise.
@@ -170,8 +183,9 @@ def test_perturbed_training_keeps_the_noise_in_the_trained_agent(sink: ListSink)
 def test_unperturbed_training_without_updates_leaves_the_distributor_unchanged(
     sink: ListSink,
 ) -> None:
-    trainer = Trainer(tiny_config(algo="multi", env="Pendulum-v1", steps=600,
-                                  learning_starts=10_000))
+    trainer = Trainer(
+        tiny_config(algo="multi", env="Pendulum-v1", steps=600, learning_starts=10_000)
+    )
     start = trainer.population.actor[0].clone()
     trainer.run(sink)
     assert torch.equal(trainer.population.actor[0], start)

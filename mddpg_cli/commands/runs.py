@@ -6,7 +6,6 @@ import json
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console

@@ -1,0 +1,128 @@
+"""The run store on real SQLite files."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mddpg_cli.errors import MddpgError
+from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
+from mddpg_cli.store import SCHEMA_VERSION, RunFilter, Store, database_url
+from tests.conftest import tiny_config
+
+
+def _store(tmp_path: Path) -> tuple[Store, int]:
+    store = Store(str(tmp_path / "runs.db"))
+    config = tiny_config(algo="multi", steps=600).to_dict()
+    return store, store.create_run(config, device="cpu", name="t")
+
+
+def _episode(index: int, returns: list[float]) -> EpisodeRecord:
+    return EpisodeRecord(
+        index=index,
+        env_steps=600 * (index + 1),
+        agent_steps=200 * (index + 1),
+        wall_s=1.0 + index,
+        selected_agent=int(np.argmax(returns)),
+        sigma=0.1,
+        distance=0.3,
+        critic_loss=1.5,
+        actor_loss=-2.0,
+        returns=returns,
+        lengths=[200, 200, 200],
+    )
+
+
+def test_sqlite_runs_with_wal_foreign_keys_and_a_busy_timeout(tmp_path: Path) -> None:
+    store, _ = _store(tmp_path)
+    with store.engine.connect() as con:
+        assert con.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert con.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        assert con.exec_driver_sql("PRAGMA busy_timeout").scalar() == 30000
+
+
+def test_episode_rows_and_run_totals_are_written_together(tmp_path: Path) -> None:
+    store, run_id = _store(tmp_path)
+    sink = store.sink(run_id)
+    sink.episode(_episode(0, [-300.0, -100.0, -200.0]))
+    sink.episode(_episode(1, [-50.0, -60.0, -70.0]))
+    episodes = store.episodes(run_id)
+    assert [(e.selected_agent, e.episode_return) for e in episodes] == [(1, -100.0), (0, -50.0)]
+    agents = store.agent_episodes(run_id)
+    assert [(a.episode, a.agent, a.episode_return) for a in agents][:3] == [
+        (0, 0, -300.0),
+        (0, 1, -100.0),
+        (0, 2, -200.0),
+    ]
+    run = store.get_run(run_id)
+    assert (run.episodes, run.env_steps, run.agent_steps) == (2, 1200, 400)
+
+
+def test_evaluations_keep_final_and_best_returns(tmp_path: Path) -> None:
+    store, run_id = _store(tmp_path)
+    sink = store.sink(run_id)
+    sink.evaluation(EvalRecord(0, 300, 100, 1.0, [-500.0, -300.0]))
+    sink.evaluation(EvalRecord(1, 600, 200, 2.0, [-900.0, -700.0]))
+    (first, second) = store.evaluations(run_id)
+    assert (first.mean_return, first.std_return, first.min_return, first.max_return) == (
+        -400.0,
+        100.0,
+        -500.0,
+        -300.0,
+    )
+    run = store.get_run(run_id)
+    assert (run.final_return, run.best_return) == (-800.0, -400.0)
+    assert second.episodes == 2
+
+
+def test_policies_round_trip_as_float32_with_their_layout(tmp_path: Path) -> None:
+    store, run_id = _store(tmp_path)
+    params = np.random.default_rng(0).normal(size=1234).astype(np.float32)
+    store.sink(run_id).policy(PolicySnapshot("best", 300, -10.0, params, {"obs_dim": 3}))
+    store.sink(run_id).policy(PolicySnapshot("best", 600, -5.0, params * 2, {"obs_dim": 3}))
+    row = store.policy(run_id, "best")
+    assert row.env_steps == 600 and row.layout == {"obs_dim": 3}
+    np.testing.assert_array_equal(row.array(), params * 2)
+    with pytest.raises(MddpgError, match="no stored final policy"):
+        store.policy(run_id, "final")
+
+
+def test_finishing_a_run_records_status_message_and_end_time(tmp_path: Path) -> None:
+    store, run_id = _store(tmp_path)
+    assert store.get_run(run_id).status == "running"
+    store.finish_run(run_id, "diverged", "critic loss is NaN")
+    run = store.get_run(run_id)
+    assert (run.status, run.message) == ("diverged", "critic loss is NaN")
+    assert run.ended_at is not None and run.config["agents"] == 3
+    assert run.versions["torch"] and run.pid > 0
+
+
+def test_a_database_of_another_schema_version_is_refused(tmp_path: Path) -> None:
+    store, _ = _store(tmp_path)
+    with sqlite3.connect(tmp_path / "runs.db") as con:
+        con.execute(
+            "update meta set value = ? where key = 'schema_version'", (str(SCHEMA_VERSION + 1),)
+        )
+    with pytest.raises(MddpgError, match="schema version"):
+        Store(str(tmp_path / "runs.db"))
+
+
+def test_paths_become_sqlite_urls_and_urls_pass_through(tmp_path: Path) -> None:
+    assert database_url(str(tmp_path / "a.db")) == f"sqlite:///{tmp_path / 'a.db'}"
+    assert database_url("postgresql://u@localhost/db") == "postgresql://u@localhost/db"
+    with pytest.raises(MddpgError, match="is a directory"):
+        database_url(str(tmp_path))
+    with pytest.raises(MddpgError, match="does not exist"):
+        database_url(str(tmp_path / "missing" / "a.db"))
+
+
+def test_filters_select_runs(tmp_path: Path) -> None:
+    store = Store(str(tmp_path / "runs.db"))
+    for algo in ("ddpg", "multi", "multi"):
+        store.create_run(tiny_config(algo=algo).to_dict(), device="cpu")
+    assert [r.algo for r in store.runs()] == ["ddpg", "multi", "multi"]
+    assert len(store.runs(RunFilter(algo="multi"))) == 2
+    assert [r.id for r in store.runs(RunFilter(limit=2))] == [2, 3]

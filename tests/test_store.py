@@ -101,7 +101,7 @@ def test_finishing_a_run_records_status_message_and_end_time(tmp_path: Path) -> 
 
 
 def test_a_database_of_another_schema_version_is_refused(tmp_path: Path) -> None:
-    store, _ = _store(tmp_path)
+    _store(tmp_path)
     with sqlite3.connect(tmp_path / "runs.db") as con:
         con.execute(
             "update meta set value = ? where key = 'schema_version'", (str(SCHEMA_VERSION + 1),)

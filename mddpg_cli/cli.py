@@ -43,11 +43,14 @@ def guarded(fn: F) -> F:
 
 
 def _register() -> None:
-    from mddpg_cli.commands import runs, train
+    from mddpg_cli.commands import export, plot, replay, runs, train
 
     app.command("train", help=train.HELP)(guarded(train.command()))
     app.command("runs")(guarded(runs.runs))
     app.command("show")(guarded(runs.show))
+    app.command("plot")(guarded(plot.plot))
+    app.command("export")(guarded(export.export))
+    app.command("replay")(guarded(replay.replay))
 
 
 _register()

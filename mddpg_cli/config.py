@@ -217,6 +217,7 @@ def load_experiment(path: Path, algo: str | None = None) -> dict[str, Any]:
         raise MddpgError(f"cannot read experiment file {path}: {exc}.") from None
     except tomllib.TOMLDecodeError as exc:
         raise MddpgError(f"experiment file {path} is not valid TOML: {exc}.") from None
+    data.pop("compare", None)  # read by `compare` (thresholds), not a training setting
     per_algo = data.pop("per_algo", {})
     if not isinstance(per_algo, dict):
         raise MddpgError(f"{path}: per_algo must be a table such as [per_algo.multi].")

@@ -8,7 +8,15 @@ stream (DESIGN.md section 6: a vector env buys nothing here and brings autoreset
 
 from __future__ import annotations
 
+import os
 import warnings
+
+# Headless MuJoCo rendering: without a display, use EGL (Mesa's software renderer from
+# the Debian packages libegl1 libegl-mesa0 libgl1-mesa-dri). Must precede `import mujoco`.
+if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # classic-control envs draw with pygame
 from dataclasses import dataclass
 from typing import Any
 
@@ -56,10 +64,10 @@ class EnvInfo:
 
 
 def make_env(
-    env_id: str, *, max_episode_steps: int = 0, render_mode: str | None = None
+    env_id: str, *, max_episode_steps: int = 0, render_mode: str | None = None, **env_kwargs: Any
 ) -> tuple[gym.Env, EnvInfo]:
-    """Create one env and check that mddpg can drive it."""
-    kwargs: dict[str, Any] = {}
+    """Create one env and check that mddpg can drive it (`env_kwargs` go to `gym.make`)."""
+    kwargs: dict[str, Any] = dict(env_kwargs)
     if max_episode_steps > 0:
         kwargs["max_episode_steps"] = max_episode_steps
     if render_mode is not None:

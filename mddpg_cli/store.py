@@ -8,6 +8,7 @@ per stored policy; never one per environment step.
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import socket
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from sqlalchemy import (
@@ -31,6 +32,7 @@ from sqlalchemy import (
     create_engine,
     event,
     func,
+    inspect,
     select,
 )
 from sqlalchemy.engine import Engine
@@ -39,6 +41,9 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sess
 
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 SCHEMA_VERSION = 1
 RUN_STATUSES = ("running", "finished", "interrupted", "failed", "diverged")
@@ -207,6 +212,7 @@ class Store:
 
     def _prepare(self) -> None:
         try:
+            self._check_columns()
             Base.metadata.create_all(self.engine)
             with self.sessions.begin() as session:
                 row = session.get(Meta, "schema_version")
@@ -224,6 +230,21 @@ class Store:
             ) from None
         except OperationalError as exc:
             raise MddpgError(f"cannot open --db {self.target} ({_short(exc)}).") from None
+
+    def _check_columns(self) -> None:
+        """Refuse tables that exist with other columns than this version writes."""
+        inspector = inspect(self.engine)
+        existing = set(inspector.get_table_names())
+        for table in Base.metadata.sorted_tables:
+            if table.name not in existing:
+                continue
+            have = {c["name"] for c in inspector.get_columns(table.name)}
+            missing = {c.name for c in table.columns} - have
+            if missing:
+                raise MddpgError(
+                    f"{self.target} was written by an incompatible mddpg version (table "
+                    f"{table.name} lacks {', '.join(sorted(missing))}); use a new --db file."
+                )
 
     def session(self) -> Session:
         return self.sessions()
@@ -345,6 +366,30 @@ class Store:
                     or 0
                 )
         return counts
+
+
+TABLES: dict[str, type[Base]] = {
+    "runs": Run,
+    "episodes": Episode,
+    "agents": AgentEpisode,
+    "evals": Evaluation,
+}
+
+
+def read_frame(store: Store, table: str, run_ids: list[int]) -> pd.DataFrame:
+    """One table's rows of `run_ids` as a DataFrame (column names as in the database)."""
+    import pandas as pd  # only the readers need it
+
+    model = TABLES[table]
+    key = model.id if model is Run else model.run_id  # type: ignore[attr-defined]
+    query = select(model.__table__).where(key.in_(run_ids))
+    with store.engine.connect() as con:
+        frame = pd.read_sql(query, con)
+    if table == "runs":
+        for column in ("config", "versions"):
+            frame[column] = frame[column].map(lambda v: json.dumps(v, sort_keys=True))
+        frame = frame.rename(columns={"id": "run_id"})
+    return frame
 
 
 def _short(exc: BaseException) -> str:

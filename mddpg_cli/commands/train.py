@@ -8,18 +8,19 @@ from __future__ import annotations
 
 import inspect
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from mddpg_cli import trainer as training
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
-from mddpg_cli.config import FIELDS, build_config, field_type, load_experiment
-from mddpg_cli.errors import DivergedError
-from mddpg_cli.store import Store
+from mddpg_cli.config import FIELDS, field_type
+
+if TYPE_CHECKING:
+    from mddpg_cli.trainer import Progress as Progress_
+    from mddpg_cli.trainer import TrainResult
 
 HELP = (
     "Train one run: --algo ddpg | ddpg-param | multi on --env ENV_ID for --steps total "
@@ -100,34 +101,12 @@ def run_train(
     config_file: Path | None = None,
     db: str = DEFAULT_DB,
     name: str | None = None,
-    quiet: bool = False,
 ) -> int:
-    """Resolve the config, train, store; returns the run id. `quiet`: no progress, no table."""
-    values: dict[str, Any] = {}
-    if config_file is not None:
-        values.update(load_experiment(config_file, algo=settings.get("algo")))
-    values.update(settings)
-    config = build_config(values).resolved()
-    err = Console(stderr=True, quiet=quiet)
-    trainer = training.Trainer(config)  # checks the env before anything is written
-    try:
-        store = Store(db)
-        run_id = store.create_run(config.to_dict(), device=str(trainer.device), name=name)
-        err.print(
-            f"run {run_id}: {config.algo} on {config.env}, {config.agents} agent(s), "
-            f"{config.steps} env steps, seed {config.seed} -> {db}"
-        )
-        result = _train_with_progress(trainer, store, run_id, err)
-    finally:
-        trainer.close()
-    if not quiet:
-        _print_summary(run_id, config.algo, config.env, result)
-    return run_id
+    """Resolve the config, train with a progress bar, print the summary; returns the run id."""
+    from mddpg_cli import runner  # torch and gymnasium load only here
 
-
-def _train_with_progress(
-    trainer: training.Trainer, store: Store, run_id: int, err: Console
-) -> training.TrainResult:
+    config = runner.resolve(settings, config_file)
+    err = Console(stderr=True)
     columns = (
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -138,37 +117,36 @@ def _train_with_progress(
         TextColumn("{task.fields[sps]} steps/s"),
         TimeElapsedColumn(),
     )
-    with Progress(*columns, console=err, transient=False) as bar:
-        task = bar.add_task(
-            "env steps", total=trainer.config.steps, episodes=0, ret="-", sigma="-", sps="-"
+    bar = Progress(*columns, console=err)  # shown once the env is checked and the run exists
+    task = bar.add_task("env steps", total=config.steps, episodes=0, ret="-", sigma="-", sps="-")
+
+    def started(run_id: int, trainer: Any) -> None:
+        err.print(
+            f"run {run_id}: {config.algo} on {config.env}, {config.agents} agent(s), "
+            f"{config.steps} env steps, seed {config.seed}, {trainer.device} -> {db}"
+        )
+        bar.start()
+
+    def show(p: Progress_) -> None:
+        bar.update(
+            task,
+            completed=p.env_steps,
+            episodes=p.episodes,
+            ret="-" if p.last_return is None else f"{p.last_return:.1f}",
+            sigma="-" if p.sigma is None else f"{p.sigma:.4f}",
+            sps=f"{p.steps_per_s:.0f}",
         )
 
-        def show(p: training.Progress) -> None:
-            bar.update(
-                task,
-                completed=p.env_steps,
-                episodes=p.episodes,
-                ret="-" if p.last_return is None else f"{p.last_return:.1f}",
-                sigma="-" if p.sigma is None else f"{p.sigma:.4f}",
-                sps=f"{p.steps_per_s:.0f}",
-            )
-
-        try:
-            result = trainer.run(store.sink(run_id), progress=show)
-        except DivergedError as exc:
-            store.finish_run(run_id, "diverged", str(exc))
-            raise DivergedError(f"run {run_id} diverged: {exc}") from None
-        except KeyboardInterrupt:
-            store.finish_run(run_id, "interrupted", "interrupted by the user")
-            raise
-        except BaseException as exc:
-            store.finish_run(run_id, "failed", f"{type(exc).__name__}: {exc}")
-            raise
-    store.finish_run(run_id, "finished")
-    return result
+    try:
+        run_id, result = runner.execute(config, db, name=name, progress=show, on_start=started)
+    finally:
+        if bar.live.is_started:
+            bar.stop()
+    _print_summary(run_id, config.algo, config.env, result)
+    return run_id
 
 
-def _print_summary(run_id: int, algo: str, env: str, r: training.TrainResult) -> None:
+def _print_summary(run_id: int, algo: str, env: str, r: TrainResult) -> None:
     out = stdout_console()
     out.print(f"run {run_id}")
     table = Table(title=f"run {run_id}: {algo} on {env}", show_header=False)

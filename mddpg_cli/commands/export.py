@@ -1,0 +1,55 @@
+"""`mddpg export`: a table of stored runs to CSV or Parquet through pandas."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mddpg_cli.commands.options import DEFAULT_DB, DbOption
+from mddpg_cli.commands.select import select_runs
+from mddpg_cli.errors import MddpgError
+from mddpg_cli.store import TABLES, Store, read_frame
+
+TableName = StrEnum("TableName", {k: k for k in TABLES})  # type: ignore[misc]
+
+
+def export(
+    run_ids: Annotated[list[int] | None, typer.Argument(help="Run ids to export.")] = None,
+    group: Annotated[str | None, typer.Option("--group", help="Every run of a group.")] = None,
+    env: Annotated[str | None, typer.Option("--env", help="Every run on this env id.")] = None,
+    algo: Annotated[
+        str | None, typer.Option("--algo", help="With --env: only this method.")
+    ] = None,
+    table: Annotated[
+        TableName,
+        typer.Option(
+            "--table", help="Which rows: runs, episodes, agents (per-agent returns) or evals."
+        ),
+    ] = TableName.evals,  # type: ignore[attr-defined]
+    out: Annotated[Path, typer.Option("--out", help="Output file: .csv or .parquet.")] = Path(
+        "export.csv"
+    ),
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Export one table of the selected runs (CSV or Parquet)."""
+    suffix = out.suffix.lower()
+    if suffix not in (".csv", ".parquet"):
+        raise MddpgError(f"--out {out} has an unknown suffix; use .csv or .parquet.")
+    if not out.parent.exists():
+        raise MddpgError(f"the directory of --out {out} does not exist; create {out.parent}.")
+    store = Store(db)
+    ids = select_runs(store, run_ids, group=group, env=env, algo=algo)
+    frame = read_frame(store, str(table.value), ids)
+    if suffix == ".csv":
+        frame.to_csv(out, index=False)
+    else:
+        try:
+            frame.to_parquet(out, index=False)
+        except ImportError:
+            raise MddpgError(
+                "writing Parquet needs pyarrow; `pip install pyarrow` or use .csv."
+            ) from None
+    typer.echo(f"{out} ({len(frame)} rows)")

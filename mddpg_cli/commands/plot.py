@@ -1,0 +1,48 @@
+"""`mddpg plot`: the Figure-4 style figure of stored runs."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mddpg_cli.axes import X_AXES, Y_AXES
+from mddpg_cli.commands.options import DEFAULT_DB, DbOption
+from mddpg_cli.commands.select import select_runs
+from mddpg_cli.errors import MddpgError
+from mddpg_cli.store import Store
+
+XAxis = StrEnum("XAxis", {k: k for k in X_AXES})  # type: ignore[misc]
+YAxis = StrEnum("YAxis", {k: k for k in Y_AXES})  # type: ignore[misc]
+
+
+def plot(
+    run_ids: Annotated[list[int] | None, typer.Argument(help="Run ids to plot.")] = None,
+    group: Annotated[str | None, typer.Option("--group", help="Plot every run of a group.")] = None,
+    env: Annotated[str | None, typer.Option("--env", help="Plot every run on this env id.")] = None,
+    algo: Annotated[
+        str | None, typer.Option("--algo", help="With --env: only this method.")
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", help="Output file: .png, .svg or .pdf.")] = Path(
+        "figure.png"
+    ),
+    x: Annotated[XAxis, typer.Option("--x", help="x-axis clock.")] = XAxis.env_steps,  # type: ignore[attr-defined]
+    y: Annotated[YAxis, typer.Option("--y", help="What to plot.")] = YAxis.eval,  # type: ignore[attr-defined]
+    smooth: Annotated[
+        int, typer.Option("--smooth", help="Moving-average window in points (1: none).")
+    ] = 1,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Write the Figure-4 plot: one panel per env, one line per method, mean over seeds with
+    a 95% band."""
+    from mddpg_cli import plots  # matplotlib and scipy load only when plotting
+
+    if smooth < 1:
+        raise MddpgError(f"--smooth must be at least 1, got {smooth}.")
+    plots.check_output(out)
+    store = Store(db)
+    ids = select_runs(store, run_ids, group=group, env=env, algo=algo)
+    fig = plots.figure(store, ids, y=str(y.value), x=str(x.value), window=smooth)
+    typer.echo(str(plots.write(fig, out)))

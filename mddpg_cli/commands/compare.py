@@ -1,0 +1,234 @@
+"""`mddpg compare`: run the methods x envs x seeds grid in parallel, then report it."""
+
+from __future__ import annotations
+
+import time
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
+from mddpg_cli.config import PAPER_ENVS, Algo
+from mddpg_cli.errors import MddpgError
+from mddpg_cli.store import Store, database_url
+
+
+class Backend(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
+def compare(
+    envs: Annotated[
+        str,
+        typer.Option(
+            "--envs", help="all (the four paper envs) or a comma-separated list of env ids."
+        ),
+    ] = "all",
+    algos: Annotated[
+        str,
+        typer.Option("--algos", help="all or a comma-separated list of ddpg, ddpg-param, multi."),
+    ] = "all",
+    seeds: Annotated[int, typer.Option("--seeds", help="Seeds per env x method.")] = 3,
+    steps: Annotated[
+        int | None,
+        typer.Option(
+            "--steps",
+            help="Budget per run in total env steps (default: each env's experiment file).",
+        ),
+    ] = None,
+    jobs: Annotated[
+        int | None, typer.Option("--jobs", help="Runs at once (default: the number of CPU cores).")
+    ] = None,
+    group: Annotated[
+        str | None,
+        typer.Option(
+            "--group",
+            help="Name of the group (default: compare-DATE-TIME). With --report: the "
+            "stored group to report.",
+        ),
+    ] = None,
+    backend: Annotated[
+        Backend, typer.Option("--backend", help="local processes or Ray tasks.")
+    ] = Backend.local,
+    address: Annotated[
+        str | None,
+        typer.Option(
+            "--address", help="Ray cluster address (default: start a local Ray instance)."
+        ),
+    ] = None,
+    report: Annotated[
+        bool, typer.Option("--report", help="Only report the stored --group; train nothing.")
+    ] = False,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Figure file (.png, .svg, .pdf; default: GROUP.png)."),
+    ] = None,
+    overrides: Annotated[list[str] | None, typer.Option(
+        "--set", help="Override a setting of every run, KEY=VALUE (repeatable), e.g. "
+        "--set hidden=64 --set eval_every=1000.")] = None,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Train every method x env x seed as one group in parallel, then print the comparison
+    table (mean and 95% CI over seeds, IQM, AUC, steps to threshold, P(multi > baseline))
+    and write the group's figure."""
+    from mddpg_cli import compare as grid
+    from mddpg_cli import plots
+
+    if out is not None:
+        plots.check_output(out)
+    store = Store(db)
+    if report:
+        if group is None:
+            raise MddpgError("--report needs --group NAME (see `mddpg runs`).")
+        _report(store, group, out)
+        return
+    if seeds < 1:
+        raise MddpgError(f"--seeds must be at least 1, got {seeds}.")
+    if jobs is not None and jobs < 1:
+        raise MddpgError(f"--jobs must be at least 1, got {jobs}.")
+    if steps is not None and steps < 1:
+        raise MddpgError(f"--steps must be greater than 0, got {steps}.")
+    if backend is Backend.local and address is not None:
+        raise MddpgError("--address applies to --backend ray only; drop it or add --backend ray.")
+    url = database_url(db)
+    if address is not None and url.startswith("sqlite"):
+        raise MddpgError(
+            "a Ray cluster's workers cannot share a local SQLite file; give "
+            "--db a server URL every worker reaches (e.g. postgresql://...)."
+        )
+    if backend is Backend.ray:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise MddpgError("--backend ray needs Ray: pip install 'mddpg[ray]'.") from None
+    env_ids = grid.parse_list(envs, PAPER_ENVS, "envs")
+    algo_names = grid.parse_list(algos, tuple(a.value for a in Algo), "algos")
+    job_list = grid.build_grid(env_ids, algo_names, seeds, steps, _parse_sets(overrides or []))
+    _check_envs(env_ids, job_list)
+    group = group or time.strftime("compare-%Y%m%d-%H%M%S")
+    if grid.group_runs(store, group):
+        raise MddpgError(
+            f"group {group!r} already has runs in {db}; pick another --group (or --report it)."
+        )
+    workers = jobs or _cores()
+    err = Console(stderr=True)
+    err.print(
+        f"group {group}: {len(job_list)} runs ({len(env_ids)} env(s) x "
+        f"{len(algo_names)} method(s) x {seeds} seed(s)), {workers} at once, "
+        f"{backend.value} backend -> {db}"
+    )
+    started = time.perf_counter()
+    with Live(
+        _progress_table(store, group, len(job_list)), console=err, refresh_per_second=1
+    ) as live:
+
+        def poll() -> None:
+            live.update(_progress_table(store, group, len(job_list)))
+
+        try:
+            if backend is Backend.local:
+                errors = grid.run_local(job_list, url, group, workers, poll)
+            else:
+                errors = grid.run_ray(job_list, url, group, workers, address, poll)
+        except KeyboardInterrupt:
+            marked = grid.mark_unfinished_interrupted(store, group)
+            live.update(_progress_table(store, group, len(job_list)))
+            err.print(
+                f"interrupted: finished runs are kept, {marked} unfinished run(s) "
+                "marked interrupted"
+            )
+            raise
+        poll()
+    err.print(f"group {group} finished in {time.perf_counter() - started:.0f} s")
+    for error in errors:
+        err.print(f"[red]a run failed:[/] {error}")
+    _report(store, group, out)
+    if errors:
+        raise MddpgError(
+            f"{len(errors)} run(s) of group {group} failed; see `mddpg runs --group {group}`."
+        )
+
+
+def _parse_sets(items: list[str]) -> dict[str, Any]:
+    """`KEY=VALUE` pairs, each VALUE read as a TOML value (so 64, 1e-3, true, "x" work)."""
+    import tomllib
+
+    from mddpg_cli.config import FIELDS
+
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in FIELDS:
+            raise MddpgError(f"--set {item!r} must be KEY=VALUE with a setting name such as "
+                             "hidden=64 (settings: see `mddpg train --help`).")
+        if key in ("algo", "env", "seed"):
+            raise MddpgError(f"--set {key}=... is chosen by the grid; use --algos, --envs or "
+                             "--seeds.")
+        try:
+            values[key] = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            values[key] = text.strip()  # a bare word, e.g. device=cpu
+    return values
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _check_envs(env_ids: list[str], jobs: list[Any]) -> None:
+    """Every env id must make a drivable env before any worker starts."""
+    from mddpg_cli.envs import make_env
+    from mddpg_cli.runner import resolve
+
+    for env_id in env_ids:
+        env, _ = make_env(env_id)
+        env.close()
+    for job in jobs:
+        resolve(job.settings)  # every cell's config is valid
+
+
+def _progress_table(store: Store, group: str, total: int) -> Table:
+    from mddpg_cli import compare as grid
+
+    runs = grid.group_runs(store, group)
+    table = Table(title=f"{group}: {sum(r.status == 'finished' for r in runs)}/{total} finished")
+    for column in ("run", "env", "algo", "seed", "status", "env steps", "last eval", "steps/s"):
+        table.add_column(column)
+    for r in runs:
+        rate = f"{r.env_steps / r.wall_s:.0f}" if r.wall_s else "-"
+        last = "-" if r.final_return is None else f"{r.final_return:.1f}"
+        table.add_row(
+            str(r.id),
+            r.env_id,
+            r.algo,
+            str(r.seed),
+            r.status,
+            f"{r.env_steps}/{r.budget}",
+            last,
+            rate,
+        )
+    if len(runs) < total:
+        table.add_row("", f"{total - len(runs)} waiting", "", "", "", "", "", "")
+    return table
+
+
+def _report(store: Store, group: str, out: Path | None) -> None:
+    from mddpg_cli import plots
+    from mddpg_cli.report import group_report
+
+    table, ids = group_report(store, group)
+    stdout_console().print(table)
+    fig = plots.figure(
+        store, ids, title=f"group {group}: evaluation return (mean over seeds, 95% CI)"
+    )
+    path = plots.write(fig, out or Path(f"{group}.png"))
+    typer.echo(f"figure {path}")

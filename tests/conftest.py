@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -49,3 +50,51 @@ class ListSink:
 @pytest.fixture
 def sink() -> ListSink:
     return ListSink()
+
+
+GRID_ARGS = [
+    "--envs",
+    "Pendulum-v1,InvertedPendulum-v5",
+    "--seeds",
+    "2",
+    "--steps",
+    "600",
+    "--jobs",
+    "2",
+    "--set",
+    "hidden=32",
+    "--set",
+    "batch_size=32",
+    "--set",
+    "learning_starts=100",
+    "--set",
+    "eval_every=200",
+    "--set",
+    "eval_episodes=1",
+]
+
+
+@pytest.fixture(scope="session")
+def grid_db(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, Any]:
+    """A real tiny compare grid (2 envs x 3 methods x 2 seeds) run once for the session."""
+    from typer.testing import CliRunner
+
+    from mddpg_cli.cli import app
+
+    folder = tmp_path_factory.mktemp("grid")
+    db = folder / "runs.db"
+    result = CliRunner().invoke(
+        app,
+        [
+            "compare",
+            *GRID_ARGS,
+            "--group",
+            "tiny",
+            "--db",
+            str(db),
+            "--out",
+            str(folder / "tiny.png"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    return db, "tiny", result

@@ -69,9 +69,14 @@ def compare(
         Path | None,
         typer.Option("--out", help="Figure file (.png, .svg, .pdf; default: GROUP.png)."),
     ] = None,
-    overrides: Annotated[list[str] | None, typer.Option(
-        "--set", help="Override a setting of every run, KEY=VALUE (repeatable), e.g. "
-        "--set hidden=64 --set eval_every=1000.")] = None,
+    overrides: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Override a setting of every run, KEY=VALUE (repeatable), e.g. "
+            "--set hidden=64 --set eval_every=1000.",
+        ),
+    ] = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Train every method x env x seed as one group in parallel, then print the comparison
@@ -166,11 +171,14 @@ def _parse_sets(items: list[str]) -> dict[str, Any]:
         key, sep, text = item.partition("=")
         key = key.strip().replace("-", "_")
         if not sep or key not in FIELDS:
-            raise MddpgError(f"--set {item!r} must be KEY=VALUE with a setting name such as "
-                             "hidden=64 (settings: see `mddpg train --help`).")
+            raise MddpgError(
+                f"--set {item!r} must be KEY=VALUE with a setting name such as "
+                "hidden=64 (settings: see `mddpg train --help`)."
+            )
         if key in ("algo", "env", "seed"):
-            raise MddpgError(f"--set {key}=... is chosen by the grid; use --algos, --envs or "
-                             "--seeds.")
+            raise MddpgError(
+                f"--set {key}=... is chosen by the grid; use --algos, --envs or --seeds."
+            )
         try:
             values[key] = tomllib.loads(f"v = {text.strip()}")["v"]
         except tomllib.TOMLDecodeError:

@@ -98,3 +98,25 @@ def grid_db(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, Any]:
     )
     assert result.exit_code == 0, result.output
     return db, "tiny", result
+
+
+@pytest.fixture(scope="session")
+def postgres_url() -> Any:
+    """A real PostgreSQL server for the whole session (Debian's postgresql package)."""
+    from tests.postgres import postgres_server
+
+    with postgres_server() as url:
+        yield url
+
+
+_databases = iter(range(10**6))
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """An empty run database: a SQLite file, then a fresh PostgreSQL database."""
+    if request.param == "sqlite":
+        return str(tmp_path / "runs.db")
+    from tests.postgres import new_database
+
+    return new_database(request.getfixturevalue("postgres_url"), f"t{next(_databases)}")

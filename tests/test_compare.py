@@ -116,3 +116,102 @@ def test_statistics_follow_their_definitions() -> None:
     low, high = mean_ci([1.0, 2.0, 3.0, 4.0, 5.0])
     assert 1.0 <= low < 3.0 < high <= 5.0
     assert mean_ci([7.0]) == (7.0, 7.0)
+
+
+SMALL = [
+    "--envs",
+    "Pendulum-v1",
+    "--algos",
+    "ddpg,multi",
+    "--seeds",
+    "1",
+    "--steps",
+    "400",
+    "--jobs",
+    "2",
+    "--set",
+    "hidden=32",
+    "--set",
+    "eval_every=200",
+    "--set",
+    "learning_starts=100",
+    "--set",
+    "eval_episodes=1",
+]
+
+
+def _statuses(store_target: str, group: str) -> list[tuple[str, str, int]]:
+    from mddpg_cli.store import RunFilter, Store
+
+    return [
+        (r.algo, r.status, r.env_steps) for r in Store(store_target).runs(RunFilter(group=group))
+    ]
+
+
+def test_the_grid_runs_as_tasks_of_a_real_local_ray_instance(tmp_path: Path) -> None:
+    db = tmp_path / "ray.db"
+    result = runner.invoke(
+        app,
+        [
+            "compare",
+            *SMALL,
+            "--backend",
+            "ray",
+            "--group",
+            "on-ray",
+            "--db",
+            str(db),
+            "--out",
+            str(tmp_path / "ray.png"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert sorted(_statuses(str(db), "on-ray")) == [
+        ("ddpg", "finished", 400),
+        ("multi", "finished", 400),
+    ]
+    assert (tmp_path / "ray.png").stat().st_size > 10_000
+
+
+def test_ray_and_local_backends_give_the_same_returns(tmp_path: Path) -> None:
+    from mddpg_cli.store import RunFilter, Store
+
+    finals = {}
+    for backend in ("local", "ray"):
+        db = tmp_path / f"{backend}.db"
+        result = runner.invoke(
+            app,
+            [
+                "compare",
+                *SMALL,
+                "--backend",
+                backend,
+                "--group",
+                "g",
+                "--db",
+                str(db),
+                "--out",
+                str(tmp_path / f"{backend}.png"),
+            ],
+        )
+        assert result.exit_code == 0, result.output
+        finals[backend] = sorted(
+            (r.algo, r.final_return) for r in Store(str(db)).runs(RunFilter(group="g"))
+        )
+    assert finals["local"] == finals["ray"]
+
+
+def test_a_tiny_grid_runs_into_postgresql(postgres_url: str, tmp_path: Path) -> None:
+    from tests.postgres import new_database
+
+    url = new_database(postgres_url, "grid")
+    result = runner.invoke(
+        app, ["compare", *SMALL, "--group", "pg", "--db", url, "--out", str(tmp_path / "pg.png")]
+    )
+    assert result.exit_code == 0, result.output
+    assert sorted(_statuses(url, "pg")) == [("ddpg", "finished", 400), ("multi", "finished", 400)]
+    report = runner.invoke(
+        app,
+        ["compare", "--report", "--group", "pg", "--db", url, "--out", str(tmp_path / "pg2.png")],
+    )
+    assert report.exit_code == 0 and "Pendulum-v1" in report.stdout

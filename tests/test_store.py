@@ -14,8 +14,8 @@ from mddpg_cli.store import SCHEMA_VERSION, RunFilter, Store, database_url
 from tests.conftest import tiny_config
 
 
-def _store(tmp_path: Path) -> tuple[Store, int]:
-    store = Store(str(tmp_path / "runs.db"))
+def _store(db_url: str) -> tuple[Store, int]:
+    store = Store(db_url)
     config = tiny_config(algo="multi", steps=600).to_dict()
     return store, store.create_run(config, device="cpu", name="t")
 
@@ -37,15 +37,15 @@ def _episode(index: int, returns: list[float]) -> EpisodeRecord:
 
 
 def test_sqlite_runs_with_wal_foreign_keys_and_a_busy_timeout(tmp_path: Path) -> None:
-    store, _ = _store(tmp_path)
+    store, _ = _store(str(tmp_path / "runs.db"))
     with store.engine.connect() as con:
         assert con.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
         assert con.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         assert con.exec_driver_sql("PRAGMA busy_timeout").scalar() == 30000
 
 
-def test_episode_rows_and_run_totals_are_written_together(tmp_path: Path) -> None:
-    store, run_id = _store(tmp_path)
+def test_episode_rows_and_run_totals_are_written_together(db_url: str) -> None:
+    store, run_id = _store(db_url)
     sink = store.sink(run_id)
     sink.episode(_episode(0, [-300.0, -100.0, -200.0]))
     sink.episode(_episode(1, [-50.0, -60.0, -70.0]))
@@ -61,8 +61,8 @@ def test_episode_rows_and_run_totals_are_written_together(tmp_path: Path) -> Non
     assert (run.episodes, run.env_steps, run.agent_steps) == (2, 1200, 400)
 
 
-def test_evaluations_keep_final_and_best_returns(tmp_path: Path) -> None:
-    store, run_id = _store(tmp_path)
+def test_evaluations_keep_final_and_best_returns(db_url: str) -> None:
+    store, run_id = _store(db_url)
     sink = store.sink(run_id)
     sink.evaluation(EvalRecord(0, 300, 100, 1.0, [-500.0, -300.0]))
     sink.evaluation(EvalRecord(1, 600, 200, 2.0, [-900.0, -700.0]))
@@ -78,8 +78,8 @@ def test_evaluations_keep_final_and_best_returns(tmp_path: Path) -> None:
     assert second.episodes == 2
 
 
-def test_policies_round_trip_as_float32_with_their_layout(tmp_path: Path) -> None:
-    store, run_id = _store(tmp_path)
+def test_policies_round_trip_as_float32_with_their_layout(db_url: str) -> None:
+    store, run_id = _store(db_url)
     params = np.random.default_rng(0).normal(size=1234).astype(np.float32)
     store.sink(run_id).policy(PolicySnapshot("best", 300, -10.0, params, {"obs_dim": 3}))
     store.sink(run_id).policy(PolicySnapshot("best", 600, -5.0, params * 2, {"obs_dim": 3}))
@@ -90,8 +90,8 @@ def test_policies_round_trip_as_float32_with_their_layout(tmp_path: Path) -> Non
         store.policy(run_id, "final")
 
 
-def test_finishing_a_run_records_status_message_and_end_time(tmp_path: Path) -> None:
-    store, run_id = _store(tmp_path)
+def test_finishing_a_run_records_status_message_and_end_time(db_url: str) -> None:
+    store, run_id = _store(db_url)
     assert store.get_run(run_id).status == "running"
     store.finish_run(run_id, "diverged", "critic loss is NaN")
     run = store.get_run(run_id)
@@ -101,7 +101,7 @@ def test_finishing_a_run_records_status_message_and_end_time(tmp_path: Path) -> 
 
 
 def test_a_database_of_another_schema_version_is_refused(tmp_path: Path) -> None:
-    _store(tmp_path)
+    _store(str(tmp_path / "runs.db"))
     with sqlite3.connect(tmp_path / "runs.db") as con:
         con.execute(
             "update meta set value = ? where key = 'schema_version'", (str(SCHEMA_VERSION + 1),)
@@ -119,8 +119,8 @@ def test_paths_become_sqlite_urls_and_urls_pass_through(tmp_path: Path) -> None:
         database_url(str(tmp_path / "missing" / "a.db"))
 
 
-def test_filters_select_runs(tmp_path: Path) -> None:
-    store = Store(str(tmp_path / "runs.db"))
+def test_filters_select_runs(db_url: str) -> None:
+    store = Store(db_url)
     for algo in ("ddpg", "multi", "multi"):
         store.create_run(tiny_config(algo=algo).to_dict(), device="cpu")
     assert [r.algo for r in store.runs()] == ["ddpg", "multi", "multi"]

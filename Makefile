@@ -4,17 +4,28 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
+# Off-screen MuJoCo rendering (EGL with Mesa's software renderer) and the PostgreSQL
+# server the tests start on a loopback port.
+SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install run test lint check-learning clean
+.PHONY: install system-deps run test lint check-learning sample bench clean
 
-install: $(STAMP)
+install: system-deps $(STAMP)
+
+system-deps:
+	@command -v dpkg >/dev/null || { echo "not Debian: install EGL (Mesa) and PostgreSQL yourself"; exit 0; }; \
+	missing=$$(for p in $(SYSTEM_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -z "$$missing" ]; then exit 0; fi; \
+	if [ "$$(id -u)" = 0 ]; then \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	else echo "missing Debian packages: $$missing (run: sudo apt-get install $$missing)"; fi
 
 # torch first, pinned to the CPU build on this disk; the package itself declares a range.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
 	touch $(STAMP)
 
 run: install
@@ -30,6 +41,13 @@ test: lint
 
 check-learning: install
 	$(BIN)/python experiments/check_learning.py
+
+sample: install
+	$(BIN)/python experiments/make_sample.py
+
+bench: install
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray,bench]'
+	$(BIN)/python experiments/bench_throughput.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -50,19 +50,37 @@ class Hyper:
     critic_lr: float
 
 
-def adam_step(params: Tensor, grad: Tensor, m: Tensor, v: Tensor, step: Tensor, lr: float) -> None:
-    """Adam (Kingma & Ba) in place on `[E, P]` rows, each row with its own step count.
+def adam(
+    params: list[Tensor],
+    grads: list[Tensor],
+    m: list[Tensor],
+    v: list[Tensor],
+    steps: list[Tensor],
+    lr: float,
+) -> None:
+    """Adam (Kingma & Ba) in place, one fused kernel over the listed tensors.
 
-    Element-wise, so agents stay independent (no norm across agents); the
-    arithmetic is that of `torch.optim.Adam`.
+    Each listed tensor is one agent's row (or the whole `[E, P]` stack when every
+    agent shares the step count); it is element-wise, so agents stay independent
+    (no norm across agents), and its arithmetic is `torch.optim.Adam(fused=True)`'s.
+    `steps` are the step counts after this step, one per listed tensor.
     """
     beta1, beta2 = ADAM_BETAS
-    m.lerp_(grad, 1 - beta1)
-    v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-    bias1 = 1 - beta1**step  # [E, 1]
-    bias2_sqrt = (1 - beta2**step).sqrt()  # [E, 1]
-    denom = (v.sqrt() / bias2_sqrt).add_(ADAM_EPS)
-    params.addcdiv_(m * (lr / bias1), denom, value=-1.0)
+    torch._fused_adam_(
+        params,
+        grads,
+        m,
+        v,
+        [],
+        steps,
+        lr=lr,
+        beta1=beta1,
+        beta2=beta2,
+        weight_decay=0.0,
+        eps=ADAM_EPS,
+        amsgrad=False,
+        maximize=False,
+    )
 
 
 class Population:
@@ -129,16 +147,20 @@ class Population:
         """One DDPG step for the agents in `live` (all when None) on their own batches.
 
         batch holds one mini-batch per live agent `[L, B, ...]`. Returns the critic
-        and actor losses `[L]` (detached, no host sync).
+        and actor losses `[L]` (detached, no host sync). Agents outside `live` keep
+        every tensor bit for bit: the live agents' networks are gathered for the
+        forward pass and their rows updated in place.
         """
-        state = self.tensors()
+        nets: tuple[Tensor, ...] = (self.actor, self.critic, self.actor_target, self.critic_target)
         if live is not None:
-            state = {name: t[live] for name, t in state.items()}  # gathered copies [L, ...]
-        critic_loss, actor_loss = self._step(state, batch)
-        if live is not None:
-            for name, t in self.tensors().items():
-                t[live] = state[name]
-        return critic_loss, actor_loss
+            nets = tuple(t.index_select(0, live) for t in nets)  # [L, P] copies
+        actor, critic = (t.detach().requires_grad_(True) for t in nets[:2])
+        critic_loss, actor_loss = self._losses(actor, critic, nets[2], nets[3], batch)
+        (critic_loss.sum() + actor_loss.sum()).backward()
+        assert actor.grad is not None and critic.grad is not None
+        with torch.no_grad():
+            self._apply(live, actor.grad, critic.grad)
+        return critic_loss.detach(), actor_loss.detach()
 
     def td_target(self, actor_target: Tensor, critic_target: Tensor, b: Batch) -> Tensor:
         """`y = r + gamma (1 - terminated) Q'(s', pi'(s'))` `[L, B, 1]`; truncation bootstraps."""
@@ -149,25 +171,52 @@ class Population:
             )  # [L, B, 1]
             return b.rew + self.hyper.gamma * (1.0 - b.terminated) * next_q
 
-    def _step(self, s: dict[str, Tensor], b: Batch) -> tuple[Tensor, Tensor]:
-        h = self.hyper
-        y = self.td_target(s["actor_target"], s["critic_target"], b)  # [L, B, 1]
-        actor = s["actor"].detach().requires_grad_(True)  # shares storage with s["actor"]
-        critic = s["critic"].detach().requires_grad_(True)
+    def _losses(
+        self, actor: Tensor, critic: Tensor, actor_target: Tensor, critic_target: Tensor, b: Batch
+    ) -> tuple[Tensor, Tensor]:
+        """Eq. (4) for the critic and eq. (2) for the actor, `[L]` each."""
+        y = self.td_target(actor_target, critic_target, b)  # [L, B, 1]
         q = self.critic_net(critic, torch.cat([b.obs, b.act], -1))  # [L, B, 1]
-        critic_loss = (q - y).pow(2).mean(dim=(1, 2))  # [L], eq. (4)
+        critic_loss = (q - y).pow(2).mean(dim=(1, 2))  # [L]
         pi = self.actor_net(actor, b.obs)  # [L, B, act]
+        # Detached critic parameters: only the action-gradient dQ/da flows to the actor.
         q_pi = self.critic_net(critic.detach(), torch.cat([b.obs, pi], -1))  # [L, B, 1]
-        actor_loss = -q_pi.mean(dim=(1, 2))  # [L], eq. (2)
-        (critic_loss.sum() + actor_loss.sum()).backward()
+        return critic_loss, -q_pi.mean(dim=(1, 2))
 
-        with torch.no_grad():
-            s["adam_step"] += 1
-            assert actor.grad is not None and critic.grad is not None
-            adam_step(actor, actor.grad, s["actor_m"], s["actor_v"], s["adam_step"], h.actor_lr)
-            adam_step(
-                critic, critic.grad, s["critic_m"], s["critic_v"], s["adam_step"], h.critic_lr
-            )
-            s["actor_target"].lerp_(s["actor"], h.tau)
-            s["critic_target"].lerp_(s["critic"], h.tau)
-        return critic_loss.detach(), actor_loss.detach()
+    def _apply(self, live: Tensor | None, actor_grad: Tensor, critic_grad: Tensor) -> None:
+        """Adam and the soft target update on the updated agents' rows, in place."""
+        h = self.hyper
+        in_sync = live is None and bool((self.adam_step == self.adam_step[0]).all())
+        if in_sync:  # the common case: every agent, one step count, whole tensors
+            self.adam_step += 1
+            steps = [self.adam_step[0, 0]]
+            adam([self.actor], [actor_grad], [self.actor_m], [self.actor_v], steps, h.actor_lr)
+            adam([self.critic], [critic_grad], [self.critic_m], [self.critic_v], steps, h.critic_lr)
+            self.actor_target.lerp_(self.actor, h.tau)
+            self.critic_target.lerp_(self.critic, h.tau)
+            return
+        rows = list(range(self.agents)) if live is None else live.tolist()
+        self.adam_step[rows] += 1
+        steps = [self.adam_step[i, 0] for i in rows]
+
+        def pick(t: Tensor) -> list[Tensor]:
+            return [t[i] for i in rows]
+
+        adam(
+            pick(self.actor),
+            list(actor_grad.unbind(0)),
+            pick(self.actor_m),
+            pick(self.actor_v),
+            steps,
+            h.actor_lr,
+        )
+        adam(
+            pick(self.critic),
+            list(critic_grad.unbind(0)),
+            pick(self.critic_m),
+            pick(self.critic_v),
+            steps,
+            h.critic_lr,
+        )
+        torch._foreach_lerp_(pick(self.actor_target), pick(self.actor), h.tau)
+        torch._foreach_lerp_(pick(self.critic_target), pick(self.critic), h.tau)

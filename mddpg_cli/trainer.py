@@ -64,6 +64,20 @@ class TrainResult:
     final_eval: float | None
     best_eval: float | None
     evals: list[float] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per Stopwatch lap name
+
+
+class Stopwatch:
+    """Where a run's time goes: each `lap` charges the time since the last one to a name."""
+
+    def __init__(self) -> None:
+        self.totals: dict[str, float] = {}
+        self.last = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.totals[name] = self.totals.get(name, 0.0) + now - self.last
+        self.last = now
 
 
 def resolve_device(name: str) -> torch.device:
@@ -132,6 +146,7 @@ class Trainer:
         self.last_distance: float | None = None
         self.envs_seeded = False
         self.started = time.perf_counter()
+        self.clock = Stopwatch()
 
     @property
     def info_layout(self) -> dict[str, Any]:
@@ -157,11 +172,17 @@ class Trainer:
         self.sink = sink
         self.progress = progress
         self.started = time.perf_counter()
+        self.clock = Stopwatch()
         while self.env_steps < self.config.steps:
-            sink.episode(self._episode())
+            record = self._episode()
+            self.clock.lap("other")
+            sink.episode(record)
+            self.clock.lap("log")
             self._report()
+        self.clock.lap("other")
         final = self._evaluate(self.population.actor[:1])
         sink.policy(self._snapshot("final", final.mean))
+        self.clock.lap("eval")
         return TrainResult(
             self.env_steps,
             self.agent_steps,
@@ -170,6 +191,7 @@ class Trainer:
             final.mean,
             self.best_eval,
             list(self.eval_history),
+            dict(self.clock.totals),
         )
 
     def _episode(self) -> EpisodeRecord:
@@ -212,6 +234,7 @@ class Trainer:
             if live.size == 0:
                 break
             actions = self._actions(acting, obs)  # [E, act] in [-1, 1]
+            self.clock.lap("act")
             next_obs = np.empty((live.size, self.info.obs_dim), dtype=np.float32)
             rewards = np.empty(live.size)
             terminated = np.zeros(live.size, dtype=bool)
@@ -220,18 +243,22 @@ class Trainer:
                 next_obs[j], rewards[j], terminated[j] = o, r, term
                 if term or trunc:
                     running[i] = False
+            self.clock.lap("env")
             self.buffer.add(obs[live], actions[live], rewards, next_obs, terminated)
             returns[live] += rewards
             lengths[live] += 1
             obs[live] = next_obs
             self.env_steps += live.size
             self.agent_steps += 1
+            self.clock.lap("buffer")
 
             # Lines 11-12: each agent that stepped updates on its own mini-batch.
             if self.buffer.size >= max(c.learning_starts, 1):
                 batch = self.buffer.sample(live.size, c.batch_size, self.generator)
                 subset = None if live.size == n else torch.as_tensor(live, device=self.device)
+                self.clock.lap("sample")
                 critic_loss, actor_loss = pop.update(batch, subset)
+                self.clock.lap("update")
                 critic_loss_sum += critic_loss.sum()
                 actor_loss_sum += actor_loss.sum()
                 updates += live.size
@@ -240,7 +267,9 @@ class Trainer:
                 self._adapt(eval_actor, self.buffer.sample(1, c.batch_size, self.generator).obs[0])
             if self.env_steps >= self.next_eval and self.env_steps < c.steps:
                 self.next_eval += c.eval_every
+                self.clock.lap("other")
                 self._evaluate(eval_actor)
+                self.clock.lap("eval")
             if self.agent_steps % 100 == 0:
                 self._report()
 

@@ -156,3 +156,19 @@ def test_actor_loss_leaves_the_critic_untouched_when_critic_lr_is_tiny() -> None
     expected_m = 0.1 * critic.grad  # Adam's first moment after one step of the critic loss alone
     pop.update(batch)
     torch.testing.assert_close(pop.critic_m, expected_m, rtol=1e-5, atol=1e-8)
+
+
+def test_agents_with_different_step_counts_update_like_independent_agents() -> None:
+    together = _population(3)
+    together.update(_batch(1, 0), torch.tensor([1]))  # agent 1 is one Adam step ahead
+    alone = [_population(1) for _ in range(3)]
+    for e, single in enumerate(alone):
+        for name in AGENT_TENSORS:
+            getattr(single, name).copy_(getattr(together, name)[e : e + 1])
+    batch = _batch(3, 1)
+    together.update(batch)
+    for e, single in enumerate(alone):
+        single.update(_row(batch, e))
+        for name in AGENT_TENSORS:
+            torch.testing.assert_close(getattr(together, name)[e], getattr(single, name)[0])
+    assert together.adam_step.flatten().tolist() == [1.0, 2.0, 1.0]

@@ -1,0 +1,328 @@
+"""Throughput benchmark (issue 4, run by `make bench`): mddpg against Stable-Baselines3 DDPG
+and against the machine's own float32 matmul rate, all measured in this one run.
+
+Identical settings everywhere: actor and critic 256-256, batch 256, one gradient update
+per collected transition per agent, learning starts after 1,000 steps, float32, CPU.
+Every measurement is a window of timed env steps after a warm-up; the configurations
+are interleaved over the repeats so machine noise hits them alike. mddpg runs through
+`runner.execute`, the code path of `mddpg train`, database logging included.
+
+Prints one table (env steps/s, median and spread, ratio to SB3, fraction of peak) and
+writes it as JSON (`--out`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+HIDDEN, BATCH, LEARNING_STARTS = 256, 256, 1000
+ENVS = {"Pendulum-v1": (3, 1), "HalfCheetah-v5": (17, 6)}  # obs, act dims
+METHODS = ("ddpg", "ddpg-param", "multi")
+
+
+# --------------------------------------------------------------------- the limit
+def linear_flops(sizes: list[int], batch: int) -> int:
+    """Forward FLOPs of an MLP: 2 * in * out * batch per linear layer."""
+    return sum(2 * a * b * batch for a, b in itertools.pairwise(sizes))
+
+
+def update_flops(obs: int, act: int, hidden: int = HIDDEN, batch: int = BATCH) -> int:
+    """FLOPs of one standard DDPG agent update, counted from the layer shapes.
+
+    Target actor and target critic forwards, critic forward + backward, actor forward +
+    backward, critic forward + backward for the actor loss; backward = 2 x forward.
+    """
+    actor = linear_flops([obs, hidden, hidden, act], batch)
+    critic = linear_flops([obs + act, hidden, hidden, 1], batch)
+    return (actor + critic) + 3 * critic + 3 * actor + 3 * critic
+
+
+def matmul_peak(threads: int, seconds: float = 1.5) -> float:
+    """Best float32 GFLOP/s of torch matmuls at this benchmark's sizes."""
+    torch.set_num_threads(threads)
+    best = 0.0
+    for shape in ((1, 256, 256, 256), (3, 256, 256, 256), (6, 256, 256, 256)):
+        e, m, k, n = shape
+        a, b = torch.randn(e, m, k), torch.randn(e, k, n)
+        torch.bmm(a, b)
+        count, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds / 3:
+            torch.bmm(a, b)
+            count += 1
+        best = max(best, 2 * e * m * k * n * count / (time.perf_counter() - start) / 1e9)
+    return best
+
+
+# --------------------------------------------------------------------- mddpg
+def measure_mddpg(
+    algo: str, env: str, threads: int, warmup: int, timed: int, precision: str = "fp32"
+) -> dict[str, Any]:
+    """Env steps/s of `mddpg train`'s code path over the timed window."""
+    from mddpg_cli.runner import execute, resolve
+
+    settings: dict[str, Any] = {
+        "algo": algo,
+        "env": env,
+        "threads": threads,
+        "hidden": HIDDEN,
+        "batch_size": BATCH,
+        "learning_starts": LEARNING_STARTS,
+        "steps": LEARNING_STARTS + warmup + timed,
+        "eval_every": 0,
+        "eval_episodes": 1,
+        "device": "cpu",
+    }
+    if precision != "fp32":
+        settings["precision"] = precision
+    config = resolve(settings)
+    marks: list[tuple[float, int, dict[str, float]]] = []
+    holder: dict[str, Any] = {}
+
+    def on_start(_run_id: int, trainer: Any) -> None:
+        holder["trainer"] = trainer
+
+    def progress(p: Any) -> None:
+        clock = holder["trainer"].clock.totals
+        marks.append((time.perf_counter(), p.env_steps, dict(clock)))
+
+    with tempfile.TemporaryDirectory() as folder:
+        execute(config, str(Path(folder) / "bench.db"), progress=progress, on_start=on_start)
+    start = next(m for m in marks if m[1] >= LEARNING_STARTS + warmup)
+    end = marks[-1]
+    seconds = end[0] - start[0]
+    shares = {
+        k: (end[2].get(k, 0.0) - start[2].get(k, 0.0)) / seconds
+        for k in set(end[2]) | set(start[2])
+    }
+    return {"steps_per_s": (end[1] - start[1]) / seconds, "shares": shares}
+
+
+# --------------------------------------------------------------------- SB3
+def measure_sb3(env_id: str, threads: int, warmup: int, timed: int) -> dict[str, Any]:
+    import gymnasium as gym
+    from stable_baselines3 import DDPG
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+    import mddpg_cli.envs  # noqa: F401  (quiets MuJoCo's deprecation notice)
+
+    torch.set_num_threads(threads)
+    env = gym.make(env_id)
+    act = env.action_space.shape[0]
+    total = LEARNING_STARTS + warmup + timed
+
+    class Clock(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.marks: list[tuple[float, int]] = []
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps == LEARNING_STARTS + warmup or self.num_timesteps == total:
+                self.marks.append((time.perf_counter(), self.num_timesteps))
+            return True
+
+    model = DDPG(
+        "MlpPolicy",
+        env,
+        learning_rate=1e-3,
+        buffer_size=total,
+        learning_starts=LEARNING_STARTS,
+        batch_size=BATCH,
+        tau=0.005,
+        gamma=0.99,
+        train_freq=1,
+        gradient_steps=1,
+        action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(act), 0.2 * np.ones(act)),
+        policy_kwargs={"net_arch": [HIDDEN, HIDDEN]},
+        device="cpu",
+        seed=0,
+        verbose=0,
+    )
+    clock = Clock()
+    model.learn(total_timesteps=total, callback=clock)
+    (t0, s0), (t1, s1) = clock.marks[0], clock.marks[-1]
+    env.close()
+    return {"steps_per_s": (s1 - s0) / (t1 - t0)}
+
+
+# --------------------------------------------------------------------- memory
+MEMORY_PROBE = """
+import resource, sys, time, torch
+from mddpg_cli.buffer import ReplayBuffer
+from mddpg_cli.runner import resolve
+from mddpg_cli.trainer import Trainer
+buffer = ReplayBuffer(1_000_000, 17, 6, torch.device("cpu"))
+size = sum(t.numel() * t.element_size() for t in (buffer.obs, buffer.act, buffer.rew,
+           buffer.next_obs, buffer.terminated))
+del buffer
+config = resolve({"algo": "multi", "env": "HalfCheetah-v5", "steps": 1_000_000,
+                  "buffer_size": 1_000_000, "threads": 1, "eval_every": 0})
+trainer = Trainer(config)
+for t in (trainer.buffer.obs, trainer.buffer.act, trainer.buffer.rew, trainer.buffer.next_obs,
+          trainer.buffer.terminated):
+    t.fill_(0.5)  # touch every page: the buffer full, as after 1M steps
+class Stop(Exception):
+    pass
+def stop(p):
+    if p.env_steps >= 3000:
+        raise Stop
+class Sink:
+    def episode(self, r): pass
+    def evaluation(self, r): pass
+    def policy(self, s): pass
+try:
+    trainer.run(Sink(), progress=stop)
+except Stop:
+    pass
+print(size, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+"""
+
+
+def measure_memory() -> dict[str, float]:
+    out = subprocess.run(
+        [sys.executable, "-c", MEMORY_PROBE], capture_output=True, text=True, check=True
+    ).stdout.split()
+    return {"buffer_mb": int(out[-2]) / 1e6, "peak_rss_mb": int(out[-1]) / 1e6}
+
+
+# --------------------------------------------------------------------- main
+def spread(values: list[float]) -> str:
+    return f"{min(values):.0f}-{max(values):.0f}"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--envs", default=",".join(ENVS))
+    parser.add_argument("--threads", default="1,2")
+    parser.add_argument("--warmup", type=int, default=300)
+    parser.add_argument("--timed", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--precision", default="fp32", help="fp32, or fp32,bf16 for both")
+    parser.add_argument("--skip-memory", action="store_true")
+    parser.add_argument("--out", default="bench_throughput.json")
+    args = parser.parse_args()
+    envs = args.envs.split(",")
+    threads = [int(t) for t in args.threads.split(",")]
+    precisions = args.precision.split(",")
+
+    configs = [
+        (env, t, name, p)
+        for env in envs
+        for t in threads
+        for name in [*(f"{m}" for m in METHODS), "sb3"]
+        for p in (precisions if name != "sb3" else ["fp32"])
+    ]
+    results: dict[tuple[str, int, str, str], list[dict[str, Any]]] = {c: [] for c in configs}
+    peaks: dict[int, list[float]] = {t: [] for t in threads}
+    started = time.perf_counter()
+    for repeat in range(args.repeats):
+        for t in threads:
+            peaks[t].append(matmul_peak(t))
+        for env, t, name, p in configs:
+            if name == "sb3":
+                r = measure_sb3(env, t, args.warmup, args.timed)
+            else:
+                r = measure_mddpg(name, env, t, args.warmup, args.timed, p)
+            results[(env, t, name, p)].append(r)
+            print(
+                f"  repeat {repeat}: {env:15s} {t} thread(s) {name:10s} {p}: "
+                f"{r['steps_per_s']:.0f} env steps/s",
+                file=sys.stderr,
+                flush=True,
+            )
+    memory = {} if args.skip_memory else measure_memory()
+
+    rows = []
+    for env, t, name, p in configs:
+        rates = [r["steps_per_s"] for r in results[(env, t, name, p)]]
+        sb3 = statistics.median(r["steps_per_s"] for r in results[(env, t, "sb3", "fp32")])
+        peak = statistics.median(peaks[t])
+        obs, act = ENVS[env]
+        achieved = statistics.median(rates) * update_flops(obs, act) / 1e9
+        row = {
+            "env": env,
+            "threads": t,
+            "method": name,
+            "precision": p,
+            "steps_per_s": statistics.median(rates),
+            "min": min(rates),
+            "max": max(rates),
+            "vs_sb3": statistics.median(rates) / sb3,
+            "gflops": achieved,
+            "peak_gflops": peak,
+            "fraction_of_peak": achieved / peak,
+        }
+        if name == "multi":
+            shares = [r["shares"] for r in results[(env, t, name, p)]]
+            row["time_shares"] = {
+                k: statistics.median(s.get(k, 0.0) for s in shares) for k in shares[0]
+            }
+        rows.append(row)
+
+    print(
+        f"\nmachine: {platform.processor() or platform.machine()}, "
+        f"{torch.get_num_threads()} torch threads max, torch {torch.__version__}; "
+        f"{args.repeats} repeats of {args.timed} timed env steps; "
+        f"{time.perf_counter() - started:.0f} s in all"
+    )
+    print(
+        f"one agent update = {update_flops(17, 6) / 1e9:.3f} GFLOP (HalfCheetah), "
+        f"{update_flops(3, 1) / 1e9:.3f} GFLOP (Pendulum)\n"
+    )
+    print(
+        "| env | threads | method | precision | env steps/s (median, min-max) | vs SB3 | "
+        "GFLOP/s | matmul peak | fraction of peak |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        rates = [
+            x["steps_per_s"] for x in results[(r["env"], r["threads"], r["method"], r["precision"])]
+        ]
+        print(
+            f"| {r['env']} | {r['threads']} | {r['method']} | {r['precision']} | "
+            f"{r['steps_per_s']:.0f} ({spread(rates)}) | {r['vs_sb3']:.2f}x | "
+            f"{r['gflops']:.0f} | {r['peak_gflops']:.0f} | {r['fraction_of_peak']:.0%} |"
+        )
+    print("\nwhere multi's time goes (share of the timed window):")
+    for r in rows:
+        if "time_shares" in r:
+            parts = ", ".join(
+                f"{k} {v:.0%}" for k, v in sorted(r["time_shares"].items(), key=lambda kv: -kv[1])
+            )
+            print(f"  {r['env']} {r['threads']} thread(s) {r['precision']}: {parts}")
+    if memory:
+        print(
+            f"\nmemory: a 1,000,000-transition HalfCheetah buffer takes "
+            f"{memory['buffer_mb']:.0f} MB; a multi run with it full peaks at "
+            f"{memory['peak_rss_mb']:.0f} MB resident"
+        )
+    Path(args.out).write_text(
+        json.dumps(
+            {
+                "rows": rows,
+                "memory": memory,
+                "machine": platform.platform(),
+                "torch": torch.__version__,
+            },
+            indent=2,
+        )
+    )
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

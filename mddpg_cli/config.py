@@ -113,6 +113,12 @@ class TrainConfig:
         5000, "Evaluate every this many env steps (0: only at the end).", minimum=0
     )
     eval_episodes: int = _f(5, "Deterministic episodes per evaluation.", positive=True)
+    checkpoint_every: int = _f(
+        10_000,
+        "Save a resumable checkpoint every this many env steps "
+        "(at the next episode end; 0: only when stopped).",
+        minimum=0,
+    )
 
     def resolved(self) -> TrainConfig:
         """The config with automatic values filled in (agents)."""

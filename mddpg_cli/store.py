@@ -8,6 +8,7 @@ per stored policy; never one per environment step.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -22,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from sqlalchemy import (
     JSON,
+    BigInteger,
     DateTime,
     Float,
     ForeignKey,
@@ -30,6 +32,7 @@ from sqlalchemy import (
     LargeBinary,
     String,
     create_engine,
+    delete,
     event,
     func,
     inspect,
@@ -75,6 +78,9 @@ class Run(Base):
     device: Mapped[str] = mapped_column(String(32))
     host: Mapped[str] = mapped_column(String(200))
     pid: Mapped[int] = mapped_column(Integer)
+    pid_start: Mapped[int | None] = mapped_column(BigInteger)  # to tell a reused pid apart
+    checkpoint_path: Mapped[str | None] = mapped_column(String(1000))
+    checkpoint_env_steps: Mapped[int | None] = mapped_column(Integer)
     started_at: Mapped[datetime] = mapped_column(DateTime)
     ended_at: Mapped[datetime | None] = mapped_column(DateTime)
     budget: Mapped[int] = mapped_column(Integer)
@@ -180,6 +186,27 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def process_start(pid: int) -> int | None:
+    """When process `pid` started (clock ticks since boot, Linux), or None if unknown."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return int(stat.rsplit(")", 1)[1].split()[19])
+
+
+def process_alive(pid: int, started: int | None) -> bool:
+    """Whether the process that wrote a run still runs (a reused pid does not count)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    now = process_start(pid)
+    return started is None or now is None or now == started
+
+
 def _now() -> datetime:
     return datetime.now(UTC).replace(tzinfo=None)
 
@@ -209,6 +236,8 @@ class Store:
             event.listen(self.engine, "connect", _on_sqlite_connect)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._prepare()
+        with contextlib.suppress(OperationalError):  # a read-only file can still be read
+            self.mark_gone_runs()
 
     def _prepare(self) -> None:
         try:
@@ -271,6 +300,7 @@ class Store:
             device=device,
             host=socket.gethostname(),
             pid=os.getpid(),
+            pid_start=process_start(os.getpid()),
             started_at=_now(),
             budget=config["steps"],
             env_steps=0,
@@ -293,6 +323,114 @@ class Store:
 
     def sink(self, run_id: int) -> RunSink:
         return RunSink(self, run_id)
+
+    # ------------------------------------------------------ crashes, resume
+    def mark_gone_runs(self) -> list[int]:
+        """Runs of this host left `running` by a process that is gone become `interrupted`."""
+        host = socket.gethostname()
+        with self.sessions.begin() as session:
+            stale = [
+                run
+                for run in session.scalars(
+                    select(Run).where(Run.status == "running", Run.host == host)
+                )
+                if not process_alive(run.pid, run.pid_start)
+            ]
+            for run in stale:
+                run.status = "interrupted"
+                run.message = f"its process (pid {run.pid}) ended without finishing the run"
+                run.ended_at = _now()
+            return [run.id for run in stale]
+
+    def checkpoint_dir(self, run_id: int) -> Path:
+        """`<db file>.checkpoints/run-N` beside an SQLite file; `./mddpg-checkpoints/...` else."""
+        if self.engine.dialect.name == "sqlite" and self.engine.url.database:
+            db_file = Path(self.engine.url.database)
+            return db_file.with_name(db_file.name + ".checkpoints") / f"run-{run_id}"
+        name = self.engine.url.database or "db"
+        return Path("mddpg-checkpoints").resolve() / f"{name}-run-{run_id}"
+
+    def save_checkpoint(self, run_id: int, state: dict[str, Any]) -> Path:
+        """Write atomically (temp file, then rename) and record the path in the run."""
+        import torch
+
+        folder = self.checkpoint_dir(run_id)
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / "checkpoint.pt"
+        temp = folder / "checkpoint.pt.tmp"
+        torch.save(state, temp)
+        with open(temp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(temp, path)
+        with self.sessions.begin() as session:
+            run = session.get_one(Run, run_id)
+            run.checkpoint_path = str(path)
+            run.checkpoint_env_steps = int(state["counters"]["env_steps"])
+        return path
+
+    def load_checkpoint(self, run: Run) -> dict[str, Any] | None:
+        import torch
+
+        if run.checkpoint_path is None:
+            return None
+        path = Path(run.checkpoint_path)
+        if not path.exists():
+            raise MddpgError(
+                f"run {run.id}'s checkpoint {path} is missing; it cannot be "
+                "resumed (start a new run)."
+            )
+        try:
+            state: dict[str, Any] = torch.load(path, weights_only=True)
+        except Exception as exc:
+            raise MddpgError(
+                f"run {run.id}'s checkpoint {path} cannot be read ({exc}); start a new run."
+            ) from None
+        return state
+
+    def remove_checkpoint(self, run_id: int) -> None:
+        folder = self.checkpoint_dir(run_id)
+        for name in ("checkpoint.pt", "checkpoint.pt.tmp"):
+            (folder / name).unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            folder.rmdir()
+        with self.sessions.begin() as session:
+            session.get_one(Run, run_id).checkpoint_path = None
+
+    def rewind(
+        self, run_id: int, counters: dict[str, Any] | None, best: PolicySnapshot | None
+    ) -> None:
+        """Drop what a run wrote after its checkpoint (or everything, without one), so a
+        resumed run rewrites it exactly; the run is `running` again, in this process."""
+        episodes = counters["episodes"] if counters else 0
+        evals = counters["evals"] if counters else 0
+        history = counters["eval_history"] if counters else []
+        with self.sessions.begin() as session:
+            session.execute(
+                delete(AgentEpisode).where(
+                    AgentEpisode.run_id == run_id, AgentEpisode.episode >= episodes
+                )
+            )
+            session.execute(
+                delete(Episode).where(Episode.run_id == run_id, Episode.index >= episodes)
+            )
+            session.execute(
+                delete(Evaluation).where(Evaluation.run_id == run_id, Evaluation.index >= evals)
+            )
+            session.execute(delete(Policy).where(Policy.run_id == run_id))
+            run = session.get_one(Run, run_id)
+            run.status, run.message, run.ended_at = "running", None, None
+            run.pid, run.pid_start, run.host = (
+                os.getpid(),
+                process_start(os.getpid()),
+                socket.gethostname(),
+            )
+            run.env_steps = counters["env_steps"] if counters else 0
+            run.agent_steps = counters["agent_steps"] if counters else 0
+            run.episodes = episodes
+            run.final_return = history[-1] if history else None
+            run.best_return = max(history) if history else None
+        if best is not None:
+            self.sink(run_id).policy(best)
 
     # --------------------------------------------------------------- reading
     def get_run(self, run_id: int) -> Run:
@@ -461,6 +599,9 @@ class RunSink:
             run.final_return = float(r.mean())
             if run.best_return is None or r.mean() > run.best_return:
                 run.best_return = float(r.mean())
+
+    def checkpoint(self, state: dict[str, Any]) -> None:
+        self.store.save_checkpoint(self.run_id, state)
 
     def policy(self, snapshot: PolicySnapshot) -> None:
         with self.store.sessions.begin() as session:

@@ -80,6 +80,28 @@ class Stopwatch:
         self.last = now
 
 
+CHECKPOINT_FORMAT = "mddpg-checkpoint-v1"
+_COUNTERS = (
+    "sigma",
+    "env_steps",
+    "agent_steps",
+    "episodes",
+    "evals",
+    "next_eval",
+    "next_adapt",
+    "next_checkpoint",
+    "best_eval",
+    "eval_history",
+    "last_return",
+    "last_distance",
+    "envs_seeded",
+)
+
+
+class StopRequested(KeyboardInterrupt):
+    """The run stopped at an episode end after `request_stop` (Ctrl-C, SIGTERM)."""
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -145,8 +167,16 @@ class Trainer:
         self.last_return: float | None = None
         self.last_distance: float | None = None
         self.envs_seeded = False
+        self.next_checkpoint = c.checkpoint_every or c.steps + 1
+        self.best_snapshot: PolicySnapshot | None = None
+        self.stop_requested = False
+        self.wall_before = 0.0  # wall time of earlier sessions of a resumed run
         self.started = time.perf_counter()
         self.clock = Stopwatch()
+
+    def request_stop(self) -> None:
+        """Finish the current episode, save a checkpoint, then raise `StopRequested`."""
+        self.stop_requested = True
 
     @property
     def info_layout(self) -> dict[str, Any]:
@@ -178,6 +208,13 @@ class Trainer:
             self.clock.lap("other")
             sink.episode(record)
             self.clock.lap("log")
+            if self.stop_requested:
+                sink.checkpoint(self.state_dict())
+                raise StopRequested(f"stopped at env step {self.env_steps}")
+            if self.env_steps >= self.next_checkpoint and self.env_steps < self.config.steps:
+                self.next_checkpoint += self.config.checkpoint_every
+                sink.checkpoint(self.state_dict())
+                self.clock.lap("log")
             self._report()
         self.clock.lap("other")
         final = self._evaluate(self.population.actor[:1])
@@ -370,7 +407,8 @@ class Trainer:
         self.sink.evaluation(record)
         if self.best_eval is None or record.mean > self.best_eval:
             self.best_eval = record.mean
-            self.sink.policy(self._snapshot("best", record.mean, actor))
+            self.best_snapshot = self._snapshot("best", record.mean, actor)
+            self.sink.policy(self.best_snapshot)
         return record
 
     def _snapshot(
@@ -401,7 +439,78 @@ class Trainer:
                 )
 
     def _wall(self) -> float:
-        return time.perf_counter() - self.started
+        return self.wall_before + time.perf_counter() - self.started
+
+    # ------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything the run's future depends on, at an episode boundary (CPU tensors).
+
+        Networks, Adam state, the replay buffer, OU state, sigma, every random
+        generator (torch, numpy, each training env's) and the counters. The eval env
+        needs none: every evaluation resets it with fixed seeds.
+        """
+        b = self.buffer
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "population": {
+                k: v.detach().cpu().clone() for k, v in self.population.tensors().items()
+            },
+            "buffer": {
+                "obs": b.obs[: b.size].cpu(),
+                "act": b.act[: b.size].cpu(),
+                "rew": b.rew[: b.size].cpu(),
+                "next_obs": b.next_obs[: b.size].cpu(),
+                "terminated": b.terminated[: b.size].cpu(),
+                "pos": b.pos,
+                "size": b.size,
+                "added": b.added,
+            },
+            "ou": self.ou.state.cpu().clone(),
+            "torch_generator": self.generator.get_state(),
+            "numpy_generator": self.np_random.bit_generator.state,
+            "envs": [env.unwrapped.np_random.bit_generator.state for env in self.envs],
+            "counters": {name: getattr(self, name) for name in _COUNTERS},
+            "wall_s": self._wall(),
+            "best_snapshot": None
+            if self.best_snapshot is None
+            else {
+                "env_steps": self.best_snapshot.env_steps,
+                "eval_return": self.best_snapshot.eval_return,
+                "params": torch.from_numpy(self.best_snapshot.params.copy()),
+            },
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise MddpgError(
+                "the checkpoint was written by another mddpg version; it cannot "
+                "be resumed (train a new run)."
+            )
+        self.population.load({k: v.to(self.device) for k, v in state["population"].items()})
+        b, saved = self.buffer, state["buffer"]
+        for name in ("obs", "act", "rew", "next_obs", "terminated"):
+            getattr(b, name)[: saved["size"]] = saved[name].to(self.device)
+        b.pos, b.size, b.added = saved["pos"], saved["size"], saved["added"]
+        self.ou.state.copy_(state["ou"].to(self.device))
+        self.generator.set_state(state["torch_generator"])
+        self.np_random.bit_generator.state = state["numpy_generator"]
+        for env, env_state in zip(self.envs, state["envs"], strict=True):
+            env.unwrapped.np_random.bit_generator.state = env_state
+        for name, value in state["counters"].items():
+            setattr(self, name, value)
+        self.wall_before = state["wall_s"]
+        best = state["best_snapshot"]
+        self.best_snapshot = (
+            None
+            if best is None
+            else PolicySnapshot(
+                "best",
+                best["env_steps"],
+                best["eval_return"],
+                best["params"].numpy(),
+                self.info_layout,
+            )
+        )
 
     def _report(self) -> None:
         if self.progress is None:

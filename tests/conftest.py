@@ -43,8 +43,13 @@ class ListSink:
     def evaluation(self, record: EvalRecord) -> None:
         self.evaluations.append(record)
 
+    checkpoints: list[dict[str, Any]] = field(default_factory=list)
+
     def policy(self, snapshot: PolicySnapshot) -> None:
         self.policies.append(snapshot)
+
+    def checkpoint(self, state: dict[str, Any]) -> None:
+        self.checkpoints.append(state)
 
 
 @pytest.fixture

@@ -17,6 +17,7 @@ from rich.table import Table
 
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.config import FIELDS, field_type
+from mddpg_cli.errors import MddpgError
 
 if TYPE_CHECKING:
     from mddpg_cli.trainer import Progress as Progress_
@@ -76,6 +77,20 @@ def _fixed_parameters() -> list[inspect.Parameter]:
                 typer.Option("--name", help="A label stored with the run.", rich_help_panel="Run"),
             ],
         ),
+        inspect.Parameter(
+            "resume",
+            kw,
+            default=None,
+            annotation=Annotated[
+                int | None,
+                typer.Option(
+                    "--resume",
+                    help="Continue interrupted run RUN_ID to its budget "
+                    "from its last checkpoint (takes no other setting).",
+                    rich_help_panel="Run",
+                ),
+            ],
+        ),
     ]
 
 
@@ -86,8 +101,14 @@ def command() -> Any:
         config_file = kwargs.pop("config_file")
         db = kwargs.pop("db")
         name = kwargs.pop("name")
+        resume = kwargs.pop("resume")
         settings = {k: v for k, v in kwargs.items() if v is not None}
-        run_train(settings, config_file=config_file, db=db, name=name)
+        if resume is not None and (settings or config_file or name):
+            given = ", ".join("--" + k.replace("_", "-") for k in settings) or "--config/--name"
+            raise MddpgError(
+                f"--resume continues run {resume} with its stored settings; drop {given}."
+            )
+        run_train(settings, config_file=config_file, db=db, name=name, resume=resume)
 
     params = _fixed_parameters() + [_setting_parameter(n) for n in FIELDS]
     train.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
@@ -101,11 +122,17 @@ def run_train(
     config_file: Path | None = None,
     db: str = DEFAULT_DB,
     name: str | None = None,
+    resume: int | None = None,
 ) -> int:
-    """Resolve the config, train with a progress bar, print the summary; returns the run id."""
+    """Resolve the config (or resume a run), train with a progress bar, print the summary."""
     from mddpg_cli import runner  # torch and gymnasium load only here
+    from mddpg_cli.config import build_config
+    from mddpg_cli.store import Store
 
-    config = runner.resolve(settings, config_file)
+    if resume is not None:
+        config = build_config(Store(db).get_run(resume).config).resolved()
+    else:
+        config = runner.resolve(settings, config_file)
     err = Console(stderr=True)
     columns = (
         TextColumn("[bold]{task.description}"),
@@ -120,12 +147,18 @@ def run_train(
     bar = Progress(*columns, console=err)  # shown once the env is checked and the run exists
     task = bar.add_task("env steps", total=config.steps, episodes=0, ret="-", sigma="-", sps="-")
 
+    current: list[int] = []
+
     def started(run_id: int, trainer: Any) -> None:
+        current.append(run_id)
+        verb = f"resuming at env step {trainer.env_steps}" if resume else "training"
         err.print(
-            f"run {run_id}: {config.algo} on {config.env}, {config.agents} agent(s), "
-            f"{config.steps} env steps, seed {config.seed}, {trainer.device} -> {db}"
+            f"run {run_id}: {verb}, {config.algo} on {config.env}, {config.agents} agent(s), "
+            f"{config.steps} env steps, seed {config.seed}, {trainer.device} -> {db} "
+            "(Ctrl-C stops at the episode's end and saves a checkpoint)"
         )
         bar.start()
+        bar.update(task, completed=trainer.env_steps)
 
     def show(p: Progress_) -> None:
         bar.update(
@@ -138,7 +171,19 @@ def run_train(
         )
 
     try:
-        run_id, result = runner.execute(config, db, name=name, progress=show, on_start=started)
+        if resume is not None:
+            run_id, result = runner.resume(resume, db, progress=show, on_start=started)
+        else:
+            run_id, result = runner.execute(config, db, name=name, progress=show, on_start=started)
+    except KeyboardInterrupt:
+        if bar.live.is_started:
+            bar.stop()
+        if current:
+            err.print(
+                f"run {current[0]} interrupted; resume it with: mddpg train --resume "
+                f"{current[0]} --db {db}"
+            )
+        raise typer.Exit(130) from None
     finally:
         if bar.live.is_started:
             bar.stop()

@@ -1,0 +1,234 @@
+"""Runs survive Ctrl-C, SIGTERM and kill -9, and resume bit for bit."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mddpg_cli.trainer import StopRequested, Trainer
+from tests.conftest import ListSink, tiny_config
+
+SETTINGS = dict(algo="multi", env="Pendulum-v1", steps=2400, eval_every=500, checkpoint_every=600)
+
+
+def _returns(sink: ListSink) -> list[tuple[list[float], float | None, float | None]]:
+    return [(r.returns, r.sigma, r.distance) for r in sink.episodes]
+
+
+def test_a_run_resumed_from_its_checkpoint_equals_one_never_stopped() -> None:
+    reference = ListSink()
+    Trainer(tiny_config(**SETTINGS)).run(reference)
+
+    first = ListSink()
+    stopping = Trainer(tiny_config(**SETTINGS))
+
+    def stop_soon(p) -> None:  # type: ignore[no-untyped-def]
+        if p.env_steps >= 900:
+            stopping.request_stop()
+
+    with pytest.raises(StopRequested):
+        stopping.run(first, progress=stop_soon)
+    assert first.episodes[-1].env_steps == 1200  # it finished the episode it was in
+    resumed = Trainer(tiny_config(**SETTINGS))
+    resumed.load_state_dict(first.checkpoints[-1])
+    second = ListSink()
+    resumed.run(second)
+    assert _returns(first) + _returns(second) == _returns(reference)
+    assert [e.returns for e in first.evaluations + second.evaluations] == [
+        e.returns for e in reference.evaluations
+    ]
+
+
+def test_periodic_checkpoints_are_taken_at_episode_ends() -> None:
+    sink = ListSink()
+    Trainer(tiny_config(**SETTINGS)).run(sink)
+    assert [c["counters"]["env_steps"] for c in sink.checkpoints] == [600, 1200, 1800]
+
+
+# ------------------------------------------------------------ real processes
+CLI = [
+    sys.executable,
+    "-m",
+    "mddpg_cli.cli",
+    "train",
+    "--algo",
+    "multi",
+    "--env",
+    "Pendulum-v1",
+    "--steps",
+    "3000",
+    "--hidden",
+    "32",
+    "--batch-size",
+    "32",
+    "--learning-starts",
+    "64",
+    "--eval-every",
+    "600",
+    "--eval-episodes",
+    "1",
+    "--checkpoint-every",
+    "600",
+    "--threads",
+    "1",
+]
+
+
+def _episode_returns(db: Path, run_id: int) -> list[tuple[int, int, float]]:
+    with sqlite3.connect(db) as con:
+        return con.execute(
+            "select episode, agent, episode_return from agent_episodes where "
+            "run_id = ? order by episode, agent",
+            (run_id,),
+        ).fetchall()
+
+
+def _status(db: Path, run_id: int) -> str:
+    with sqlite3.connect(db) as con:
+        return con.execute("select status from runs where id = ?", (run_id,)).fetchone()[0]
+
+
+def _integrity(db: Path) -> str:
+    with sqlite3.connect(db) as con:
+        return con.execute("PRAGMA integrity_check").fetchone()[0]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> list[tuple[int, int, float]]:
+    db = tmp_path_factory.mktemp("ref") / "runs.db"
+    subprocess.run([*CLI, "--db", str(db)], check=True, capture_output=True)
+    return _episode_returns(db, 1)
+
+
+def _start(db: Path, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [*CLI, "--db", str(db), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def _wait_for_episodes(db: Path, count: int, proc: subprocess.Popen[str]) -> None:
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if db.exists():
+            try:
+                with sqlite3.connect(db) as con:
+                    done = con.execute("select count(*) from episodes").fetchone()[0]
+                if done >= count:
+                    return
+            except sqlite3.OperationalError:
+                pass
+        time.sleep(0.05)
+
+
+def _resume(db: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "mddpg_cli.cli", "train", "--resume", "1", "--db", str(db)],
+        capture_output=True,
+        text=True,
+    )
+
+
+@pytest.mark.parametrize("trial", range(3))
+def test_ctrl_c_saves_a_checkpoint_and_resume_matches_an_unstopped_run(
+    tmp_path: Path, reference: list[tuple[int, int, float]], trial: int
+) -> None:
+    db = tmp_path / "runs.db"
+    proc = _start(db)
+    _wait_for_episodes(db, random.Random(trial).randint(0, 3), proc)
+    time.sleep(random.Random(trial).uniform(0.0, 0.5))
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "resume it with: mddpg train --resume 1" in err
+    assert _status(db, 1) == "interrupted" and _integrity(db) == "ok"
+    resumed = _resume(db)
+    assert resumed.returncode == 0, resumed.stderr
+    assert _status(db, 1) == "finished"
+    assert _episode_returns(db, 1) == reference
+
+
+def test_sigterm_stops_like_ctrl_c(tmp_path: Path, reference: list[tuple[int, int, float]]) -> None:
+    db = tmp_path / "runs.db"
+    proc = _start(db)
+    _wait_for_episodes(db, 2, proc)
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=120)
+    assert proc.returncode == 130 and _status(db, 1) == "interrupted"
+    assert _resume(db).returncode == 0
+    assert _episode_returns(db, 1) == reference
+
+
+@pytest.mark.parametrize("trial", range(3))
+def test_kill_9_leaves_a_sound_database_and_the_run_resumes_exactly(
+    tmp_path: Path, reference: list[tuple[int, int, float]], trial: int
+) -> None:
+    db = tmp_path / "runs.db"
+    proc = _start(db)
+    _wait_for_episodes(db, 1 + trial, proc)
+    time.sleep(random.Random(10 + trial).uniform(0.0, 0.4))
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert _integrity(db) == "ok"
+    with sqlite3.connect(db) as con:
+        written = con.execute("select count(*) from episodes").fetchone()[0]
+    assert written >= 1 + trial and _status(db, 1) == "running"
+    listed = subprocess.run(
+        [sys.executable, "-m", "mddpg_cli.cli", "runs", "--db", str(db)],
+        capture_output=True,
+        text=True,
+    )
+    assert listed.returncode == 0 and _status(db, 1) == "interrupted"
+    resumed = _resume(db)
+    assert resumed.returncode == 0, resumed.stderr
+    assert _episode_returns(db, 1) == reference
+
+
+def test_a_live_run_is_never_marked_interrupted(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    proc = _start(db, "--steps", "1000000")
+    try:
+        _wait_for_episodes(db, 1, proc)
+        listed = subprocess.run(
+            [sys.executable, "-m", "mddpg_cli.cli", "runs", "--db", str(db)],
+            capture_output=True,
+            text=True,
+        )
+        assert listed.returncode == 0 and _status(db, 1) == "running"
+        resumed = _resume(db)
+        assert resumed.returncode == 1 and "still running" in resumed.stderr
+    finally:
+        proc.kill()
+        proc.communicate()
+
+
+def test_resume_refuses_finished_runs_and_extra_settings(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    subprocess.run([*CLI, "--steps", "300", "--db", str(db)], check=True, capture_output=True)
+    done = _resume(db)
+    assert done.returncode == 1 and "already finished" in done.stderr
+    extra = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mddpg_cli.cli",
+            "train",
+            "--resume",
+            "1",
+            "--steps",
+            "10",
+            "--db",
+            str(db),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert extra.returncode == 1 and "drop --steps" in extra.stderr
+    assert not list((tmp_path / "runs.db.checkpoints").glob("run-1/*"))  # removed on finish

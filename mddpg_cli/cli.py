@@ -7,16 +7,40 @@ Every `MddpgError` is caught in one place (`guarded`) and printed as one line.
 from __future__ import annotations
 
 import functools
+import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import typer
+from typer.core import TyperGroup
 
 from mddpg_cli.errors import MddpgError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+
+class OneLineErrors(TyperGroup):
+    """Usage errors (a bad type, an unknown option) as one line, like every other error."""
+
+    def main(self, *args: Any, **kwargs: Any) -> Any:
+        standalone = kwargs.pop("standalone_mode", True)
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except Exception as exc:
+            # Typer's vendored Click usage errors carry `format_message` and `exit_code`.
+            if not standalone or not hasattr(exc, "format_message"):
+                raise
+            context = getattr(exc, "ctx", None)
+            where = f" (see {context.command_path} --help)" if context is not None else ""
+            typer.secho(f"error: {exc.format_message()}{where}", err=True, fg=typer.colors.RED)
+            sys.exit(getattr(exc, "exit_code", 2))
+        if standalone:
+            sys.exit(code if isinstance(code, int) else 0)
+        return code
+
+
 app = typer.Typer(
+    cls=OneLineErrors,
     name="mddpg",
     help="Train and compare DDPG, DDPG + parameter noise and Multi-DDPG; every run goes to SQL.",
     no_args_is_help=True,

@@ -245,3 +245,21 @@ def test_shipped_experiment_files_load(path: Path) -> None:
     for algo in ("ddpg", "ddpg-param", "multi"):
         config = build_config({**load_experiment(path, algo), "algo": algo}).resolved()
         assert config.env.endswith(("-v1", "-v5")) and config.steps > 0
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["train", "--steps", "abc"],
+        ["train", "--gamma", "high"],
+        ["train", "--no-such-option"],
+        ["show", "not-a-number"],
+        ["plot", "--x", "minutes"],
+        ["no-such-command"],
+    ],
+)
+def test_usage_errors_are_one_line_with_exit_code_2(tmp_path: Path, args: list[str]) -> None:
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr
+    assert "--help" in result.stderr and "Traceback" not in result.output

@@ -115,5 +115,5 @@ def show(
                 _num(e.max_return),
             )
         out.print(table)
-    out.print("config " + json.dumps(run.config, sort_keys=True))
-    out.print("versions " + json.dumps(run.versions, sort_keys=True))
+    out.print("config " + json.dumps(run.config, sort_keys=True), soft_wrap=True, markup=False)
+    out.print("versions " + json.dumps(run.versions, sort_keys=True), soft_wrap=True, markup=False)

@@ -25,7 +25,7 @@ class OneLineErrors(TyperGroup):
     def main(self, *args: Any, **kwargs: Any) -> Any:
         standalone = kwargs.pop("standalone_mode", True)
         try:
-            code = super().main(*args, standalone_mode=False, **kwargs)
+            code = super().main(*args, **{**kwargs, "standalone_mode": False})
         except Exception as exc:
             # Typer's vendored Click usage errors carry `format_message` and `exit_code`.
             if not standalone or not hasattr(exc, "format_message"):

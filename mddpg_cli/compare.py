@@ -9,11 +9,10 @@ live view, so both backends look the same from here.
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 import signal
+import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,6 +30,7 @@ class Job:
     algo: str
     seed: int
     settings: dict[str, Any]
+    resume_id: int | None = None  # an interrupted run of the group to continue instead
 
     @property
     def label(self) -> str:
@@ -83,10 +83,34 @@ def build_grid(
 def run_job(job: Job, db: str, group: str) -> int:
     """One grid cell, in a worker: SIGTERM is an interruption like Ctrl-C."""
     signal.signal(signal.SIGTERM, _raise_interrupt)
-    from mddpg_cli.runner import execute, resolve
+    from mddpg_cli.runner import execute, resolve, resume
 
-    run_id, _ = execute(resolve(job.settings), db, group=group, name=job.label)
+    if job.resume_id is not None:
+        run_id, _ = resume(job.resume_id, db)
+    else:
+        run_id, _ = execute(resolve(job.settings), db, group=group, name=job.label)
     return run_id
+
+
+def plan_resume(store: Store, group: str, jobs: list[Job]) -> tuple[list[Job], int]:
+    """For `compare --resume`: keep finished cells, resume interrupted ones, start missing
+    ones. Returns the jobs to run and how many finished cells were kept."""
+    runs = {(r.env_id, r.algo, r.seed): r for r in group_runs(store, group)}
+    todo, kept = [], 0
+    for job in jobs:
+        run = runs.get((job.env, job.algo, job.seed))
+        if run is None:
+            todo.append(job)
+        elif run.status == "interrupted":
+            todo.append(Job(job.env, job.algo, job.seed, job.settings, resume_id=run.id))
+        elif run.status == "running":
+            raise MddpgError(
+                f"run {run.id} of group {group!r} is still running (pid "
+                f"{run.pid}); wait for it or stop it first."
+            )
+        else:
+            kept += 1  # finished, or failed/diverged: kept as they ended
+    return todo, kept
 
 
 def _raise_interrupt(_signum: int, _frame: Any) -> None:
@@ -98,46 +122,56 @@ def group_runs(store: Store, group: str) -> list[Any]:
 
 
 def mark_unfinished_interrupted(store: Store, group: str) -> int:
-    """After a stopped grid: runs still marked running whose workers are gone."""
-    count = 0
-    for run in group_runs(store, group):
-        if run.status == "running" and not _alive(run.pid):
-            store.finish_run(run.id, "interrupted", "the compare grid was stopped")
-            count += 1
-    return count
+    """After a stopped grid: runs whose workers are gone become `interrupted`; returns how
+    many runs of the group are interrupted."""
+    store.mark_gone_runs()
+    return sum(run.status == "interrupted" for run in group_runs(store, group))
 
 
-def _alive(pid: int) -> bool:
+def _run_in_child(job: Job, db: str, group: str) -> None:
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return pid != os.getpid()
+        run_job(job, db, group)
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    except MddpgError as exc:
+        print(f"error: {job.label}: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 def run_local(
     jobs: list[Job], db: str, group: str, workers: int, poll: Callable[[], None]
-) -> list[BaseException]:
-    """Run the jobs in `workers` processes; returns the errors of jobs that failed."""
-    errors: list[BaseException] = []
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-    futures: set[Future[int]] = {pool.submit(run_job, job, db, group) for job in jobs}
+) -> list[str]:
+    """Run the jobs, at most `workers` at once, each in a fresh process of its own.
+
+    Returns one line per job that failed. On Ctrl-C no new job starts; the running ones
+    finish their episode, save a checkpoint and are marked interrupted.
+    """
+    context = mp.get_context("spawn")
+    waiting = list(jobs)
+    running: dict[Any, Job] = {}
+    errors: list[str] = []
     try:
-        while futures:
-            done, futures = wait(futures, timeout=POLL_S, return_when=FIRST_COMPLETED)
-            errors.extend(e for f in done if (e := f.exception()) is not None)
+        while waiting or running:
+            while waiting and len(running) < workers:
+                job = waiting.pop(0)
+                process = context.Process(
+                    target=_run_in_child, args=(job, db, group), name=job.label
+                )
+                process.start()
+                running[process] = job
+            time.sleep(POLL_S / 4)
+            for process in [p for p in running if not p.is_alive()]:
+                job = running.pop(process)
+                if process.exitcode != 0:
+                    errors.append(f"{job.label}: the worker exited with code {process.exitcode}")
             poll()
     except KeyboardInterrupt:
-        for f in futures:
-            f.cancel()
-        for process in list(getattr(pool, "_processes", {}).values()):
+        for process in running:
             if process.is_alive():
-                process.terminate()  # SIGTERM: the worker marks its run interrupted
-        pool.shutdown(wait=True, cancel_futures=True)
+                process.terminate()  # SIGTERM: stop at the episode's end, save, mark
+        for process in running:
+            process.join()
         raise
-    pool.shutdown(wait=True)
     return errors
 
 
@@ -148,7 +182,7 @@ def run_ray(
     workers: int,
     address: str | None,
     poll: Callable[[], None],
-) -> list[BaseException]:
+) -> list[str]:
     """The same jobs as Ray tasks (one CPU each) on a local instance or at `address`."""
     try:
         import ray
@@ -162,7 +196,7 @@ def run_ray(
         )
     else:
         ray.init(address=address, log_to_driver=False, configure_logging=False)
-    errors: list[BaseException] = []
+    errors: list[str] = []
     task = ray.remote(num_cpus=1, max_retries=0)(run_job)
     pending = [task.remote(job, db, group) for job in jobs]
     try:
@@ -172,12 +206,12 @@ def run_ray(
                 try:
                     ray.get(ref)
                 except Exception as exc:  # a failed run: recorded in the store, reported here
-                    errors.append(exc)
+                    errors.append(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
             poll()
     except KeyboardInterrupt:
         for ref in pending:
-            ray.cancel(ref)
-        time.sleep(2.0)  # let cancelled tasks record their interruption
+            ray.cancel(ref)  # a KeyboardInterrupt in the task: it records the interruption
+        ray.wait(pending, num_returns=len(pending), timeout=120)
         raise
     finally:
         ray.shutdown()

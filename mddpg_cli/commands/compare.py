@@ -62,6 +62,14 @@ def compare(
             "--address", help="Ray cluster address (default: start a local Ray instance)."
         ),
     ] = None,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Continue the stored --group: keep finished runs, "
+            "resume interrupted ones, start missing ones (same grid options).",
+        ),
+    ] = False,
     report: Annotated[
         bool, typer.Option("--report", help="Only report the stored --group; train nothing.")
     ] = False,
@@ -116,25 +124,34 @@ def compare(
     algo_names = grid.parse_list(algos, tuple(a.value for a in Algo), "algos")
     job_list = grid.build_grid(env_ids, algo_names, seeds, steps, _parse_sets(overrides or []))
     _check_envs(env_ids, job_list)
+    kept = 0
+    if resume:
+        if group is None or not grid.group_runs(store, group):
+            raise MddpgError(
+                "--resume needs the --group NAME of a stored group (see `mddpg runs`)."
+            )
+        job_list, kept = grid.plan_resume(store, group, job_list)
     group = group or time.strftime("compare-%Y%m%d-%H%M%S")
-    if grid.group_runs(store, group):
+    if not resume and grid.group_runs(store, group):
         raise MddpgError(
-            f"group {group!r} already has runs in {db}; pick another --group (or --report it)."
+            f"group {group!r} already has runs in {db}; pick another --group, --resume it, "
+            "or --report it."
         )
     workers = jobs or _cores()
     err = Console(stderr=True)
+    resumed = sum(job.resume_id is not None for job in job_list)
     err.print(
-        f"group {group}: {len(job_list)} runs ({len(env_ids)} env(s) x "
-        f"{len(algo_names)} method(s) x {seeds} seed(s)), {workers} at once, "
-        f"{backend.value} backend -> {db}"
+        f"group {group}: {len(job_list)} runs to do ({len(env_ids)} env(s) x "
+        f"{len(algo_names)} method(s) x {seeds} seed(s)"
+        + (f"; {kept} kept, {resumed} resumed" if resume else "")
+        + f"), {workers} at once, {backend.value} backend -> {db}"
     )
+    total = len(job_list) + kept
     started = time.perf_counter()
-    with Live(
-        _progress_table(store, group, len(job_list)), console=err, refresh_per_second=1
-    ) as live:
+    with Live(_progress_table(store, group, total), console=err, refresh_per_second=1) as live:
 
         def poll() -> None:
-            live.update(_progress_table(store, group, len(job_list)))
+            live.update(_progress_table(store, group, total))
 
         try:
             if backend is Backend.local:
@@ -143,10 +160,10 @@ def compare(
                 errors = grid.run_ray(job_list, url, group, workers, address, poll)
         except KeyboardInterrupt:
             marked = grid.mark_unfinished_interrupted(store, group)
-            live.update(_progress_table(store, group, len(job_list)))
+            live.update(_progress_table(store, group, total))
             err.print(
-                f"interrupted: finished runs are kept, {marked} unfinished run(s) "
-                "marked interrupted"
+                f"interrupted: finished runs are kept, {marked} unfinished run(s) marked "
+                f"interrupted; continue with the same command and --resume --group {group}"
             )
             raise
         poll()

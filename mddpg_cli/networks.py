@@ -1,12 +1,16 @@
 """Stacked MLPs: E networks of one shape as one batch (DESIGN.md section 2).
 
-A network here is a pure function of a flat parameter tensor `[E, P]`: row e holds
-every weight, bias and LayerNorm gain of member e. Each linear layer is one
-batched matmul over the agent dimension (`baddbmm` with weights `[E, in, out]`),
-so E agents cost one GEMM per layer. Keeping the parameters flat makes the
-population's bookkeeping one tensor operation each: perturbation (with a mask
-that skips LayerNorm), Adam, soft target updates, selecting and broadcasting an
-agent.
+A network here is a pure function of one flat parameter buffer holding every
+weight, bias and LayerNorm gain of all E members, laid out layer by layer: the
+first layer's weights of all members `[E, in, out]`, then their biases, and so
+on. Each layer's tensor is therefore one contiguous `[E, ...]` block, and each
+linear layer is one batched matmul over the agent dimension (`baddbmm`), so E
+agents cost one GEMM per layer. Whole-population bookkeeping is one tensor
+operation on the buffer: perturbation (with a mask that skips LayerNorm), Adam,
+soft target updates. Per-agent operations (select, broadcast) go slot by slot.
+
+For one member (E = 1) the layout is simply that member's parameters in order:
+that is the row stored in the database for `replay`.
 """
 
 from __future__ import annotations
@@ -22,18 +26,20 @@ from torch import Tensor
 
 @dataclass(frozen=True)
 class Slot:
-    """Where one parameter tensor of one member lives inside the flat row."""
+    """One parameter tensor of the network: `shape` per member, at `start` per member."""
 
     start: int
     shape: tuple[int, ...]
 
     @property
-    def stop(self) -> int:
-        return self.start + math.prod(self.shape)
+    def size(self) -> int:
+        return math.prod(self.shape)
 
-    def view(self, params: Tensor) -> Tensor:
-        """The `[E, *shape]` view of this slot in `params` `[E, P]` (no copy)."""
-        return params[:, self.start : self.stop].view(params.shape[0], *self.shape)
+    def view(self, params: Tensor, members: int) -> Tensor:
+        """The `[E, *shape]` block of this slot in the flat buffer of E members (no copy)."""
+        return params[members * self.start : members * (self.start + self.size)].view(
+            members, *self.shape
+        )
 
 
 @dataclass(frozen=True)
@@ -64,12 +70,11 @@ class StackedMLP:
         def slot(*shape: int) -> Slot:
             nonlocal offset
             s = Slot(offset, shape)
-            offset = s.stop
+            offset += s.size
             return s
 
         for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
-            hidden = i < len(sizes) - 2
-            norm = layer_norm and hidden
+            norm = layer_norm and i < len(sizes) - 2
             self.layers.append(
                 Layer(
                     weight=slot(n_in, n_out),
@@ -78,39 +83,104 @@ class StackedMLP:
                     norm_bias=slot(1, n_out) if norm else None,
                 )
             )
-        self.size = offset
+        self.slots = [
+            s
+            for layer in self.layers
+            for s in (layer.weight, layer.bias, layer.norm_gain, layer.norm_bias)
+            if s
+        ]
+        self.size = offset  # parameters per member
 
-    def noise_mask(self, device: torch.device | str = "cpu") -> Tensor:
-        """`[P]` bool: True on linear weights and biases, False on LayerNorm."""
-        mask = torch.zeros(self.size, dtype=torch.bool, device=device)
-        for layer in self.layers:
-            mask[layer.weight.start : layer.weight.stop] = True
-            mask[layer.bias.start : layer.bias.stop] = True
-        return mask
+    def members(self, params: Tensor) -> int:
+        return params.numel() // self.size
 
+    # ------------------------------------------------------------ building
     def init(self, members: int, generator: torch.Generator) -> Tensor:
-        """Fresh parameters `[members, P]` on the CPU, each member drawn independently."""
-        params = torch.empty(members, self.size)
+        """Fresh parameters of `members` networks on the CPU, each drawn independently."""
+        params = torch.empty(members * self.size)
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            n_in = layer.weight.shape[0]
-            bound = self.final_init if i == last else 1.0 / math.sqrt(n_in)
+            bound = self.final_init if i == last else 1.0 / math.sqrt(layer.weight.shape[0])
             for s in (layer.weight, layer.bias):
-                s.view(params).uniform_(-bound, bound, generator=generator)
+                s.view(params, members).uniform_(-bound, bound, generator=generator)
             if layer.norm_gain is not None and layer.norm_bias is not None:
-                layer.norm_gain.view(params).fill_(1.0)
-                layer.norm_bias.view(params).fill_(0.0)
+                layer.norm_gain.view(params, members).fill_(1.0)
+                layer.norm_bias.view(params, members).fill_(0.0)
         return params
 
-    def __call__(self, params: Tensor, x: Tensor) -> Tensor:
-        """Forward `x` `[E, B, in]` through member e's parameters -> `[E, B, out]`."""
+    def noise_mask(self, members: int = 1, device: torch.device | str = "cpu") -> Tensor:
+        """Bool like the buffer: True on linear weights and biases, False on LayerNorm."""
+        mask = torch.zeros(members * self.size, dtype=torch.bool, device=device)
+        for layer in self.layers:
+            for s in (layer.weight, layer.bias):
+                s.view(mask, members).fill_(True)
+        return mask
+
+    # ------------------------------------------------------------ members
+    def select(self, params: Tensor, index: Tensor | list[int]) -> Tensor:
+        """A new buffer with the members at `index` (in that order)."""
+        members = self.members(params)
+        idx = torch.as_tensor(index, device=params.device)
+        return torch.cat(
+            [s.view(params, members).index_select(0, idx).reshape(-1) for s in self.slots]
+        )
+
+    def repeat(self, params: Tensor, members: int) -> Tensor:
+        """`members` copies of a one-member buffer."""
+        return torch.cat(
+            [s.view(params, 1).expand(members, *s.shape).reshape(-1) for s in self.slots]
+        )
+
+    def broadcast(self, params: Tensor, member: int) -> None:
+        """Copy member `member` over every member, in place."""
+        members = self.members(params)
+        for s in self.slots:
+            block = s.view(params, members)
+            block.copy_(block[member].clone().expand_as(block))
+
+    def rows(self, params: Tensor) -> Tensor:
+        """`[E, P]`: member e's parameters in order (its one-member layout) in row e."""
+        members = self.members(params)
+        return torch.cat([s.view(params, members).reshape(members, -1) for s in self.slots], dim=1)
+
+    def from_rows(self, rows: Tensor) -> Tensor:
+        """The buffer of the members given as rows `[E, P]` (inverse of `rows`)."""
+        members = rows.shape[0]
+        return (
+            torch.cat([rows[:, s.start : s.start + s.size].reshape(-1) for s in self.slots])
+            if members > 1
+            else rows.reshape(-1).clone()
+        )
+
+    def member_views(self, params: Tensor, members: list[int]) -> list[Tensor]:
+        """Views of every slot of each listed member (for fused per-agent updates)."""
+        e = self.members(params)
+        return [s.view(params, e)[m] for m in members for s in self.slots]
+
+    def split(self, params: Tensor) -> list[Tensor]:
+        """The `[E, *shape]` view of every slot, in order (for per-slot leaves and lists)."""
+        members = self.members(params)
+        return [s.view(params, members) for s in self.slots]
+
+    # ------------------------------------------------------------ forward
+    def __call__(self, params: Tensor | list[Tensor], x: Tensor) -> Tensor:
+        """Forward `x` `[E, B, in]` through member e's parameters -> `[E, B, out]`.
+
+        `params` is a buffer, or its `split` (e.g. per-slot leaves whose gradients
+        then land slot by slot, with no full-size zero fill).
+        """
+        parts = dict(
+            zip(self.slots, params if isinstance(params, list) else self.split(params), strict=True)
+        )
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            x = torch.baddbmm(layer.bias.view(params), x, layer.weight.view(params))
+            weight = parts[layer.weight]  # [E, in, out]
+            bias = parts[layer.bias]  # [E, 1, out]
+            x = torch.baddbmm(bias, x, weight)
             if i == last:
                 break
             if layer.norm_gain is not None and layer.norm_bias is not None:
                 x = F.layer_norm(x, (x.shape[-1],))
-                x = torch.addcmul(layer.norm_bias.view(params), x, layer.norm_gain.view(params))
+                x = torch.addcmul(parts[layer.norm_bias], x, parts[layer.norm_gain])
             x = F.relu(x)
         return torch.tanh(x) if self.tanh_output else x

@@ -48,22 +48,31 @@ class OUNoise:
 
 
 def perturb(
-    params: Tensor, mask: Tensor, sigma: float, generator: torch.Generator, *, shared: bool = False
+    net: StackedMLP,
+    params: Tensor,
+    sigma: float,
+    generator: torch.Generator,
+    *,
+    shared: bool = False,
 ) -> Tensor:
-    """`theta + eps` with `eps ~ N(0, sigma^2 I)` on the masked entries of each row.
+    """`theta + eps` with `eps ~ N(0, sigma^2 I)` on each member's linear weights and biases.
 
-    params `[E, P]`; each row draws its own eps unless `shared`, where one draw is
-    used by every row (the literal "perturb the distributor, then copy").
+    Each member draws its own eps unless `shared`, where one draw is used by every
+    member (the literal "perturb the distributor, then copy"). LayerNorm is untouched.
     """
-    rows = 1 if shared else params.shape[0]
-    eps = torch.randn((rows, params.shape[1]), generator=generator, device=params.device)
-    return params + sigma * eps * mask  # [E, P]
+    members = net.members(params)
+    if shared:
+        one = torch.randn(net.size, generator=generator, device=params.device)
+        eps = net.repeat(one, members)
+    else:
+        eps = torch.randn(params.shape, generator=generator, device=params.device)
+    return params + sigma * eps * net.noise_mask(members, params.device)
 
 
 def distance(actor: StackedMLP, theta: Tensor, theta_tilde: Tensor, states: Tensor) -> float:
     """`sqrt(mean over states and action dims of (pi_theta(s) - pi_theta~(s))^2)`.
 
-    theta, theta_tilde `[1, P]`; states `[G, obs_dim]`.
+    theta, theta_tilde: one-member buffers; states `[G, obs_dim]`.
     """
     with torch.no_grad():
         x = states.unsqueeze(0)  # [1, G, obs]

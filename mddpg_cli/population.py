@@ -114,8 +114,8 @@ class Population:
             final_init=final_init,
         )
         # Algorithm 1 line 1: one distributor, copied to every running agent.
-        actor = self.actor_net.init(1, generator).to(device).expand(agents, -1)
-        critic = self.critic_net.init(1, generator).to(device).expand(agents, -1)
+        actor = self.actor_net.repeat(self.actor_net.init(1, generator), agents).to(device)
+        critic = self.critic_net.repeat(self.critic_net.init(1, generator), agents).to(device)
         self.actor = actor.clone()
         self.actor_target = actor.clone()
         self.critic = critic.clone()
@@ -133,13 +133,43 @@ class Population:
         for name in AGENT_TENSORS:
             getattr(self, name).copy_(tensors[name])
 
+    def net_of(self, name: str) -> StackedMLP | None:
+        """The network whose parameter buffer `name` is (None for the Adam step counts)."""
+        if name == "adam_step":
+            return None
+        return self.actor_net if name.startswith("actor") else self.critic_net
+
+    def agent(self, e: int) -> dict[str, Tensor]:
+        """Copies of agent e's tensors as one-member buffers (adam_step: `[1, 1]`)."""
+        out = {}
+        for name, t in self.tensors().items():
+            net = self.net_of(name)
+            out[name] = t[e : e + 1].clone() if net is None else net.select(t, [e])
+        return out
+
+    def set_agent(self, e: int, tensors: dict[str, Tensor]) -> None:
+        """Overwrite agent e with one-member buffers such as `agent` returns."""
+        for name, t in self.tensors().items():
+            net = self.net_of(name)
+            if net is None:
+                t[e : e + 1] = tensors[name]
+            else:
+                for view, value in zip(
+                    net.member_views(t, [e]), net.member_views(tensors[name], [0]), strict=True
+                ):
+                    view.copy_(value)
+
     def broadcast(self, agent: int) -> None:
         """Copy agent `agent` (actor, critic, both targets, Adam state) to every agent."""
-        for t in self.tensors().values():
-            t.copy_(t[agent].clone().expand_as(t))
+        for name, t in self.tensors().items():
+            net = self.net_of(name)
+            if net is None:
+                t.copy_(t[agent].clone().expand_as(t))
+            else:
+                net.broadcast(t, agent)
 
     def act(self, params: Tensor, obs: Tensor) -> Tensor:
-        """Deterministic actions `[E, act]` of actor rows `params` `[E, P]` on obs `[E, obs]`."""
+        """Deterministic actions `[E, act]` of the actor buffer `params` on obs `[E, obs]`."""
         with torch.no_grad():
             return self.actor_net(params, obs.unsqueeze(1)).squeeze(1)
 
@@ -153,13 +183,17 @@ class Population:
         """
         nets: tuple[Tensor, ...] = (self.actor, self.critic, self.actor_target, self.critic_target)
         if live is not None:
-            nets = tuple(t.index_select(0, live) for t in nets)  # [L, P] copies
-        actor, critic = (t.detach().requires_grad_(True) for t in nets[:2])
+            nets = tuple(
+                net.select(t, live)
+                for net, t in zip((self.actor_net, self.critic_net) * 2, nets, strict=True)
+            )  # L-member copies
+        # Per-slot leaves: each layer's gradient lands in its own tensor.
+        actor = [t.detach().requires_grad_(True) for t in self.actor_net.split(nets[0])]
+        critic = [t.detach().requires_grad_(True) for t in self.critic_net.split(nets[1])]
         critic_loss, actor_loss = self._losses(actor, critic, nets[2], nets[3], batch)
         (critic_loss.sum() + actor_loss.sum()).backward()
-        assert actor.grad is not None and critic.grad is not None
         with torch.no_grad():
-            self._apply(live, actor.grad, critic.grad)
+            self._apply(live, [_grad(t) for t in actor], [_grad(t) for t in critic])
         return critic_loss.detach(), actor_loss.detach()
 
     def td_target(self, actor_target: Tensor, critic_target: Tensor, b: Batch) -> Tensor:
@@ -172,7 +206,12 @@ class Population:
             return b.rew + self.hyper.gamma * (1.0 - b.terminated) * next_q
 
     def _losses(
-        self, actor: Tensor, critic: Tensor, actor_target: Tensor, critic_target: Tensor, b: Batch
+        self,
+        actor: list[Tensor],
+        critic: list[Tensor],
+        actor_target: Tensor,
+        critic_target: Tensor,
+        b: Batch,
     ) -> tuple[Tensor, Tensor]:
         """Eq. (4) for the critic and eq. (2) for the actor, `[L]` each."""
         y = self.td_target(actor_target, critic_target, b)  # [L, B, 1]
@@ -180,43 +219,63 @@ class Population:
         critic_loss = (q - y).pow(2).mean(dim=(1, 2))  # [L]
         pi = self.actor_net(actor, b.obs)  # [L, B, act]
         # Detached critic parameters: only the action-gradient dQ/da flows to the actor.
-        q_pi = self.critic_net(critic.detach(), torch.cat([b.obs, pi], -1))  # [L, B, 1]
+        q_pi = self.critic_net(
+            [c.detach() for c in critic], torch.cat([b.obs, pi], -1)
+        )  # [L, B, 1]
         return critic_loss, -q_pi.mean(dim=(1, 2))
 
-    def _apply(self, live: Tensor | None, actor_grad: Tensor, critic_grad: Tensor) -> None:
-        """Adam and the soft target update on the updated agents' rows, in place."""
+    def _apply(
+        self, live: Tensor | None, actor_grad: list[Tensor], critic_grad: list[Tensor]
+    ) -> None:
+        """Adam and the soft target update of the updated agents, in place.
+
+        `*_grad` are per-slot gradients `[L, *shape]` of the updated agents.
+        """
         h = self.hyper
         in_sync = live is None and bool((self.adam_step == self.adam_step[0]).all())
-        if in_sync:  # the common case: every agent, one step count, whole tensors
-            self.adam_step += 1
-            steps = [self.adam_step[0, 0]]
-            adam([self.actor], [actor_grad], [self.actor_m], [self.actor_v], steps, h.actor_lr)
-            adam([self.critic], [critic_grad], [self.critic_m], [self.critic_v], steps, h.critic_lr)
-            self.actor_target.lerp_(self.actor, h.tau)
-            self.critic_target.lerp_(self.critic, h.tau)
-            return
         rows = list(range(self.agents)) if live is None else live.tolist()
         self.adam_step[rows] += 1
-        steps = [self.adam_step[i, 0] for i in rows]
+        for net, params, grads, m, v, target, lr in (
+            (
+                self.actor_net,
+                self.actor,
+                actor_grad,
+                self.actor_m,
+                self.actor_v,
+                self.actor_target,
+                h.actor_lr,
+            ),
+            (
+                self.critic_net,
+                self.critic,
+                critic_grad,
+                self.critic_m,
+                self.critic_v,
+                self.critic_target,
+                h.critic_lr,
+            ),
+        ):
+            if in_sync:  # the common case: every agent, one step count, whole blocks
+                steps = [self.adam_step[0, 0]] * len(net.slots)
+                adam(net.split(params), grads, net.split(m), net.split(v), steps, lr)
+                target.lerp_(params, h.tau)
+                continue
+            # One tensor per (agent, slot), each with its agent's own step count.
+            steps = [self.adam_step[i, 0] for i in rows for _ in net.slots]
+            agent_grads = [g[j] for j in range(len(rows)) for g in grads]
+            adam(
+                net.member_views(params, rows),
+                agent_grads,
+                net.member_views(m, rows),
+                net.member_views(v, rows),
+                steps,
+                lr,
+            )
+            torch._foreach_lerp_(
+                net.member_views(target, rows), net.member_views(params, rows), h.tau
+            )
 
-        def pick(t: Tensor) -> list[Tensor]:
-            return [t[i] for i in rows]
 
-        adam(
-            pick(self.actor),
-            list(actor_grad.unbind(0)),
-            pick(self.actor_m),
-            pick(self.actor_v),
-            steps,
-            h.actor_lr,
-        )
-        adam(
-            pick(self.critic),
-            list(critic_grad.unbind(0)),
-            pick(self.critic_m),
-            pick(self.critic_v),
-            steps,
-            h.critic_lr,
-        )
-        torch._foreach_lerp_(pick(self.actor_target), pick(self.actor), h.tau)
-        torch._foreach_lerp_(pick(self.critic_target), pick(self.critic), h.tau)
+def _grad(t: Tensor) -> Tensor:
+    assert t.grad is not None
+    return t.grad

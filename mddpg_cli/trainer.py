@@ -142,7 +142,6 @@ class Trainer:
             generator=torch.Generator().manual_seed(init_seed),
             device=self.device,
         )
-        self.noise_mask = self.population.actor_net.noise_mask(self.device)
         self.buffer = ReplayBuffer(
             min(c.buffer_size, c.steps), self.info.obs_dim, self.info.act_dim, self.device
         )
@@ -217,7 +216,7 @@ class Trainer:
                 self.clock.lap("log")
             self._report()
         self.clock.lap("other")
-        final = self._evaluate(self.population.actor[:1])
+        final = self._evaluate(self._distributor())
         sink.policy(self._snapshot("final", final.mean))
         self.clock.lap("eval")
         return TrainResult(
@@ -234,14 +233,14 @@ class Trainer:
     def _episode(self) -> EpisodeRecord:
         c, pop, n = self.config, self.population, self.agents
         # Algorithm 1 lines 2-3: theta of the distributor, and each agent's theta + eps_i.
-        start_actor = pop.actor[:1].clone()  # [1, P]
+        start_actor = self._distributor().clone()  # one-member buffer
         sigma = self.sigma
         perturbed_start: Tensor | None = None
         acting = pop.actor  # ddpg acts with its live actor
         if c.param_noise:
             perturbed_start = perturb(
-                start_actor.expand(n, -1),
-                self.noise_mask,
+                pop.actor_net,
+                pop.actor_net.repeat(start_actor, n),
                 sigma,
                 self.generator,
                 shared=c.shared_perturbation,
@@ -251,7 +250,7 @@ class Trainer:
             else:
                 acting = perturbed_start  # fixed for the episode; theta_i trains
         # Evaluation during an episode uses the distributor of the episode's start.
-        eval_actor = start_actor if n > 1 else pop.actor[:1]
+        eval_actor = start_actor if n > 1 else pop.actor  # ddpg: its live actor
 
         # Line 5: each agent resets its own env copy.
         obs = np.stack([self._reset(i) for i in range(n)])  # [E, obs]
@@ -318,7 +317,7 @@ class Trainer:
             else:
                 states = self.buffer.sample(1, c.batch_size, self.generator).obs[0]
             self.last_distance = distance(
-                pop.actor_net, start_actor, perturbed_start[best : best + 1], states
+                pop.actor_net, start_actor, pop.actor_net.select(perturbed_start, [best]), states
             )
             self.sigma = self._adapted(self.last_distance)
         if n > 1:
@@ -381,7 +380,7 @@ class Trainer:
 
     def _adapt(self, theta: Tensor, states: Tensor) -> None:
         """`adapt_every` mode (as OpenAI baselines): d of a fresh perturbation on replay states."""
-        tilde = perturb(theta, self.noise_mask, self.sigma, self.generator)
+        tilde = perturb(self.population.actor_net, theta, self.sigma, self.generator)
         self.last_distance = distance(self.population.actor_net, theta, tilde, states)
         self.sigma = self._adapted(self.last_distance)
 
@@ -414,7 +413,7 @@ class Trainer:
     def _snapshot(
         self, kind: str, eval_return: float | None, actor: Tensor | None = None
     ) -> PolicySnapshot:
-        params = (self.population.actor[:1] if actor is None else actor)[0]
+        params = self._distributor() if actor is None else actor
         return PolicySnapshot(
             kind,
             self.env_steps,
@@ -437,6 +436,11 @@ class Trainer:
                     f"the {name} parameters became non-finite by env step {self.env_steps}; "
                     "lower the learning rates"
                 )
+
+    def _distributor(self) -> Tensor:
+        """Agent 0's actor as a one-member buffer (after a selection every agent holds it)."""
+        pop = self.population
+        return pop.actor if self.agents == 1 else pop.actor_net.select(pop.actor, [0])
 
     def _wall(self) -> float:
         return self.wall_before + time.perf_counter() - self.started

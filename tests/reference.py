@@ -14,23 +14,23 @@ from mddpg_cli.networks import StackedMLP
 
 
 def mlp_from_stack(stack: StackedMLP, params: Tensor) -> nn.Sequential:
-    """An `nn.Sequential` with the weights of row `params` `[P]` of `stack`."""
+    """An `nn.Sequential` with the weights of one member's buffer `params` `[P]`."""
     layers: list[nn.Module] = []
     last = len(stack.layers) - 1
     for i, layer in enumerate(stack.layers):
         n_in, n_out = layer.weight.shape
         linear = nn.Linear(n_in, n_out)
         with torch.no_grad():
-            linear.weight.copy_(layer.weight.view(params[None])[0].T)
-            linear.bias.copy_(layer.bias.view(params[None])[0, 0])
+            linear.weight.copy_(layer.weight.view(params, 1)[0].T)
+            linear.bias.copy_(layer.bias.view(params, 1)[0, 0])
         layers.append(linear)
         if i == last:
             break
         if layer.norm_gain is not None and layer.norm_bias is not None:
             norm = nn.LayerNorm(n_out)
             with torch.no_grad():
-                norm.weight.copy_(layer.norm_gain.view(params[None])[0, 0])
-                norm.bias.copy_(layer.norm_bias.view(params[None])[0, 0])
+                norm.weight.copy_(layer.norm_gain.view(params, 1)[0, 0])
+                norm.bias.copy_(layer.norm_bias.view(params, 1)[0, 0])
             layers.append(norm)
         layers.append(nn.ReLU())
     if stack.tanh_output:
@@ -39,19 +39,19 @@ def mlp_from_stack(stack: StackedMLP, params: Tensor) -> nn.Sequential:
 
 
 def flat_from_mlp(stack: StackedMLP, module: nn.Sequential) -> Tensor:
-    """The `[P]` row of `stack` that holds `module`'s weights."""
-    params = torch.zeros(1, stack.size)
+    """The one-member buffer `[P]` of `stack` that holds `module`'s weights."""
+    params = torch.zeros(stack.size)
     linears = [m for m in module if isinstance(m, nn.Linear)]
     norms = [m for m in module if isinstance(m, nn.LayerNorm)]
     for layer, linear in zip(stack.layers, linears, strict=True):
-        layer.weight.view(params)[0].copy_(linear.weight.detach().T)
-        layer.bias.view(params)[0, 0].copy_(linear.bias.detach())
+        layer.weight.view(params, 1)[0].copy_(linear.weight.detach().T)
+        layer.bias.view(params, 1)[0, 0].copy_(linear.bias.detach())
     with_norm = [layer for layer in stack.layers if layer.norm_gain is not None]
     for layer, norm in zip(with_norm, norms, strict=True):
         assert layer.norm_gain is not None and layer.norm_bias is not None
-        layer.norm_gain.view(params)[0, 0].copy_(norm.weight.detach())
-        layer.norm_bias.view(params)[0, 0].copy_(norm.bias.detach())
-    return params[0]
+        layer.norm_gain.view(params, 1)[0, 0].copy_(norm.weight.detach())
+        layer.norm_bias.view(params, 1)[0, 0].copy_(norm.bias.detach())
+    return params
 
 
 class ReferenceDDPG:

@@ -15,8 +15,8 @@ def _actor() -> StackedMLP:
 def test_stack_of_one_equals_nn_linear_layers() -> None:
     stack = _actor()
     params = stack.init(1, torch.Generator().manual_seed(0))
-    params[:, :] += 0.1 * torch.randn_like(params)  # LayerNorm gains away from 1
-    module = mlp_from_stack(stack, params[0])
+    params += 0.1 * torch.randn_like(params)  # LayerNorm gains away from 1
+    module = mlp_from_stack(stack, params)
     x = torch.randn(1, 64, 5)
     torch.testing.assert_close(stack(params, x), module(x[0])[None], rtol=1e-6, atol=1e-6)
 
@@ -26,8 +26,9 @@ def test_stack_of_three_equals_three_separate_networks() -> None:
     params = stack.init(3, torch.Generator().manual_seed(0))
     x = torch.randn(3, 8, 5)
     together = stack(params, x)
+    rows = stack.rows(params)
     for e in range(3):
-        torch.testing.assert_close(together[e], mlp_from_stack(stack, params[e])(x[e]))
+        torch.testing.assert_close(together[e], mlp_from_stack(stack, rows[e])(x[e]))
 
 
 def test_critic_without_layer_norm_has_no_norm_parameters() -> None:
@@ -46,11 +47,22 @@ def test_final_layer_starts_small_and_hidden_layers_like_nn_linear() -> None:
     stack = _actor()
     params = stack.init(1, torch.Generator().manual_seed(0))
     final, first = stack.layers[-1], stack.layers[0]
-    assert float(final.weight.view(params).abs().max()) <= 3e-3
-    assert float(first.weight.view(params).abs().max()) <= 1 / 5**0.5
-    assert float(first.weight.view(params).abs().max()) > 0.3  # not the small final range
+    assert float(final.weight.view(params, 1).abs().max()) <= 3e-3
+    assert float(first.weight.view(params, 1).abs().max()) <= 1 / 5**0.5
+    assert float(first.weight.view(params, 1).abs().max()) > 0.3  # not the small final range
 
 
 def test_members_are_drawn_independently() -> None:
-    params = _actor().init(2, torch.Generator().manual_seed(0))
-    assert not torch.equal(params[0], params[1])
+    rows = _actor().rows(_actor().init(2, torch.Generator().manual_seed(0)))
+    assert not torch.equal(rows[0], rows[1])
+
+
+def test_selecting_repeating_and_rows_round_trip() -> None:
+    stack = _actor()
+    params = stack.init(3, torch.Generator().manual_seed(0))
+    rows = stack.rows(params)
+    assert torch.equal(stack.from_rows(rows), params)
+    assert torch.equal(stack.rows(stack.select(params, [2, 0])), rows[[2, 0]])
+    assert torch.equal(stack.rows(stack.repeat(stack.select(params, [1]), 3)), rows[[1, 1, 1]])
+    stack.broadcast(params, 2)
+    assert torch.equal(stack.rows(params), rows[[2, 2, 2]])

@@ -19,30 +19,31 @@ def _actor(obs: int = 3, act: int = 2, hidden: int = 16) -> StackedMLP:
 def test_perturbation_moves_every_linear_parameter_and_leaves_layernorm_untouched() -> None:
     net = _actor()
     theta = net.init(1, torch.Generator().manual_seed(0))
-    tilde = perturb(theta, net.noise_mask(), 0.1, torch.Generator().manual_seed(1))
+    tilde = perturb(net, theta, 0.1, torch.Generator().manual_seed(1))
     for layer in net.layers:
         for slot in (layer.weight, layer.bias):
-            assert (slot.view(tilde) != slot.view(theta)).all()
+            assert (slot.view(tilde, 1) != slot.view(theta, 1)).all()
         for slot in (layer.norm_gain, layer.norm_bias):
             if slot is not None:
-                assert torch.equal(slot.view(tilde), slot.view(theta))
+                assert torch.equal(slot.view(tilde, 1), slot.view(theta, 1))
 
 
 def test_perturbation_noise_has_std_sigma() -> None:
     net = _actor(hidden=256)
-    theta = torch.zeros(1, net.size)
-    tilde = perturb(theta, net.noise_mask(), 0.3, torch.Generator().manual_seed(0))
-    noise = tilde[0][net.noise_mask()]
+    theta = torch.zeros(net.size)
+    tilde = perturb(net, theta, 0.3, torch.Generator().manual_seed(0))
+    noise = tilde[net.noise_mask()]
     assert abs(float(noise.std()) - 0.3) < 0.005
 
 
 def test_each_agent_draws_its_own_perturbation_unless_shared() -> None:
     net = _actor()
-    theta = net.init(1, torch.Generator().manual_seed(0)).expand(3, -1)
-    own = perturb(theta, net.noise_mask(), 0.1, torch.Generator().manual_seed(1))
-    shared = perturb(theta, net.noise_mask(), 0.1, torch.Generator().manual_seed(1), shared=True)
+    theta = net.repeat(net.init(1, torch.Generator().manual_seed(0)), 3)
+    own = net.rows(perturb(net, theta, 0.1, torch.Generator().manual_seed(1)))
+    shared = net.rows(perturb(net, theta, 0.1, torch.Generator().manual_seed(1), shared=True))
     assert not torch.equal(own[0], own[1]) and not torch.equal(own[1], own[2])
     assert torch.equal(shared[0], shared[1]) and torch.equal(shared[1], shared[2])
+    assert not torch.equal(shared[0], net.rows(theta)[0])
 
 
 def test_distance_is_root_mean_square_action_difference() -> None:
@@ -50,10 +51,10 @@ def test_distance_is_root_mean_square_action_difference() -> None:
     net = _actor(act=2)
     theta = net.init(1, torch.Generator().manual_seed(0))
     final = net.layers[-1]
-    final.weight.view(theta).zero_()
+    final.weight.view(theta, 1).zero_()
     tilde = theta.clone()
-    final.bias.view(theta).copy_(torch.tensor([[0.1, -0.2]]))
-    final.bias.view(tilde).copy_(torch.tensor([[0.5, 0.3]]))
+    final.bias.view(theta, 1).copy_(torch.tensor([[[0.1, -0.2]]]))
+    final.bias.view(tilde, 1).copy_(torch.tensor([[[0.5, 0.3]]]))
     states = torch.randn(50, 3, generator=torch.Generator().manual_seed(2))
     expected = math.sqrt(
         ((math.tanh(0.1) - math.tanh(0.5)) ** 2 + (math.tanh(-0.2) - math.tanh(0.3)) ** 2) / 2

@@ -41,11 +41,25 @@ def _row(batch: Batch, e: int) -> Batch:
     return Batch(*(t[e : e + 1] for t in batch))
 
 
+def _copy_agents(source: Population) -> list[Population]:
+    """One single-agent population per agent of `source`, each a copy of that agent."""
+    alone = [_population(1) for _ in range(source.agents)]
+    for e, single in enumerate(alone):
+        single.set_agent(0, source.agent(e))
+    return alone
+
+
+def _assert_same_agent(a: Population, e: int, b: Population, f: int) -> None:
+    mine, theirs = a.agent(e), b.agent(f)
+    for name in AGENT_TENSORS:
+        torch.testing.assert_close(mine[name], theirs[name], rtol=1e-5, atol=1e-6, msg=name)
+
+
 def test_one_agent_update_equals_textbook_ddpg_with_torch_adam() -> None:
     pop = _population(1)
     ref = ReferenceDDPG(
-        mlp_from_stack(pop.actor_net, pop.actor[0]),
-        mlp_from_stack(pop.critic_net, pop.critic[0]),
+        mlp_from_stack(pop.actor_net, pop.actor),
+        mlp_from_stack(pop.critic_net, pop.critic),
         gamma=HYPER.gamma,
         tau=HYPER.tau,
         actor_lr=HYPER.actor_lr,
@@ -61,38 +75,33 @@ def test_one_agent_update_equals_textbook_ddpg_with_torch_adam() -> None:
         (pop.actor_target, ref.actor_target, pop.actor_net),
         (pop.critic_target, ref.critic_target, pop.critic_net),
     ):
-        torch.testing.assert_close(mine[0], flat_from_mlp(stack, theirs), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(mine, flat_from_mlp(stack, theirs), rtol=1e-5, atol=1e-6)
 
 
 def test_three_batched_agents_equal_three_independent_agents() -> None:
     together = _population(3)
     together.actor.add_(0.01 * torch.randn_like(together.actor))  # make the agents differ
-    alone = [_population(1) for _ in range(3)]
-    for e, single in enumerate(alone):
-        for name in AGENT_TENSORS:
-            getattr(single, name).copy_(getattr(together, name)[e : e + 1])
+    alone = _copy_agents(together)
     for step in range(4):
         batch = _batch(3, step)
         together.update(batch)
         for e, single in enumerate(alone):
             single.update(_row(batch, e))
     for e, single in enumerate(alone):
-        for name in AGENT_TENSORS:
-            torch.testing.assert_close(
-                getattr(together, name)[e], getattr(single, name)[0], rtol=1e-5, atol=1e-6
-            )
+        _assert_same_agent(together, e, single, 0)
 
 
 def test_agents_outside_the_update_keep_parameters_targets_and_optimizer_state() -> None:
     pop = _population(3)
     pop.update(_batch(3, 0))  # give every agent non-zero Adam moments
-    before = {name: t.clone() for name, t in pop.tensors().items()}
+    before = [pop.agent(e) for e in range(3)]
     live = torch.tensor([0, 2])
     pop.update(_batch(2, 1), live)
+    after = [pop.agent(e) for e in range(3)]
     for name in AGENT_TENSORS:
-        assert torch.equal(pop.tensors()[name][1], before[name][1]), name
-        assert not torch.equal(pop.tensors()[name][0], before[name][0]), name
-        assert not torch.equal(pop.tensors()[name][2], before[name][2]), name
+        assert torch.equal(after[1][name], before[1][name]), name
+        assert not torch.equal(after[0][name], before[0][name]), name
+        assert not torch.equal(after[2][name], before[2][name]), name
     assert pop.adam_step.flatten().tolist() == [2.0, 1.0, 2.0]
 
 
@@ -100,13 +109,11 @@ def test_subset_update_equals_updating_those_agents_alone() -> None:
     pop = _population(3)
     pop.actor.add_(0.01 * torch.randn_like(pop.actor))
     solo = _population(1)
-    for name in AGENT_TENSORS:
-        getattr(solo, name).copy_(getattr(pop, name)[2:3])
+    solo.set_agent(0, pop.agent(2))
     batch = _batch(1, 5)
     pop.update(batch, torch.tensor([2]))
     solo.update(batch)
-    for name in AGENT_TENSORS:
-        torch.testing.assert_close(getattr(pop, name)[2], getattr(solo, name)[0])
+    _assert_same_agent(pop, 2, solo, 0)
 
 
 def test_broadcast_copies_every_tensor_of_the_selected_agent_to_all() -> None:
@@ -114,11 +121,12 @@ def test_broadcast_copies_every_tensor_of_the_selected_agent_to_all() -> None:
     for step in range(2):
         pop.update(_batch(3, step))
     pop.update(_batch(1, 9), torch.tensor([1]))  # agent 1 now differs from the others
-    chosen = {name: t[1].clone() for name, t in pop.tensors().items()}
+    chosen = pop.agent(1)
+    assert not torch.equal(chosen["critic"], pop.agent(0)["critic"])
     pop.broadcast(1)
-    for name, t in pop.tensors().items():
-        for e in range(3):
-            assert torch.equal(t[e], chosen[name]), name
+    for e in range(3):
+        for name, value in pop.agent(e).items():
+            assert torch.equal(value, chosen[name]), name
 
 
 def test_termination_stops_the_bootstrap_and_truncation_keeps_it() -> None:
@@ -149,7 +157,7 @@ def test_actor_loss_leaves_the_critic_untouched_when_critic_lr_is_tiny() -> None
     )
     batch = _batch(1, 0)
     y = pop.td_target(pop.actor_target, pop.critic_target, batch)
-    critic = pop.critic.clone().requires_grad_(True)
+    critic = pop.critic.clone().requires_grad_(True)  # one agent: the buffer is its own
     q = pop.critic_net(critic, torch.cat([batch.obs, batch.act], -1))
     (q - y).pow(2).mean().backward()
     assert critic.grad is not None
@@ -161,14 +169,10 @@ def test_actor_loss_leaves_the_critic_untouched_when_critic_lr_is_tiny() -> None
 def test_agents_with_different_step_counts_update_like_independent_agents() -> None:
     together = _population(3)
     together.update(_batch(1, 0), torch.tensor([1]))  # agent 1 is one Adam step ahead
-    alone = [_population(1) for _ in range(3)]
-    for e, single in enumerate(alone):
-        for name in AGENT_TENSORS:
-            getattr(single, name).copy_(getattr(together, name)[e : e + 1])
+    alone = _copy_agents(together)
     batch = _batch(3, 1)
     together.update(batch)
     for e, single in enumerate(alone):
         single.update(_row(batch, e))
-        for name in AGENT_TENSORS:
-            torch.testing.assert_close(getattr(together, name)[e], getattr(single, name)[0])
+        _assert_same_agent(together, e, single, 0)
     assert together.adam_step.flatten().tolist() == [1.0, 2.0, 1.0]

@@ -234,10 +234,36 @@ def test_resume_refuses_finished_runs_and_extra_settings(tmp_path: Path) -> None
     assert not list((tmp_path / "runs.db.checkpoints").glob("run-1/*"))  # removed on finish
 
 
-GRID = [sys.executable, "-m", "mddpg_cli.cli", "compare", "--envs", "Pendulum-v1", "--algos",
-        "ddpg,multi", "--seeds", "2", "--steps", "1800", "--jobs", "1", "--group", "g",
-        "--set", "hidden=32", "--set", "batch_size=32", "--set", "learning_starts=64",
-        "--set", "eval_every=600", "--set", "eval_episodes=1", "--set", "checkpoint_every=600"]
+GRID = [
+    sys.executable,
+    "-m",
+    "mddpg_cli.cli",
+    "compare",
+    "--envs",
+    "Pendulum-v1",
+    "--algos",
+    "ddpg,multi",
+    "--seeds",
+    "2",
+    "--steps",
+    "1800",
+    "--jobs",
+    "1",
+    "--group",
+    "g",
+    "--set",
+    "hidden=32",
+    "--set",
+    "batch_size=32",
+    "--set",
+    "learning_starts=64",
+    "--set",
+    "eval_every=600",
+    "--set",
+    "eval_episodes=1",
+    "--set",
+    "checkpoint_every=600",
+]
 
 
 def _group_returns(db: Path) -> list[tuple[str, int, int, int, float]]:
@@ -250,12 +276,19 @@ def _group_returns(db: Path) -> list[tuple[str, int, int, int, float]]:
 
 def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path) -> None:
     reference = tmp_path / "reference.db"
-    subprocess.run([*GRID, "--db", str(reference), "--out", str(tmp_path / "r.png")],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [*GRID, "--db", str(reference), "--out", str(tmp_path / "r.png")],
+        check=True,
+        capture_output=True,
+    )
     db = tmp_path / "runs.db"
-    proc = subprocess.Popen([*GRID, "--db", str(db), "--out", str(tmp_path / "a.png")],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        [*GRID, "--db", str(db), "--out", str(tmp_path / "a.png")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     deadline = time.time() + 120
     while time.time() < deadline:  # the first run done, the second under way
         time.sleep(0.1)
@@ -272,8 +305,11 @@ def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path
     with sqlite3.connect(db) as con:
         statuses = [s for (s,) in con.execute("select status from runs order by id")]
     assert statuses[0] == "finished" and "interrupted" in statuses and len(statuses) < 4
-    again = subprocess.run([*GRID, "--resume", "--db", str(db), "--out", str(tmp_path / "b.png")],
-                           capture_output=True, text=True)
+    again = subprocess.run(
+        [*GRID, "--resume", "--db", str(db), "--out", str(tmp_path / "b.png")],
+        capture_output=True,
+        text=True,
+    )
     assert again.returncode == 0, again.stderr
     assert "kept" in again.stderr and "resumed" in again.stderr
     with sqlite3.connect(db) as con:

@@ -47,8 +47,9 @@ def test_distributor_is_the_agent_with_the_highest_return(sink: ListSink) -> Non
         assert agent == int(np.argmax(returns))
         assert returns[agent] == max(returns)
     # After the selection every agent holds the distributor's weights.
-    for t in trainer.population.tensors().values():
-        assert all(torch.equal(t[0], t[e]) for e in range(1, 3))
+    pop = trainer.population
+    for name, value in pop.agent(0).items():
+        assert all(torch.equal(value, pop.agent(e)[name]) for e in range(1, 3)), name
     assert len({agent for agent, _, _ in selected}) > 1 or len(selected) < 3
 
 
@@ -159,8 +160,8 @@ def test_evaluations_run_on_schedule_and_at_the_end(sink: ListSink) -> None:
 def test_evaluation_is_deterministic_for_a_fixed_policy() -> None:
     trainer = Trainer(tiny_config(algo="ddpg", env="Pendulum-v1", steps=200))
     trainer.sink = ListSink()
-    a = trainer._evaluate(trainer.population.actor[:1])
-    b = trainer._evaluate(trainer.population.actor[:1])
+    a = trainer._evaluate(trainer.population.actor)
+    b = trainer._evaluate(trainer.population.actor)
     assert a.returns == b.returns
 
 
@@ -174,10 +175,10 @@ def test_perturbed_training_keeps_the_noise_in_the_trained_agent(sink: ListSink)
             learning_starts=10_000,
         )
     )
-    start = trainer.population.actor[0].clone()
+    start = trainer.population.agent(0)["actor"]
     trainer.run(sink)
     # No updates ran, so the distributor differs from its start only by the kept noise.
-    assert not torch.equal(trainer.population.actor[0], start)
+    assert not torch.equal(trainer.population.agent(0)["actor"], start)
 
 
 def test_unperturbed_training_without_updates_leaves_the_distributor_unchanged(
@@ -186,6 +187,6 @@ def test_unperturbed_training_without_updates_leaves_the_distributor_unchanged(
     trainer = Trainer(
         tiny_config(algo="multi", env="Pendulum-v1", steps=600, learning_starts=10_000)
     )
-    start = trainer.population.actor[0].clone()
+    start = trainer.population.agent(0)["actor"]
     trainer.run(sink)
-    assert torch.equal(trainer.population.actor[0], start)
+    assert torch.equal(trainer.population.agent(0)["actor"], start)

@@ -20,15 +20,22 @@ SEEDS = (0, 1)
 
 def _one(job: tuple[str, str, int, str]) -> tuple[str, str, int, int, float]:
     algo, env, seed, db = job
-    from mddpg_cli.commands.train import run_train
+    from mddpg_cli.experiments import settings_for
+    from mddpg_cli.runner import execute, resolve
     from mddpg_cli.store import Store
 
     started = time.perf_counter()
-    run_id = run_train(
-        {"algo": algo, "env": env, "seed": seed, "steps": TARGETS[env][0], "threads": 1},
-        db=db,
-        quiet=True,
+    config = resolve(
+        {
+            **settings_for(env, algo),
+            "algo": algo,
+            "env": env,
+            "seed": seed,
+            "steps": TARGETS[env][0],
+            "threads": 1,
+        }
     )
+    run_id, _ = execute(config, db)
     run = Store(db).get_run(run_id)
     assert run.final_return is not None
     print(

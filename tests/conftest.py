@@ -27,6 +27,21 @@ TINY: dict[str, Any] = {
 }
 
 
+# The same small settings as `mddpg train` options.
+TINY_CLI = [
+    "--hidden",
+    "32",
+    "--batch-size",
+    "32",
+    "--learning-starts",
+    "64",
+    "--eval-episodes",
+    "1",
+    "--threads",
+    "1",
+]
+
+
 def tiny_config(**overrides: Any) -> TrainConfig:
     return build_config({**TINY, **overrides}).resolved()
 

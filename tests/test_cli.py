@@ -10,20 +10,10 @@ from typer.testing import CliRunner
 
 from mddpg_cli.cli import app
 from mddpg_cli.store import Store
+from tests.conftest import TINY_CLI
 
 runner = CliRunner()
-TINY_ARGS = [
-    "--hidden",
-    "32",
-    "--batch-size",
-    "32",
-    "--learning-starts",
-    "64",
-    "--eval-episodes",
-    "1",
-    "--threads",
-    "1",
-]
+TINY_ARGS = TINY_CLI
 
 
 def train(db: Path, *args: str) -> tuple[int, int]:

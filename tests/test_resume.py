@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from mddpg_cli.trainer import StopRequested, Trainer
-from tests.conftest import ListSink, tiny_config
+from tests.conftest import TINY_CLI, ListSink, tiny_config
 
 SETTINGS = dict(algo="multi", env="Pendulum-v1", steps=2400, eval_every=500, checkpoint_every=600)
 
@@ -65,20 +65,11 @@ CLI = [
     "Pendulum-v1",
     "--steps",
     "3000",
-    "--hidden",
-    "32",
-    "--batch-size",
-    "32",
-    "--learning-starts",
-    "64",
+    *TINY_CLI,
     "--eval-every",
     "600",
-    "--eval-episodes",
-    "1",
     "--checkpoint-every",
     "600",
-    "--threads",
-    "1",
 ]
 
 

@@ -8,7 +8,14 @@ from typing import Annotated
 
 import typer
 
-from mddpg_cli.commands.options import DEFAULT_DB, DbOption
+from mddpg_cli.commands.options import (
+    DEFAULT_DB,
+    AlgoOption,
+    DbOption,
+    EnvOption,
+    GroupOption,
+    RunIdsArgument,
+)
 from mddpg_cli.commands.select import select_runs
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import TABLES, Store, read_frame
@@ -17,12 +24,10 @@ TableName = StrEnum("TableName", {k: k for k in TABLES})  # type: ignore[misc]
 
 
 def export(
-    run_ids: Annotated[list[int] | None, typer.Argument(help="Run ids to export.")] = None,
-    group: Annotated[str | None, typer.Option("--group", help="Every run of a group.")] = None,
-    env: Annotated[str | None, typer.Option("--env", help="Every run on this env id.")] = None,
-    algo: Annotated[
-        str | None, typer.Option("--algo", help="With --env: only this method.")
-    ] = None,
+    run_ids: RunIdsArgument = None,
+    group: GroupOption = None,
+    env: EnvOption = None,
+    algo: AlgoOption = None,
     table: Annotated[
         TableName,
         typer.Option(

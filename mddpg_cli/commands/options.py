@@ -24,3 +24,10 @@ DbOption = Annotated[
 def stdout_console() -> Console:
     """Results go to stdout; when piped (scripts, tests), wide enough to never truncate."""
     return Console(width=None if sys.stdout.isatty() else 200)
+
+
+# Choosing stored runs (plot, export): by id, by group, or by env (and method).
+RunIdsArgument = Annotated[list[int] | None, typer.Argument(help="Run ids (see `mddpg runs`).")]
+GroupOption = Annotated[str | None, typer.Option("--group", help="Every run of this group.")]
+EnvOption = Annotated[str | None, typer.Option("--env", help="Every run on this env id.")]
+AlgoOption = Annotated[str | None, typer.Option("--algo", help="With --env: only this method.")]

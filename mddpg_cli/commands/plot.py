@@ -9,7 +9,14 @@ from typing import Annotated
 import typer
 
 from mddpg_cli.axes import X_AXES, Y_AXES
-from mddpg_cli.commands.options import DEFAULT_DB, DbOption
+from mddpg_cli.commands.options import (
+    DEFAULT_DB,
+    AlgoOption,
+    DbOption,
+    EnvOption,
+    GroupOption,
+    RunIdsArgument,
+)
 from mddpg_cli.commands.select import select_runs
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import Store
@@ -19,12 +26,10 @@ YAxis = StrEnum("YAxis", {k: k for k in Y_AXES})  # type: ignore[misc]
 
 
 def plot(
-    run_ids: Annotated[list[int] | None, typer.Argument(help="Run ids to plot.")] = None,
-    group: Annotated[str | None, typer.Option("--group", help="Plot every run of a group.")] = None,
-    env: Annotated[str | None, typer.Option("--env", help="Plot every run on this env id.")] = None,
-    algo: Annotated[
-        str | None, typer.Option("--algo", help="With --env: only this method.")
-    ] = None,
+    run_ids: RunIdsArgument = None,
+    group: GroupOption = None,
+    env: EnvOption = None,
+    algo: AlgoOption = None,
     out: Annotated[Path, typer.Option("--out", help="Output file: .png, .svg or .pdf.")] = Path(
         "figure.png"
     ),

@@ -34,14 +34,24 @@ def _f(
     help: str,
     *,
     minimum: float | None = None,
+    maximum: float | None = None,
     positive: bool = False,
     choices: tuple[str, ...] | None = None,
 ) -> Any:
     """A config field with its help text and the bounds `validate` checks."""
     return field(
         default=default,
-        metadata={"help": help, "minimum": minimum, "positive": positive, "choices": choices},
+        metadata={
+            "help": help,
+            "minimum": minimum,
+            "maximum": maximum,
+            "positive": positive,
+            "choices": choices,
+        },
     )
+
+
+INT_MAX = 2**40  # no count needs more; keeps every integer inside a 64-bit SQL column
 
 
 @dataclass(frozen=True)
@@ -54,7 +64,9 @@ class TrainConfig:
     env: str = _f("Pendulum-v1", "Gymnasium env id with a Box action space (module:EnvId works).")
     steps: int = _f(20_000, "Budget: total environment steps, all agents together.", positive=True)
     seed: int = _f(0, "Seed of every random generator of the run.", minimum=0)
-    agents: int = _f(0, "Running agents N for multi (0: 3 for multi, 1 otherwise).", minimum=0)
+    agents: int = _f(
+        0, "Running agents N for multi (0: 3 for multi, 1 otherwise).", minimum=0, maximum=256
+    )
     device: str = _f("auto", "Torch device: auto, cpu or cuda.", choices=("auto", "cpu", "cuda"))
     threads: int = _f(0, "Torch CPU threads (0: torch's default).", minimum=0)
 
@@ -196,6 +208,13 @@ def validate(config: TrainConfig) -> None:
             raise MddpgError(f"{flag} must be greater than 0, got {value!r}.")
         if meta["minimum"] is not None and value < meta["minimum"]:
             raise MddpgError(f"{flag} must be at least {meta['minimum']}, got {value!r}.")
+        maximum = (
+            meta["maximum"]
+            if meta["maximum"] is not None
+            else (INT_MAX if isinstance(value, int) and not isinstance(value, bool) else None)
+        )
+        if maximum is not None and value > maximum:
+            raise MddpgError(f"{flag} must be at most {maximum}, got {value!r}.")
     if config.algo != Algo.MULTI and config.agents not in (0, 1):
         raise MddpgError(
             f"--agents {config.agents} applies to multi only; {config.algo} has one agent "

@@ -434,8 +434,10 @@ class Store:
 
     # --------------------------------------------------------------- reading
     def get_run(self, run_id: int) -> Run:
-        with self.session() as session:
-            run = session.get(Run, run_id)
+        run = None
+        if 0 < run_id < 2**63:  # anything else cannot be an id (and overflows SQL integers)
+            with self.session() as session:
+                run = session.get(Run, run_id)
         if run is None:
             raise MddpgError(f"no run with id {run_id} in {self.target}; `mddpg runs` lists them.")
         return run

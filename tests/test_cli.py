@@ -161,6 +161,16 @@ BAD_TRAIN = [
     (["--algo", "ddpg-param", "--agents", "2"], "applies to multi only"),
     (["--gamma", "nan"], "finite"),
     (["--device", "tpu"], "--device must be one of"),
+    (["--steps", "100000000000000000000"], "--steps must be at most"),
+    (["--algo", "multi", "--agents", "1000"], "--agents must be at most 256"),
+    (["--tau", "inf"], "finite"),
+    (["--tau", "2"], "must lie in (0, 1]"),
+    (["--env", ""], "--env is empty"),
+    (["--sigma-min", "0.5", "--sigma-max", "0.1"], "--sigma-min is above --sigma-max"),
+    (["--distance-states", "both"], "--distance-states must be one of"),
+    (["--resume", "1", "--steps", "10"], "drop --steps"),
+    (["--resume", "99999999999999999999"], "no run with id"),
+    (["--resume", "1"], "already finished"),
 ]
 
 
@@ -197,12 +207,14 @@ def test_a_file_that_is_not_a_database_is_refused_and_left_alone(tmp_path: Path)
     assert notes.read_text() == "my precious notes\n" * 100
 
 
-def test_unknown_run_id_is_refused(tmp_path: Path) -> None:
+@pytest.mark.parametrize("run_id", ["42", "0", "99999999999999999999"])
+def test_unknown_run_id_is_refused(tmp_path: Path, run_id: str) -> None:
     db = tmp_path / "runs.db"
     assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0
-    result = runner.invoke(app, ["show", "42", "--db", str(db)])
-    assert result.exit_code == 1
-    assert "no run with id 42" in result.stderr
+    for command in ("show", "replay", "plot", "export"):
+        result = runner.invoke(app, [command, run_id, "--db", str(db)])
+        assert result.exit_code == 1, result.output
+        assert f"no run with id {run_id}" in result.stderr and result.stderr.count("\n") == 1
 
 
 def test_bad_experiment_files_are_refused(tmp_path: Path) -> None:

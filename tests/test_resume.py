@@ -306,3 +306,35 @@ def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path
     with sqlite3.connect(db) as con:
         assert [s for (s,) in con.execute("select status from runs")] == ["finished"] * 4
     assert _group_returns(db) == _group_returns(reference)
+
+
+def test_concurrent_writers_and_readers_never_see_a_locked_database(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from mddpg_cli.cli import app
+    from mddpg_cli.store import Store
+
+    db = tmp_path / "runs.db"
+    Store(str(db))
+    writers = [_start(db, "--steps", "2400", "--seed", str(seed)) for seed in range(2)]
+    runner, reads = CliRunner(), 0
+    try:
+        while any(w.poll() is None for w in writers):
+            for command in (["runs"], ["show", "1"], ["show", "2"]):
+                result = runner.invoke(app, [*command, "--db", str(db)])
+                if result.exit_code == 1 and "no run with id" in result.stderr:
+                    continue  # the second writer has not created its run yet
+                assert result.exit_code == 0, result.output
+                assert "locked" not in result.output
+                reads += 1
+            for run in Store(str(db)).runs():  # a run's totals never run ahead of its rows
+                with sqlite3.connect(db) as con:
+                    (count,) = con.execute(
+                        "select count(*) from episodes where run_id = ?", (run.id,)
+                    ).fetchone()
+                assert count >= run.episodes
+    finally:
+        outputs = [w.communicate(timeout=120) for w in writers]
+    assert [w.returncode for w in writers] == [0, 0], outputs
+    assert reads > 10
+    assert [_status(db, i) for i in (1, 2)] == ["finished", "finished"] and _integrity(db) == "ok"

@@ -33,8 +33,8 @@ def runs(
         raise MddpgError(
             f"--status {status!r} is not a status; use one of {', '.join(RUN_STATUSES)}."
         )
-    if limit is not None and limit < 1:
-        raise MddpgError(f"--limit must be at least 1, got {limit}.")
+    if limit is not None and not 1 <= limit <= 10**9:
+        raise MddpgError(f"--limit must be between 1 and 1000000000, got {limit}.")
     rows = Store(db).runs(RunFilter(env_id=env, algo=algo, status=status, group=group, limit=limit))
     table = Table(title=f"{len(rows)} run(s) in {db}")
     for column in (

@@ -265,3 +265,18 @@ def test_usage_errors_are_one_line_with_exit_code_2(tmp_path: Path, args: list[s
     assert result.exit_code == 2, result.output
     assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr
     assert "--help" in result.stderr and "Traceback" not in result.output
+
+
+def test_an_absurd_learning_rate_ends_as_diverged_and_keeps_the_data(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    result = runner.invoke(app, ["train", "--db", str(db), *TINY_ARGS, "--algo", "ddpg",
+                                 "--steps", "2000", "--critic-lr", "1e30", "--actor-lr", "1e30"])
+    assert result.exit_code == 1
+    assert "diverged" in result.stderr and "env step" in result.stderr
+    ((status, message),) = rows(db, "select status, message from runs")
+    assert status == "diverged" and "non-finite" in message and "env step" in message
+    assert _integrity(db) == "ok"
+
+
+def _integrity(db: Path) -> str:
+    return rows(db, "PRAGMA integrity_check")[0][0]

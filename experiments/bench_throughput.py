@@ -67,9 +67,7 @@ def matmul_peak(threads: int, seconds: float = 1.5) -> float:
 
 
 # --------------------------------------------------------------------- mddpg
-def measure_mddpg(
-    algo: str, env: str, threads: int, warmup: int, timed: int, precision: str = "fp32"
-) -> dict[str, Any]:
+def measure_mddpg(algo: str, env: str, threads: int, warmup: int, timed: int) -> dict[str, Any]:
     """Env steps/s of `mddpg train`'s code path over the timed window."""
     from mddpg_cli.runner import execute, resolve
 
@@ -85,8 +83,6 @@ def measure_mddpg(
         "eval_episodes": 1,
         "device": "cpu",
     }
-    if precision != "fp32":
-        settings["precision"] = precision
     config = resolve(settings)
     marks: list[tuple[float, int, dict[str, float]]] = []
     holder: dict[str, Any] = {}
@@ -210,13 +206,12 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--timed", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--precision", default="fp32", help="fp32, or fp32,bf16 for both")
     parser.add_argument("--skip-memory", action="store_true")
     parser.add_argument("--out", default="bench_throughput.json")
     args = parser.parse_args()
     envs = args.envs.split(",")
     threads = [int(t) for t in args.threads.split(",")]
-    precisions = args.precision.split(",")
+    precisions = ["fp32"]  # a lower-precision (bf16) mode is not implemented
 
     configs = [
         (env, t, name, p)
@@ -235,7 +230,7 @@ def main() -> int:
             if name == "sb3":
                 r = measure_sb3(env, t, args.warmup, args.timed)
             else:
-                r = measure_mddpg(name, env, t, args.warmup, args.timed, p)
+                r = measure_mddpg(name, env, t, args.warmup, args.timed)
             results[(env, t, name, p)].append(r)
             print(
                 f"  repeat {repeat}: {env:15s} {t} thread(s) {name:10s} {p}: "

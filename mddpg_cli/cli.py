@@ -9,9 +9,10 @@ from __future__ import annotations
 import functools
 import sys
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 import typer
+from sqlalchemy.exc import SQLAlchemyError
 from typer.core import TyperGroup
 
 from mddpg_cli.errors import MddpgError
@@ -49,6 +50,11 @@ app = typer.Typer(
 )
 
 
+def _fail(message: str) -> NoReturn:
+    typer.secho(f"error: {message}", err=True, fg=typer.colors.RED)
+    raise typer.Exit(1) from None
+
+
 def guarded(fn: F) -> F:
     """Turn a user error into one line on stderr and exit code 1 (130 on Ctrl-C)."""
 
@@ -57,8 +63,15 @@ def guarded(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except MddpgError as exc:
-            typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
-            raise typer.Exit(1) from None
+            _fail(str(exc))
+        except SQLAlchemyError as exc:  # e.g. a read-only file, a full disk, a lost server
+            reason = str(getattr(exc, "orig", None) or exc).splitlines()[0]
+            _fail(
+                f"database error: {reason}; check that --db is writable, its disk has "
+                "space and its server is up"
+            )
+        except OSError as exc:  # e.g. a checkpoint or figure that cannot be written
+            _fail(f"cannot write {exc.filename or 'a file'}: {exc.strerror or exc}")
         except KeyboardInterrupt:
             typer.secho("interrupted", err=True, fg=typer.colors.YELLOW)
             raise typer.Exit(130) from None

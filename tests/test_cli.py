@@ -280,3 +280,18 @@ def test_an_absurd_learning_rate_ends_as_diverged_and_keeps_the_data(tmp_path: P
 
 def _integrity(db: Path) -> str:
     return rows(db, "PRAGMA integrity_check")[0][0]
+
+
+def test_a_read_only_database_is_refused_for_writing_and_left_as_it_was(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0
+    with sqlite3.connect(db) as con:
+        con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    before = db.read_bytes()
+    read_only = f"sqlite:///file:{db}?mode=ro&uri=true"
+    result = runner.invoke(app, ["train", "--db", read_only, *TINY_ARGS, "--steps", "200"])
+    assert result.exit_code == 1
+    assert "readonly database" in result.stderr and result.stderr.count("\n") == 1
+    listed = runner.invoke(app, ["runs", "--db", read_only])
+    assert listed.exit_code == 0 and "1 run(s)" in listed.stdout  # reading still works
+    assert db.read_bytes() == before

@@ -41,7 +41,7 @@ def main() -> int:
         "--db",
         str(work),
         "--out",
-        "sample.png",
+        "experiments/sample.png",
     ]
     for setting in SETTINGS:
         command += ["--set", setting]

@@ -43,8 +43,8 @@ def actor_from_policy(policy: Policy) -> tuple[StackedMLP, torch.Tensor]:
         tanh_output=True,
         final_init=3e-3,
     )
-    params = torch.from_numpy(policy.array()).unsqueeze(0)
-    if params.shape[1] != net.size:
+    params = torch.from_numpy(policy.array())  # one member's buffer
+    if params.numel() != net.size:
         raise MddpgError("the stored policy's weights do not match its layout; the row is damaged.")
     return net, params
 
@@ -77,13 +77,17 @@ def replay(
 ) -> ReplayResult:
     net, params = actor_from_policy(policy)
     mode = "human" if render else ("rgb_array" if video is not None else None)
-    kwargs = {"width": size, "height": size} if mode == "rgb_array" and "-v" in env_id else {}
-    try:
+    env, info = make_env(env_id, max_episode_steps=max_episode_steps, render_mode=mode)
+    if mode == "rgb_array" and hasattr(env.unwrapped, "mujoco_renderer"):
+        # MuJoCo envs: our frame size, and the model's tracking camera where it has one
+        # (HalfCheetah runs out of the default view).
+        options: dict[str, Any] = {"width": size, "height": size}
+        if _has_camera(getattr(env.unwrapped, "model"), "track"):  # noqa: B009
+            options["camera_name"] = "track"
+        env.close()
         env, info = make_env(
-            env_id, max_episode_steps=max_episode_steps, render_mode=mode, **kwargs
+            env_id, max_episode_steps=max_episode_steps, render_mode=mode, **options
         )
-    except TypeError:  # envs without width/height (Pendulum renders at its own size)
-        env, info = make_env(env_id, max_episode_steps=max_episode_steps, render_mode=mode)
     if info.obs_dim != policy.layout["obs_dim"] or info.act_dim != policy.layout["act_dim"]:
         raise MddpgError(f"env {env_id} does not match the stored policy's sizes.")
     writer = open_video(video, fps=int(env.metadata.get("render_fps", 30))) if video else None
@@ -96,7 +100,7 @@ def replay(
             total, steps, done = 0.0, 0, False
             while not done:
                 if writer is not None and (not gif or steps % 2 == 0):  # gif: every 2nd frame
-                    writer.append_data(np.asarray(env.render()))
+                    writer.append_data(_render(env))
                     frames += 1
                 with torch.no_grad():
                     x = torch.as_tensor(np.asarray(obs, dtype=np.float32)).view(1, 1, -1)
@@ -107,19 +111,29 @@ def replay(
                 done = terminated or truncated
             returns.append(total)
             lengths.append(steps)
-    except Exception as exc:
-        if mode is None:
-            raise
-        raise MddpgError(
-            f"rendering failed ({type(exc).__name__}: {exc}); headless rendering "
-            "needs EGL: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri "
-            "(make install does this as root)."
-        ) from None
     finally:
         env.close()
         if writer is not None:
             writer.close()
     return ReplayResult(returns, lengths, frames)
+
+
+def _has_camera(model: Any, name: str) -> bool:
+    import mujoco
+
+    return int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)) >= 0
+
+
+def _render(env: Any) -> np.ndarray:
+    """One frame (or a window update), with a clear message when the GL backend is missing."""
+    try:
+        return np.asarray(env.render())
+    except Exception as exc:
+        raise MddpgError(
+            f"rendering failed ({type(exc).__name__}: {exc}); headless rendering needs EGL: "
+            "apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri (make install does this as "
+            "root)."
+        ) from None
 
 
 def open_video(path: Path, fps: int) -> Any:

@@ -40,7 +40,8 @@ def test_replay_prints_each_return_and_their_mean(grid_db: tuple[Path, str, Any]
     assert result.exit_code == 0, result.output
     returns = _returns(result.stdout)
     assert len(returns) == 2
-    assert f"mean return {np.mean(returns):.1f}" in result.stdout
+    mean = float(result.stdout.split("mean return ")[1].split()[0])
+    assert abs(mean - np.mean(returns)) <= 0.1  # the printed returns are rounded
 
 
 def test_replay_is_deterministic_and_matches_the_stored_final_evaluation(

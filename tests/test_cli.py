@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sqlite3
 from pathlib import Path
+from typing import Any
 
 import pytest
 from typer.testing import CliRunner
@@ -295,3 +296,40 @@ def test_a_read_only_database_is_refused_for_writing_and_left_as_it_was(tmp_path
     listed = runner.invoke(app, ["runs", "--db", read_only])
     assert listed.exit_code == 0 and "1 run(s)" in listed.stdout  # reading still works
     assert db.read_bytes() == before
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Any:
+    """A 2 MB tmpfs, as a disk that fills up (needs root; skipped elsewhere)."""
+    import subprocess
+
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount)],
+                          capture_output=True)
+    if done.returncode != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_a_full_disk_is_one_line_and_leaves_the_database_sound(small_disk: Path) -> None:
+    db = small_disk / "runs.db"
+    assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0
+    before = rows(db, "select id, status, env_steps from runs")
+    filler = small_disk / "filler"
+    with open(filler, "wb") as f:  # fill the disk to the last block
+        try:
+            while True:
+                f.write(b"\0" * 4096)
+                f.flush()
+        except OSError:
+            pass
+    result = runner.invoke(app, ["train", "--db", str(db), *TINY_ARGS, "--steps", "2000",
+                                 "--eval-every", "200"])
+    assert result.exit_code == 1, result.output
+    assert result.stderr.startswith("error: ") and "Traceback" not in result.output
+    assert "full" in result.stderr or "space" in result.stderr, result.stderr
+    filler.unlink()
+    assert rows(db, "PRAGMA integrity_check") == [("ok",)]
+    assert rows(db, "select id, status, env_steps from runs")[: len(before)] == before

@@ -318,13 +318,12 @@ def test_a_full_disk_is_one_line_and_leaves_the_database_sound(small_disk: Path)
     assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0
     before = rows(db, "select id, status, env_steps from runs")
     filler = small_disk / "filler"
-    with open(filler, "wb") as f:  # fill the disk to the last block
-        try:
+    try:  # fill the disk to the last block
+        with open(filler, "wb", buffering=0) as f:
             while True:
                 f.write(b"\0" * 4096)
-                f.flush()
-        except OSError:
-            pass
+    except OSError:
+        pass
     result = runner.invoke(app, ["train", "--db", str(db), *TINY_ARGS, "--steps", "2000",
                                  "--eval-every", "200"])
     assert result.exit_code == 1, result.output

@@ -270,8 +270,23 @@ def test_usage_errors_are_one_line_with_exit_code_2(tmp_path: Path, args: list[s
 
 def test_an_absurd_learning_rate_ends_as_diverged_and_keeps_the_data(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
-    result = runner.invoke(app, ["train", "--db", str(db), *TINY_ARGS, "--algo", "ddpg",
-                                 "--steps", "2000", "--critic-lr", "1e30", "--actor-lr", "1e30"])
+    result = runner.invoke(
+        app,
+        [
+            "train",
+            "--db",
+            str(db),
+            *TINY_ARGS,
+            "--algo",
+            "ddpg",
+            "--steps",
+            "2000",
+            "--critic-lr",
+            "1e30",
+            "--actor-lr",
+            "1e30",
+        ],
+    )
     assert result.exit_code == 1
     assert "diverged" in result.stderr and "env step" in result.stderr
     ((status, message),) = rows(db, "select status, message from runs")
@@ -305,8 +320,9 @@ def small_disk(tmp_path: Path) -> Any:
 
     mount = tmp_path / "disk"
     mount.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount)],
-                          capture_output=True)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount)], capture_output=True
+    )
     if done.returncode != 0:
         pytest.skip("mounting a tmpfs needs root")
     yield mount
@@ -324,8 +340,9 @@ def test_a_full_disk_is_one_line_and_leaves_the_database_sound(small_disk: Path)
                 f.write(b"\0" * 4096)
     except OSError:
         pass
-    result = runner.invoke(app, ["train", "--db", str(db), *TINY_ARGS, "--steps", "2000",
-                                 "--eval-every", "200"])
+    result = runner.invoke(
+        app, ["train", "--db", str(db), *TINY_ARGS, "--steps", "2000", "--eval-every", "200"]
+    )
     assert result.exit_code == 1, result.output
     assert result.stderr.startswith("error: ") and "Traceback" not in result.output
     assert "full" in result.stderr or "space" in result.stderr, result.stderr

@@ -147,6 +147,7 @@ def run_local(
     finish their episode, save a checkpoint and are marked interrupted.
     """
     context = mp.get_context("spawn")
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # `kill` stops the grid too
     waiting = list(jobs)
     running: dict[Any, Job] = {}
     errors: list[str] = []
@@ -172,6 +173,8 @@ def run_local(
         for process in running:
             process.join()
         raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return errors
 
 

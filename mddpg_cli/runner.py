@@ -125,9 +125,12 @@ def _graceful_stop(trainer: Trainer) -> Iterator[None]:
 
     def first(signum: int, _frame: Any) -> None:
         trainer.request_stop()
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        if signal.getsignal(signal.SIGINT) is first:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
 
-    old_int = signal.signal(signal.SIGINT, first)
+    # An ignored SIGINT (a background job of a script) stays ignored.
+    take_int = signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    old_int = signal.signal(signal.SIGINT, first) if take_int else signal.SIG_IGN
     old_term = signal.signal(signal.SIGTERM, first)
     try:
         yield

@@ -99,9 +99,18 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> list[tuple[int, int, 
     return _episode_returns(db, 1)
 
 
+def _default_sigint() -> None:
+    """Children of a background job inherit an ignored SIGINT; a terminal's Ctrl-C is not."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(db: Path, *extra: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [*CLI, "--db", str(db), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [*CLI, "--db", str(db), *extra],
+        preexec_fn=_default_sigint,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
 
 
@@ -279,6 +288,7 @@ def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
+        preexec_fn=_default_sigint,
     )
     deadline = time.time() + 120
     while time.time() < deadline:  # the first run done, the second under way

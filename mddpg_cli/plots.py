@@ -21,6 +21,7 @@ from matplotlib.figure import Figure
 from scipy import stats as sps
 
 from mddpg_cli.axes import X_AXES, Y_AXES
+from mddpg_cli.config import PAPER_ENVS
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import Store, read_frame
 
@@ -104,7 +105,9 @@ def figure(
             f"the selected runs have no {y} data to plot yet; pick runs that "
             "finished at least one episode or evaluation (see `mddpg runs`)."
         )
-    envs = sorted(data["env_id"].unique())
+    # The paper's envs in its order first, then any other env by name.
+    order = {env: i for i, env in enumerate(PAPER_ENVS)}
+    envs = sorted(data["env_id"].unique(), key=lambda e: (order.get(e, len(order)), e))
     cols = min(len(envs), 2) if len(envs) > 1 else 1
     rows = math.ceil(len(envs) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 4.4 * rows), squeeze=False)

@@ -23,6 +23,7 @@ from scipy import stats as sps
 from mddpg_cli.axes import X_AXES, Y_AXES
 from mddpg_cli.config import PAPER_ENVS
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.outputs import check_output_file
 from mddpg_cli.store import Store, read_frame
 
 SUFFIXES = (".png", ".svg", ".pdf")
@@ -35,10 +36,7 @@ GRID_POINTS = 200
 
 
 def check_output(out: Path) -> None:
-    if out.suffix.lower() not in SUFFIXES:
-        raise MddpgError(f"--out {out} has an unknown suffix; use one of {', '.join(SUFFIXES)}.")
-    if not out.parent.exists():
-        raise MddpgError(f"the directory of --out {out} does not exist; create {out.parent}.")
+    check_output_file(out, "--out", SUFFIXES)
 
 
 def smooth(values: np.ndarray, window: int) -> np.ndarray:

@@ -17,6 +17,7 @@ import torch
 from mddpg_cli.envs import make_env
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.networks import StackedMLP
+from mddpg_cli.outputs import check_output_file
 from mddpg_cli.records import POLICY_FORMAT
 from mddpg_cli.store import Policy
 
@@ -50,10 +51,7 @@ def actor_from_policy(policy: Policy) -> tuple[StackedMLP, torch.Tensor]:
 
 
 def check_video_path(video: Path) -> None:
-    if video.suffix.lower() not in VIDEO_SUFFIXES:
-        raise MddpgError(f"--video {video} has an unknown suffix; use .mp4 or .gif.")
-    if not video.parent.exists():
-        raise MddpgError(f"the directory of --video {video} does not exist; create {video.parent}.")
+    check_output_file(video, "--video", VIDEO_SUFFIXES)
 
 
 def check_display() -> None:

@@ -34,7 +34,6 @@ from sqlalchemy import (
     create_engine,
     delete,
     event,
-    func,
     inspect,
     select,
 )
@@ -494,18 +493,6 @@ class Store:
                 "finished an evaluation (try --checkpoint best or another run)."
             )
         return row
-
-    def count_rows(self, run_id: int) -> dict[str, int]:
-        counts = {}
-        with self.session() as session:
-            for model in (Episode, AgentEpisode, Evaluation, Policy):
-                counts[model.__tablename__] = (
-                    session.scalar(
-                        select(func.count()).select_from(model).where(model.run_id == run_id)
-                    )
-                    or 0
-                )
-        return counts
 
 
 TABLES: dict[str, type[Base]] = {

@@ -18,6 +18,7 @@ from mddpg_cli.commands.options import (
 )
 from mddpg_cli.commands.select import select_runs
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.outputs import check_output_file
 from mddpg_cli.store import TABLES, Store, read_frame
 
 TableName = StrEnum("TableName", {k: k for k in TABLES})  # type: ignore[misc]
@@ -40,11 +41,8 @@ def export(
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Export one table of the selected runs (CSV or Parquet)."""
+    check_output_file(out, "--out", (".csv", ".parquet"))
     suffix = out.suffix.lower()
-    if suffix not in (".csv", ".parquet"):
-        raise MddpgError(f"--out {out} has an unknown suffix; use .csv or .parquet.")
-    if not out.parent.exists():
-        raise MddpgError(f"the directory of --out {out} does not exist; create {out.parent}.")
     store = Store(db)
     ids = select_runs(store, run_ids, group=group, env=env, algo=algo)
     frame = read_frame(store, str(table.value), ids)

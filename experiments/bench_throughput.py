@@ -1,14 +1,15 @@
 """Throughput benchmark (issue 4, run by `make bench`): mddpg against Stable-Baselines3 DDPG
-and against the machine's own float32 matmul rate, all measured in this one run.
+and against the machine's own matmul rate, all measured in this one run.
 
 Identical settings everywhere: actor and critic 256-256, batch 256, one gradient update
-per collected transition per agent, learning starts after 1,000 steps, float32, CPU.
+per collected transition per agent, learning starts after 1,000 steps, CPU. mddpg runs
+in float32 and, reported separately, with `--precision bf16`; SB3 runs in float32.
 Every measurement is a window of timed env steps after a warm-up; the configurations
 are interleaved over the repeats so machine noise hits them alike. mddpg runs through
 `runner.execute`, the code path of `mddpg train`, database logging included.
 
-Prints one table (env steps/s, median and spread, ratio to SB3, fraction of peak) and
-writes it as JSON (`--out`).
+Prints one table (env steps/s, median and spread, ratio to SB3, fraction of the matmul
+peak in the row's precision) and writes it as JSON (`--out`).
 """
 
 from __future__ import annotations
@@ -50,13 +51,14 @@ def update_flops(obs: int, act: int, hidden: int = HIDDEN, batch: int = BATCH) -
     return (actor + critic) + 3 * critic + 3 * actor + 3 * critic
 
 
-def matmul_peak(threads: int, seconds: float = 1.5) -> float:
-    """Best float32 GFLOP/s of torch matmuls at this benchmark's sizes."""
+def matmul_peak(threads: int, precision: str, seconds: float = 1.5) -> float:
+    """Best GFLOP/s of torch matmuls at this benchmark's sizes, in fp32 or bf16."""
     torch.set_num_threads(threads)
+    dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[precision]
     best = 0.0
     for shape in ((1, 256, 256, 256), (3, 256, 256, 256), (6, 256, 256, 256)):
         e, m, k, n = shape
-        a, b = torch.randn(e, m, k), torch.randn(e, k, n)
+        a, b = torch.randn(e, m, k, dtype=dtype), torch.randn(e, k, n, dtype=dtype)
         torch.bmm(a, b)
         count, start = 0, time.perf_counter()
         while time.perf_counter() - start < seconds / 3:
@@ -67,7 +69,9 @@ def matmul_peak(threads: int, seconds: float = 1.5) -> float:
 
 
 # --------------------------------------------------------------------- mddpg
-def measure_mddpg(algo: str, env: str, threads: int, warmup: int, timed: int) -> dict[str, Any]:
+def measure_mddpg(
+    algo: str, env: str, threads: int, precision: str, warmup: int, timed: int
+) -> dict[str, Any]:
     """Env steps/s of `mddpg train`'s code path over the timed window."""
     from mddpg_cli.runner import execute, resolve
 
@@ -75,6 +79,7 @@ def measure_mddpg(algo: str, env: str, threads: int, warmup: int, timed: int) ->
         "algo": algo,
         "env": env,
         "threads": threads,
+        "precision": precision,
         "hidden": HIDDEN,
         "batch_size": BATCH,
         "learning_starts": LEARNING_STARTS,
@@ -206,31 +211,33 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--timed", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--methods", default=",".join([*METHODS, "sb3"]))
+    parser.add_argument("--precisions", default="fp32,bf16")
     parser.add_argument("--skip-memory", action="store_true")
     parser.add_argument("--out", default="bench_throughput.json")
     args = parser.parse_args()
     envs = args.envs.split(",")
     threads = [int(t) for t in args.threads.split(",")]
-    precisions = ["fp32"]  # a lower-precision (bf16) mode is not implemented
+    precisions = args.precisions.split(",")
 
     configs = [
         (env, t, name, p)
         for env in envs
         for t in threads
-        for name in [*(f"{m}" for m in METHODS), "sb3"]
+        for name in args.methods.split(",")
         for p in (precisions if name != "sb3" else ["fp32"])
     ]
     results: dict[tuple[str, int, str, str], list[dict[str, Any]]] = {c: [] for c in configs}
-    peaks: dict[int, list[float]] = {t: [] for t in threads}
+    peaks: dict[tuple[int, str], list[float]] = {(t, p): [] for t in threads for p in precisions}
     started = time.perf_counter()
     for repeat in range(args.repeats):
-        for t in threads:
-            peaks[t].append(matmul_peak(t))
+        for t, p in peaks:
+            peaks[(t, p)].append(matmul_peak(t, p))
         for env, t, name, p in configs:
             if name == "sb3":
                 r = measure_sb3(env, t, args.warmup, args.timed)
             else:
-                r = measure_mddpg(name, env, t, args.warmup, args.timed)
+                r = measure_mddpg(name, env, t, p, args.warmup, args.timed)
             results[(env, t, name, p)].append(r)
             print(
                 f"  repeat {repeat}: {env:15s} {t} thread(s) {name:10s} {p}: "
@@ -243,8 +250,9 @@ def main() -> int:
     rows = []
     for env, t, name, p in configs:
         rates = [r["steps_per_s"] for r in results[(env, t, name, p)]]
-        sb3 = statistics.median(r["steps_per_s"] for r in results[(env, t, "sb3", "fp32")])
-        peak = statistics.median(peaks[t])
+        yardstick = results.get((env, t, "sb3", "fp32"))
+        sb3 = statistics.median(r["steps_per_s"] for r in yardstick) if yardstick else float("nan")
+        peak = statistics.median(peaks[(t, p)])
         obs, act = ENVS[env]
         achieved = statistics.median(rates) * update_flops(obs, act) / 1e9
         row = {

@@ -69,6 +69,12 @@ class TrainConfig:
     )
     device: str = _f("auto", "Torch device: auto, cpu or cuda.", choices=("auto", "cpu", "cuda"))
     threads: int = _f(0, "Torch CPU threads (0: torch's default).", minimum=0)
+    precision: str = _f(
+        "fp32",
+        "Matrix products of the updates: fp32, or bf16 for the hidden layers (weights, "
+        "Adam and the output layers stay fp32; fast on CPUs with AVX512-BF16 or AMX).",
+        choices=("fp32", "bf16"),
+    )
 
     hidden: int = _f(
         256, "Units in each of the two hidden layers of actor and critic.", positive=True

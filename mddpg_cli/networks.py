@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 
@@ -30,10 +29,10 @@ class Slot:
 
     start: int
     shape: tuple[int, ...]
+    size: int = field(init=False)  # elements per member
 
-    @property
-    def size(self) -> int:
-        return math.prod(self.shape)
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "size", math.prod(self.shape))
 
     def view(self, params: Tensor, members: int) -> Tensor:
         """The `[E, *shape]` block of this slot in the flat buffer of E members (no copy)."""
@@ -158,29 +157,167 @@ class StackedMLP:
         return [s.view(params, e)[m] for m in members for s in self.slots]
 
     def split(self, params: Tensor) -> list[Tensor]:
-        """The `[E, *shape]` view of every slot, in order (for per-slot leaves and lists)."""
+        """The `[E, *shape]` view of every slot, in order (no copies)."""
         members = self.members(params)
-        return [s.view(params, members) for s in self.slots]
+        chunks = params.split([members * s.size for s in self.slots])
+        return [c.view(members, *s.shape) for c, s in zip(chunks, self.slots, strict=True)]
 
     # ------------------------------------------------------------ forward
-    def __call__(self, params: Tensor | list[Tensor], x: Tensor) -> Tensor:
+    def __call__(
+        self, params: Tensor | list[Tensor], x: Tensor, tape: Tape | None = None
+    ) -> Tensor:
         """Forward `x` `[E, B, in]` through member e's parameters -> `[E, B, out]`.
 
-        `params` is a buffer, or its `split` (e.g. per-slot leaves whose gradients
-        then land slot by slot, with no full-size zero fill).
+        `params` is a buffer or its `split`. With a `tape`, the pass records what
+        `backward` needs.
         """
-        parts = dict(
-            zip(self.slots, params if isinstance(params, list) else self.split(params), strict=True)
-        )
+        parts = self._parts(params)
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            weight = parts[layer.weight]  # [E, in, out]
-            bias = parts[layer.bias]  # [E, 1, out]
-            x = torch.baddbmm(bias, x, weight)
+            weight = parts[layer.weight]
+            x = x.to(weight.dtype)  # each layer computes in its parameters' precision
+            if tape is not None:
+                tape.inputs.append(x)
+            z = linear(x, weight, parts[layer.bias])
             if i == last:
                 break
             if layer.norm_gain is not None and layer.norm_bias is not None:
-                x = F.layer_norm(x, (x.shape[-1],))
-                x = torch.addcmul(parts[layer.norm_bias], x, parts[layer.norm_gain])
-            x = F.relu(x)
-        return torch.tanh(x) if self.tanh_output else x
+                normed, mean, rstd = torch.native_layer_norm(z, (z.shape[-1],), None, None, LN_EPS)
+                if tape is not None:
+                    tape.norms.append((z, normed, mean, rstd))
+                z = torch.addcmul(parts[layer.norm_bias], normed, parts[layer.norm_gain])
+            x = z.clamp_min_(0.0)  # ReLU, in place on a fresh tensor
+            if tape is not None:
+                tape.hidden.append(x)
+        y = torch.tanh(z) if self.tanh_output else z
+        if tape is not None:
+            tape.output = y
+        return y
+
+    def backward(
+        self,
+        params: Tensor | list[Tensor],
+        tape: Tape,
+        grad: Tensor,
+        grads: list[Tensor],
+        weight_rows: slice = slice(None),
+        input_grad: tuple[slice, slice] | None = None,
+    ) -> Tensor | None:
+        """Backpropagate `grad` = dL/d(output) `[E, B, out]` through a taped forward pass.
+
+        Writes dL/d(parameters) into `grads` (a `split` of a buffer shaped like the
+        parameters), counting only the batch rows `weight_rows`. Returns dL/d(input)
+        at `input_grad = (rows, columns)` of the input, or None. Rows outside
+        `weight_rows` still carry their gradient down to the input: that is how one
+        pass serves the critic loss (weights) and the actor loss (action only).
+        """
+        parts, out = self._parts(params), dict(zip(self.slots, grads, strict=True))
+        if self.tanh_output:
+            grad = grad * (1.0 - tape.output * tape.output)
+        norms = iter(reversed(tape.norms))
+        for i in reversed(range(len(self.layers))):
+            layer, x = self.layers[i], tape.inputs[i]
+            weight = parts[layer.weight]
+            grad = grad.to(weight.dtype)
+            if i < len(self.layers) - 1:
+                grad = torch.ops.aten.threshold_backward(grad, tape.hidden[i], 0.0)  # ReLU
+                if layer.norm_gain is not None and layer.norm_bias is not None:
+                    z, normed, mean, rstd = next(norms)
+                    g = grad[:, weight_rows]
+                    torch.sum(g * normed[:, weight_rows], 1, keepdim=True, out=out[layer.norm_gain])
+                    torch.sum(g, 1, keepdim=True, out=out[layer.norm_bias])
+                    grad = torch.ops.aten.native_layer_norm_backward(
+                        grad * parts[layer.norm_gain],
+                        z,
+                        (z.shape[-1],),
+                        mean,
+                        rstd,
+                        None,
+                        None,
+                        [True, False, False],
+                    )[0]
+            linear_weight_grad(x[:, weight_rows], grad[:, weight_rows], out[layer.weight])
+            torch.sum(grad[:, weight_rows], 1, keepdim=True, out=out[layer.bias])
+            if i > 0:
+                grad = linear_input_grad(grad, weight)
+            elif input_grad is not None:
+                rows, cols = input_grad
+                return linear_input_grad(grad[:, rows], weight[:, cols])
+        return None
+
+    def lowered(self, views: list[Tensor], dtype: torch.dtype) -> list[Tensor]:
+        """A `split` with the hidden layers' parameters cast to `dtype`; the output
+        layer keeps its precision, so Q-values and TD errors stay exact to fp32."""
+        output = {self.layers[-1].weight, self.layers[-1].bias}
+        return [v if s in output else v.to(dtype) for v, s in zip(views, self.slots, strict=True)]
+
+    def _parts(self, params: Tensor | list[Tensor]) -> dict[Slot, Tensor]:
+        views = params if isinstance(params, list) else self.split(params)
+        return dict(zip(self.slots, views, strict=True))
+
+
+LN_EPS = 1e-5  # F.layer_norm's default
+SKINNY = 8  # output widths up to this are computed as transposed products
+
+
+@dataclass
+class Tape:
+    """What a forward pass keeps for its backward pass."""
+
+    inputs: list[Tensor] = field(default_factory=list)  # each linear layer's input
+    hidden: list[Tensor] = field(default_factory=list)  # hidden layers' outputs (after ReLU)
+    norms: list[tuple[Tensor, Tensor, Tensor, Tensor]] = field(
+        default_factory=list
+    )  # LayerNorm's input, normalised output, mean and 1/std
+    output: Tensor = field(default_factory=lambda: torch.empty(0))
+
+
+def linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """`x @ weight + bias` for every member: `[E, B, in] @ [E, in, out] + [E, 1, out]`.
+
+    A skinny output (the critic's Q, the actor's action) is computed as its transpose
+    `weight^T x^T`, which the GEMM kernels run several times faster; the result is a
+    transposed view. Members that would split unevenly over the threads (E = 3 on 2)
+    go one `addmm` each, every one using all threads.
+    """
+    if weight.shape[-1] <= SKINNY:
+        return torch.baddbmm(
+            bias.transpose(1, 2), weight.transpose(1, 2), x.transpose(1, 2)
+        ).transpose(1, 2)
+    if _per_member(x, weight):
+        out = x.new_empty(x.shape[0], x.shape[1], weight.shape[-1])
+        for e in range(x.shape[0]):
+            torch.addmm(bias[e], x[e], weight[e], out=out[e])
+        return out
+    return torch.baddbmm(bias, x, weight)
+
+
+def linear_weight_grad(x: Tensor, grad: Tensor, out: Tensor) -> None:
+    """dL/d(weight) = x^T grad `[E, in, out]`, written into `out`."""
+    if out.shape[-1] <= SKINNY:  # as its transpose grad^T x, like the forward pass
+        out.copy_(torch.bmm(grad.transpose(1, 2).contiguous(), x).transpose(1, 2))
+    elif _per_member(x, out):
+        for e in range(x.shape[0]):
+            torch.mm(x[e].T, grad[e], out=out[e])
+    else:
+        torch.bmm(x.transpose(1, 2), grad, out=out)
+
+
+def linear_input_grad(grad: Tensor, weight: Tensor) -> Tensor:
+    """dL/d(x) = grad weight^T `[E, B, in]`."""
+    if weight.shape[-1] == 1:  # an outer product
+        return grad * weight.transpose(1, 2)
+    if _per_member(grad, weight):
+        out = grad.new_empty(grad.shape[0], grad.shape[1], weight.shape[1])
+        for e in range(grad.shape[0]):
+            torch.mm(grad[e], weight[e].T, out=out[e])
+        return out
+    return torch.bmm(grad, weight.transpose(1, 2))
+
+
+def _per_member(x: Tensor, weight: Tensor) -> bool:
+    """Whether to run one GEMM per member: when the E members of `x` `[E, B, in]` would
+    leave threads idle as one batch (3 over 2 threads) and each member's product is big
+    enough to use them all."""
+    uneven = x.shape[0] % torch.get_num_threads() != 0
+    return uneven and min(x.shape[1], *weight.shape[1:]) >= 64

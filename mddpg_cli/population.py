@@ -7,24 +7,28 @@ mini-batches; agents outside the subset keep their parameters, targets and
 optimizer state exactly (the update gathers the live agents, so the cost
 follows their number).
 
-The update does critic and actor from one backward pass: the actor loss
-`-Q(s, pi(s))` goes through a detached copy of the critic's parameters, so it
-yields only the critic's action-gradient (eq. (2)), never critic weight
-gradients; the actor therefore sees the critic from before this step's critic
-update. The critic loss is eq. (4) with targets `y = r + gamma (1 - terminated)
-Q'(s', pi'(s'))`: a time-limit truncation still bootstraps.
+The update backpropagates by hand (`StackedMLP.backward`), so it computes only
+the gradients DDPG needs. The critic sees `(s, a)` for its loss, eq. (4), and
+`(s, pi(s))` for the actor loss, eq. (2), as one batch of 2B rows; its weights
+learn from the first B rows alone, and the actor gets only the critic's
+action-gradient dQ/da from the others, so it sees the critic from before this
+step's critic update. Targets are `y = r + gamma (1 - terminated) Q'(s', pi'(s'))`:
+a time-limit truncation still bootstraps. The tests hold all of this against a
+textbook `nn.Linear` agent trained by autograd and `torch.optim.Adam`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from mddpg_cli.buffer import Batch
-from mddpg_cli.networks import StackedMLP
+from mddpg_cli.networks import StackedMLP, Tape
 
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
 
@@ -98,9 +102,11 @@ class Population:
         hyper: Hyper,
         generator: torch.Generator,
         device: torch.device,
+        precision: torch.dtype = torch.float32,
     ) -> None:
         self.agents = agents
         self.hyper = hyper
+        self.precision = precision  # of the hidden layers' matrix products in `update`
         self.actor_net = StackedMLP(
             [obs_dim, hidden, hidden, act_dim],
             layer_norm=True,
@@ -125,6 +131,14 @@ class Population:
         self.critic_m = torch.zeros_like(self.critic)
         self.critic_v = torch.zeros_like(self.critic)
         self.adam_step = torch.zeros(agents, 1, device=device)
+        # Gradient buffers, and the per-layer views the update of all agents uses,
+        # made once: the buffers are only ever changed in place.
+        self.actor_grad = torch.zeros_like(self.actor, dtype=precision)
+        self.critic_grad = torch.zeros_like(self.critic, dtype=precision)
+        self._all_agents = self._layer_views(
+            (self.actor, self.critic, self.actor_target, self.critic_target),
+            (self.actor_grad, self.critic_grad),
+        )
 
     def tensors(self) -> dict[str, Tensor]:
         return {name: getattr(self, name) for name in AGENT_TENSORS}
@@ -181,60 +195,91 @@ class Population:
         every tensor bit for bit: the live agents' networks are gathered for the
         forward pass and their rows updated in place.
         """
-        nets: tuple[Tensor, ...] = (self.actor, self.critic, self.actor_target, self.critic_target)
-        if live is not None:
-            nets = tuple(
+        if live is None:
+            grads = (self.actor_grad, self.critic_grad)
+            views = self._all_agents
+        else:  # L-member copies
+            nets = (self.actor, self.critic, self.actor_target, self.critic_target)
+            copies = [
                 net.select(t, live)
                 for net, t in zip((self.actor_net, self.critic_net) * 2, nets, strict=True)
-            )  # L-member copies
-        # Per-slot leaves: each layer's gradient lands in its own tensor.
-        actor = [t.detach().requires_grad_(True) for t in self.actor_net.split(nets[0])]
-        critic = [t.detach().requires_grad_(True) for t in self.critic_net.split(nets[1])]
-        critic_loss, actor_loss = self._losses(actor, critic, nets[2], nets[3], batch)
-        (critic_loss.sum() + actor_loss.sum()).backward()
-        with torch.no_grad():
-            self._apply(live, [_grad(t) for t in actor], [_grad(t) for t in critic])
-        return critic_loss.detach(), actor_loss.detach()
-
-    def td_target(self, actor_target: Tensor, critic_target: Tensor, b: Batch) -> Tensor:
-        """`y = r + gamma (1 - terminated) Q'(s', pi'(s'))` `[L, B, 1]`; truncation bootstraps."""
-        with torch.no_grad():
-            next_act = self.actor_net(actor_target, b.next_obs)  # [L, B, act]
-            next_q = self.critic_net(
-                critic_target, torch.cat([b.next_obs, next_act], -1)
-            )  # [L, B, 1]
-            return b.rew + self.hyper.gamma * (1.0 - b.terminated) * next_q
-
-    def _losses(
-        self,
-        actor: list[Tensor],
-        critic: list[Tensor],
-        actor_target: Tensor,
-        critic_target: Tensor,
-        b: Batch,
-    ) -> tuple[Tensor, Tensor]:
-        """Eq. (4) for the critic and eq. (2) for the actor, `[L]` each."""
+            ]
+            grads = (
+                torch.empty_like(copies[0], dtype=self.precision),
+                torch.empty_like(copies[1], dtype=self.precision),
+            )
+            views = self._layer_views(copies, grads)
+        actor, critic, actor_target, critic_target, actor_grad, critic_grad = views
+        if self.precision != torch.float32:
+            low = self.precision
+            actor, actor_target = (self.actor_net.lowered(v, low) for v in (actor, actor_target))
+            critic, critic_target = (
+                self.critic_net.lowered(v, low) for v in (critic, critic_target)
+            )
+        b, n = batch, batch.obs.shape[1]
         y = self.td_target(actor_target, critic_target, b)  # [L, B, 1]
-        q = self.critic_net(critic, torch.cat([b.obs, b.act], -1))  # [L, B, 1]
-        critic_loss = (q - y).pow(2).mean(dim=(1, 2))  # [L]
-        pi = self.actor_net(actor, b.obs)  # [L, B, act]
-        # Detached critic parameters: only the action-gradient dQ/da flows to the actor.
-        q_pi = self.critic_net(
-            [c.detach() for c in critic], torch.cat([b.obs, pi], -1)
-        )  # [L, B, 1]
-        return critic_loss, -q_pi.mean(dim=(1, 2))
+        pi_tape, q_tape = Tape(), Tape()
+        pi = self.actor_net(actor, b.obs, pi_tape)  # [L, B, act]
+        # Q(s, a) for the critic loss and Q(s, pi(s)) for the actor loss in one pass.
+        q_both = self.critic_net(
+            critic,
+            torch.cat([torch.cat([b.obs, b.act], -1), torch.cat([b.obs, pi], -1)], 1),
+            q_tape,
+        )  # [L, 2B, 1]
+        q, q_pi = q_both[:, :n], q_both[:, n:]
+        critic_loss = (q - y).pow(2).mean(dim=(1, 2))  # eq. (4)
+        actor_loss = -q_pi.mean(dim=(1, 2))  # eq. (2)
+        # dL/dQ of both losses; the critic's weights learn from eq. (4) alone, and the
+        # actor gets only the action-gradient dQ/da of eq. (2).
+        dq = torch.cat([(2.0 / n) * (q - y), torch.full_like(q_pi, -1.0 / n)], 1)
+        act_cols = slice(b.obs.shape[-1], None)
+        d_pi = self.critic_net.backward(
+            critic,
+            q_tape,
+            dq,
+            critic_grad,
+            weight_rows=slice(0, n),
+            input_grad=(slice(n, None), act_cols),
+        )
+        assert d_pi is not None
+        self.actor_net.backward(actor, pi_tape, d_pi, actor_grad)
+        self._apply(live, *(g.float() for g in grads))  # Adam steps in fp32
+        return critic_loss, actor_loss
 
-    def _apply(
-        self, live: Tensor | None, actor_grad: list[Tensor], critic_grad: list[Tensor]
-    ) -> None:
+    def _layer_views(
+        self, nets: Sequence[Tensor], grads: Sequence[Tensor]
+    ) -> tuple[list[Tensor], ...]:
+        """Per-layer views of actor, critic, their targets, and the two gradient buffers."""
+        actor, critic, actor_target, critic_target = nets
+        return (
+            self.actor_net.split(actor),
+            self.critic_net.split(critic),
+            self.actor_net.split(actor_target),
+            self.critic_net.split(critic_target),
+            self.actor_net.split(grads[0]),
+            self.critic_net.split(grads[1]),
+        )
+
+    def td_target(
+        self, actor_target: Tensor | list[Tensor], critic_target: Tensor | list[Tensor], b: Batch
+    ) -> Tensor:
+        """`y = r + gamma (1 - terminated) Q'(s', pi'(s'))` `[L, B, 1]`; truncation bootstraps."""
+        next_act = self.actor_net(actor_target, b.next_obs)  # [L, B, act]
+        next_q = self.critic_net(critic_target, torch.cat([b.next_obs, next_act], -1))
+        return b.rew + self.hyper.gamma * (1.0 - b.terminated) * next_q
+
+    def _apply(self, live: Tensor | None, actor_grad: Tensor, critic_grad: Tensor) -> None:
         """Adam and the soft target update of the updated agents, in place.
 
-        `*_grad` are per-slot gradients `[L, *shape]` of the updated agents.
+        `*_grad` are gradient buffers of the updated agents, laid out like their parameters.
         """
         h = self.hyper
         in_sync = live is None and bool((self.adam_step == self.adam_step[0]).all())
         rows = list(range(self.agents)) if live is None else live.tolist()
-        self.adam_step[rows] += 1
+        if live is None:
+            self.adam_step += 1
+        else:
+            self.adam_step[rows] += 1
         for net, params, grads, m, v, target, lr in (
             (
                 self.actor_net,
@@ -255,17 +300,15 @@ class Population:
                 h.critic_lr,
             ),
         ):
-            if in_sync:  # the common case: every agent, one step count, whole blocks
-                steps = [self.adam_step[0, 0]] * len(net.slots)
-                adam(net.split(params), grads, net.split(m), net.split(v), steps, lr)
+            if in_sync:  # the common case: every agent, one step count, the whole buffer
+                adam([params], [grads], [m], [v], [self.adam_step[0, 0]], lr)
                 target.lerp_(params, h.tau)
                 continue
             # One tensor per (agent, slot), each with its agent's own step count.
             steps = [self.adam_step[i, 0] for i in rows for _ in net.slots]
-            agent_grads = [g[j] for j in range(len(rows)) for g in grads]
             adam(
                 net.member_views(params, rows),
-                agent_grads,
+                net.member_views(grads, list(range(len(rows)))),
                 net.member_views(m, rows),
                 net.member_views(v, rows),
                 steps,
@@ -274,8 +317,3 @@ class Population:
             torch._foreach_lerp_(
                 net.member_views(target, rows), net.member_views(params, rows), h.tau
             )
-
-
-def _grad(t: Tensor) -> Tensor:
-    assert t.grad is not None
-    return t.grad

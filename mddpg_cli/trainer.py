@@ -35,7 +35,7 @@ from mddpg_cli.config import TrainConfig
 from mddpg_cli.envs import EnvInfo, make_env
 from mddpg_cli.errors import DivergedError, MddpgError
 from mddpg_cli.noise import OUNoise, adapt_sigma, distance, perturb
-from mddpg_cli.population import Hyper, Population
+from mddpg_cli.population import PRECISIONS, Hyper, Population
 from mddpg_cli.records import (
     POLICY_FORMAT,
     EpisodeRecord,
@@ -141,6 +141,7 @@ class Trainer:
             hyper=Hyper(c.gamma, c.tau, c.actor_lr, c.critic_lr),
             generator=torch.Generator().manual_seed(init_seed),
             device=self.device,
+            precision=PRECISIONS[c.precision],
         )
         self.buffer = ReplayBuffer(
             min(c.buffer_size, c.steps), self.info.obs_dim, self.info.act_dim, self.device

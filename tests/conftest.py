@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -140,3 +141,12 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     from tests.postgres import new_database
 
     return new_database(request.getfixturevalue("postgres_url"), f"t{next(_databases)}")
+
+
+@pytest.fixture(params=[1, 2], ids=["1 thread", "2 threads"])
+def threads(request: pytest.FixtureRequest) -> Iterator[int]:
+    """Both GEMM strategies: with 2 threads, 3 members of 64+ wide layers go one GEMM each."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(request.param)
+    yield request.param
+    torch.set_num_threads(before)

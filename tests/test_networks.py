@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
-import torch
+import copy
 
-from mddpg_cli.networks import StackedMLP
-from tests.reference import mlp_from_stack
+import pytest
+import torch
+from torch import Tensor, nn
+
+from mddpg_cli.networks import StackedMLP, Tape
+from tests.reference import flat_from_mlp, mlp_from_stack
 
 
 def _actor() -> StackedMLP:
@@ -66,3 +70,46 @@ def test_selecting_repeating_and_rows_round_trip() -> None:
     assert torch.equal(stack.rows(stack.repeat(stack.select(params, [1]), 3)), rows[[1, 1, 1]])
     stack.broadcast(params, 2)
     assert torch.equal(stack.rows(params), rows[[2, 2, 2]])
+
+
+def _gradient_row(stack: StackedMLP, module: nn.Sequential) -> Tensor:
+    """The one-member buffer holding the `.grad` of each of `module`'s parameters."""
+    grads = copy.deepcopy(module)
+    for p, g in zip(grads.parameters(), module.parameters(), strict=True):
+        assert g.grad is not None
+        p.data = g.grad
+    return flat_from_mlp(stack, grads)
+
+
+@pytest.mark.parametrize("layer_norm", [True, False], ids=["LayerNorm", "plain"])
+def test_backward_equals_autograd_through_nn_linear_layers(threads: int, layer_norm: bool) -> None:
+    """Weight gradients from the first rows only, input gradient of the other rows."""
+    stack = StackedMLP([5, 64, 64, 3], layer_norm=layer_norm, tanh_output=True, final_init=0.5)
+    params = stack.init(3, torch.Generator().manual_seed(0))
+    params += 0.1 * torch.randn_like(params)  # LayerNorm gains away from 1
+    x, upstream = torch.randn(3, 128, 5), torch.randn(3, 128, 3)
+    tape = Tape()
+    out = stack(params, x, tape)
+    grads = torch.empty_like(params)
+    dx = stack.backward(
+        params,
+        tape,
+        upstream,
+        stack.split(grads),
+        weight_rows=slice(0, 64),
+        input_grad=(slice(64, None), slice(2, None)),
+    )
+    assert dx is not None
+    rows = stack.rows(params)
+    for e in range(3):
+        module = mlp_from_stack(stack, rows[e])
+        xe = x[e].clone().requires_grad_(True)
+        ye = module(xe)
+        torch.testing.assert_close(out[e], ye, rtol=1e-5, atol=1e-6)
+        (ye[:64] * upstream[e, :64]).sum().backward(
+            inputs=list(module.parameters()), retain_graph=True
+        )
+        (ye[64:] * upstream[e, 64:]).sum().backward(inputs=[xe])
+        assert xe.grad is not None
+        torch.testing.assert_close(stack.rows(grads)[e], _gradient_row(stack, module))
+        torch.testing.assert_close(dx[e], xe.grad[64:, 2:])

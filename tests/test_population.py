@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from mddpg_cli.buffer import Batch
@@ -12,28 +13,31 @@ OBS, ACT, B = 4, 2, 16
 HYPER = Hyper(gamma=0.99, tau=0.05, actor_lr=1e-3, critic_lr=2e-3)
 
 
-def _population(agents: int, seed: int = 0) -> Population:
+def _population(
+    agents: int, seed: int = 0, hidden: int = 16, precision: torch.dtype = torch.float32
+) -> Population:
     return Population(
         OBS,
         ACT,
         agents,
-        hidden=16,
+        hidden=hidden,
         critic_layer_norm=False,
         final_init=3e-3,
         hyper=HYPER,
         generator=torch.Generator().manual_seed(seed),
         device=torch.device("cpu"),
+        precision=precision,
     )
 
 
-def _batch(agents: int, seed: int, terminated_rate: float = 0.3) -> Batch:
+def _batch(agents: int, seed: int, terminated_rate: float = 0.3, size: int = B) -> Batch:
     g = torch.Generator().manual_seed(seed)
     return Batch(
-        obs=torch.randn(agents, B, OBS, generator=g),
-        act=torch.rand(agents, B, ACT, generator=g) * 2 - 1,
-        rew=torch.randn(agents, B, 1, generator=g),
-        next_obs=torch.randn(agents, B, OBS, generator=g),
-        terminated=(torch.rand(agents, B, 1, generator=g) < terminated_rate).float(),
+        obs=torch.randn(agents, size, OBS, generator=g),
+        act=torch.rand(agents, size, ACT, generator=g) * 2 - 1,
+        rew=torch.randn(agents, size, 1, generator=g),
+        next_obs=torch.randn(agents, size, OBS, generator=g),
+        terminated=(torch.rand(agents, size, 1, generator=g) < terminated_rate).float(),
     )
 
 
@@ -43,7 +47,8 @@ def _row(batch: Batch, e: int) -> Batch:
 
 def _copy_agents(source: Population) -> list[Population]:
     """One single-agent population per agent of `source`, each a copy of that agent."""
-    alone = [_population(1) for _ in range(source.agents)]
+    hidden = source.actor_net.sizes[1]
+    alone = [_population(1, hidden=hidden) for _ in range(source.agents)]
     for e, single in enumerate(alone):
         single.set_agent(0, source.agent(e))
     return alone
@@ -78,12 +83,14 @@ def test_one_agent_update_equals_textbook_ddpg_with_torch_adam() -> None:
         torch.testing.assert_close(mine, flat_from_mlp(stack, theirs), rtol=1e-5, atol=1e-6)
 
 
-def test_three_batched_agents_equal_three_independent_agents() -> None:
-    together = _population(3)
+@pytest.mark.parametrize("width", [16, 64], ids=["narrow", "wide"])
+def test_three_batched_agents_equal_three_independent_agents(threads: int, width: int) -> None:
+    """Wide layers on 2 threads run one GEMM per agent; all else runs batched GEMMs."""
+    together = _population(3, hidden=width)
     together.actor.add_(0.01 * torch.randn_like(together.actor))  # make the agents differ
     alone = _copy_agents(together)
     for step in range(4):
-        batch = _batch(3, step)
+        batch = _batch(3, step, size=width)
         together.update(batch)
         for e, single in enumerate(alone):
             single.update(_row(batch, e))
@@ -176,3 +183,18 @@ def test_agents_with_different_step_counts_update_like_independent_agents() -> N
         single.update(_row(batch, e))
         _assert_same_agent(together, e, single, 0)
     assert together.adam_step.flatten().tolist() == [1.0, 2.0, 1.0]
+
+
+def test_bf16_updates_follow_fp32_updates_and_keep_fp32_weights_and_adam_state() -> None:
+    full, low = _population(3, hidden=64), _population(3, hidden=64, precision=torch.bfloat16)
+    before = {name: getattr(full, name).clone() for name in ("actor", "critic")}
+    for step in range(5):
+        batch = _batch(3, step, size=64)
+        full_losses, low_losses = full.update(batch), low.update(batch)
+        for f, lo in zip(full_losses, low_losses, strict=True):
+            torch.testing.assert_close(lo, f, rtol=0.05, atol=1e-3)
+    for name in AGENT_TENSORS:
+        assert getattr(low, name).dtype == torch.float32, name
+    for name, start in before.items():
+        moved_full, moved_low = getattr(full, name) - start, getattr(low, name) - start
+        assert float(torch.nn.functional.cosine_similarity(moved_full, moved_low, dim=0)) > 0.99

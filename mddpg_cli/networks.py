@@ -316,8 +316,9 @@ def linear_input_grad(grad: Tensor, weight: Tensor) -> Tensor:
 
 
 def _per_member(x: Tensor, weight: Tensor) -> bool:
-    """Whether to run one GEMM per member: when the E members of `x` `[E, B, in]` would
-    leave threads idle as one batch (3 over 2 threads) and each member's product is big
-    enough to use them all."""
+    """Whether to run one GEMM per member: in fp32, when the E members of `x` `[E, B, in]`
+    would leave threads idle as one batch (torch's fp32 batched GEMM splits the batch
+    over the threads: 3 over 2) and each member's product is big enough to use them all.
+    bf16 batched GEMMs (oneDNN) split within products and run best as one batch."""
     uneven = x.shape[0] % torch.get_num_threads() != 0
-    return uneven and min(x.shape[1], *weight.shape[1:]) >= 64
+    return x.dtype == torch.float32 and uneven and min(x.shape[1], *weight.shape[1:]) >= 64

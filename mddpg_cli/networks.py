@@ -238,18 +238,20 @@ class StackedMLP:
                     )[0]
             linear_weight_grad(x[:, weight_rows], grad[:, weight_rows], out[layer.weight])
             torch.sum(grad[:, weight_rows], 1, keepdim=True, out=out[layer.bias])
-            if i > 0:
-                grad = linear_input_grad(grad, weight)
+            if i > 0:  # in the precision of the layer below
+                below = tape.hidden[i - 1].dtype
+                grad = linear_input_grad(grad.to(below), weight.to(below))
             elif input_grad is not None:
                 rows, cols = input_grad
                 return linear_input_grad(grad[:, rows], weight[:, cols])
         return None
 
-    def lowered(self, views: list[Tensor], dtype: torch.dtype) -> list[Tensor]:
-        """A `split` with the hidden layers' parameters cast to `dtype`; the output
-        layer keeps its precision, so Q-values and TD errors stay exact to fp32."""
+    def lowered(self, params: Tensor, views: list[Tensor], dtype: torch.dtype) -> list[Tensor]:
+        """`split(params)` with the hidden layers' parameters cast to `dtype`; the output
+        layer keeps `views`' (`params`') precision, so Q-values and TD errors stay fp32."""
         output = {self.layers[-1].weight, self.layers[-1].bias}
-        return [v if s in output else v.to(dtype) for v, s in zip(views, self.slots, strict=True)]
+        low = self.split(params.to(dtype))
+        return [v if s in output else c for v, c, s in zip(views, low, self.slots, strict=True)]
 
     def _parts(self, params: Tensor | list[Tensor]) -> dict[Slot, Tensor]:
         views = params if isinstance(params, list) else self.split(params)

@@ -30,6 +30,13 @@ from mddpg_cli.networks import StackedMLP, Tape
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
 ADAM_BETAS = (0.9, 0.999)
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether bf16 matrix products run on dedicated units (CUDA, AVX512-BF16 or AMX CPUs)."""
+    return device.type == "cuda" or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
 ADAM_EPS = 1e-8
 
 # The per-agent tensors that make up an agent; `select`/`broadcast` move all of them.
@@ -135,6 +142,7 @@ class Population:
         # made once: the buffers are only ever changed in place.
         self.actor_grad = torch.zeros_like(self.actor, dtype=precision)
         self.critic_grad = torch.zeros_like(self.critic, dtype=precision)
+        self._net_of_each = (self.actor_net, self.critic_net) * 2  # actor, critic, targets
         self._all_agents = self._layer_views(
             (self.actor, self.critic, self.actor_target, self.critic_target),
             (self.actor_grad, self.critic_grad),
@@ -195,27 +203,26 @@ class Population:
         every tensor bit for bit: the live agents' networks are gathered for the
         forward pass and their rows updated in place.
         """
+        nets = [self.actor, self.critic, self.actor_target, self.critic_target]
         if live is None:
             grads = (self.actor_grad, self.critic_grad)
             views = self._all_agents
         else:  # L-member copies
-            nets = (self.actor, self.critic, self.actor_target, self.critic_target)
-            copies = [
-                net.select(t, live)
-                for net, t in zip((self.actor_net, self.critic_net) * 2, nets, strict=True)
-            ]
+            nets = [net.select(t, live) for net, t in zip(self._net_of_each, nets, strict=True)]
             grads = (
-                torch.empty_like(copies[0], dtype=self.precision),
-                torch.empty_like(copies[1], dtype=self.precision),
+                torch.empty_like(nets[0], dtype=self.precision),
+                torch.empty_like(nets[1], dtype=self.precision),
             )
-            views = self._layer_views(copies, grads)
-        actor, critic, actor_target, critic_target, actor_grad, critic_grad = views
+            views = self._layer_views(nets, grads)
         if self.precision != torch.float32:
-            low = self.precision
-            actor, actor_target = (self.actor_net.lowered(v, low) for v in (actor, actor_target))
-            critic, critic_target = (
-                self.critic_net.lowered(v, low) for v in (critic, critic_target)
+            views = (
+                tuple(
+                    net.lowered(flat, v, self.precision)
+                    for net, flat, v in zip(self._net_of_each, nets, views[:4], strict=True)
+                )
+                + views[4:]
             )
+        actor, critic, actor_target, critic_target, actor_grad, critic_grad = views
         b, n = batch, batch.obs.shape[1]
         y = self.td_target(actor_target, critic_target, b)  # [L, B, 1]
         pi_tape, q_tape = Tape(), Tape()

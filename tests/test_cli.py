@@ -107,6 +107,23 @@ def test_multi_trains_on_a_mujoco_env(tmp_path: Path) -> None:
     assert rows(db, "select count(*) from evaluations") == [(1,)]  # the final one
 
 
+def test_bf16_precision_trains_and_is_stored_with_the_run(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    result = runner.invoke(
+        app,
+        [
+            *("train", "--db", str(db), *TINY_ARGS, "--algo", "multi"),
+            *("--env", "InvertedPendulum-v5", "--steps", "900", "--eval-every", "0"),
+            *("--precision", "bf16"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "bf16 matmuls" in result.stderr
+    ((status, steps),) = rows(db, "select status, env_steps from runs")
+    assert (status, steps) == ("finished", 900)
+    assert Store(str(db)).get_run(1).config["precision"] == "bf16"
+
+
 def test_config_file_sets_values_and_cli_overrides_them(tmp_path: Path) -> None:
     exp = tmp_path / "exp.toml"
     exp.write_text(
@@ -169,6 +186,7 @@ BAD_TRAIN = [
     (["--env", ""], "--env is empty"),
     (["--sigma-min", "0.5", "--sigma-max", "0.1"], "--sigma-min is above --sigma-max"),
     (["--distance-states", "both"], "--distance-states must be one of"),
+    (["--precision", "fp16"], "--precision must be one of"),
     (["--resume", "1", "--steps", "10"], "drop --steps"),
     (["--resume", "99999999999999999999"], "no run with id"),
     (["--resume", "1"], "already finished"),

@@ -64,7 +64,7 @@ CLI = [
     "--env",
     "Pendulum-v1",
     "--steps",
-    "3000",
+    "4800",  # 8 episodes: a stop after at most 3 episodes and 0.5 s comes before the end
     *TINY_CLI,
     "--eval-every",
     "600",

@@ -150,11 +150,18 @@ def run_train(
     current: list[int] = []
 
     def started(run_id: int, trainer: Any) -> None:
+        from mddpg_cli.population import native_bf16
+
         current.append(run_id)
         verb = f"resuming at env step {trainer.env_steps}" if resume else "training"
+        device = str(trainer.device)
+        if config.precision == "bf16":
+            device += ", bf16 matmuls"
+            if not native_bf16(trainer.device):
+                device += " (this CPU has no bf16 units: expect them slower than fp32)"
         err.print(
             f"run {run_id}: {verb}, {config.algo} on {config.env}, {config.agents} agent(s), "
-            f"{config.steps} env steps, seed {config.seed}, {trainer.device} -> {db} "
+            f"{config.steps} env steps, seed {config.seed}, {device} -> {db} "
             "(Ctrl-C stops at the episode's end and saves a checkpoint)"
         )
         bar.start()

@@ -318,9 +318,14 @@ def linear_input_grad(grad: Tensor, weight: Tensor) -> Tensor:
 
 
 def _per_member(x: Tensor, weight: Tensor) -> bool:
-    """Whether to run one GEMM per member: in fp32, when the E members of `x` `[E, B, in]`
-    would leave threads idle as one batch (torch's fp32 batched GEMM splits the batch
-    over the threads: 3 over 2) and each member's product is big enough to use them all.
-    bf16 batched GEMMs (oneDNN) split within products and run best as one batch."""
+    """Whether to run one GEMM per member of `x` `[E, B, in]`.
+
+    Only in fp32 on the CPU, where torch's batched GEMM splits the batch over the
+    threads (3 members over 2 threads leave one idle half the time), and only where
+    each member's product is big enough to use every thread. bf16 batched GEMMs
+    (oneDNN) split within products and run best as one batch; so does CUDA.
+    """
+    if x.device.type != "cpu" or x.dtype != torch.float32:
+        return False
     uneven = x.shape[0] % torch.get_num_threads() != 0
-    return x.dtype == torch.float32 and uneven and min(x.shape[1], *weight.shape[1:]) >= 64
+    return uneven and min(x.shape[1], *weight.shape[1:]) >= 64

@@ -34,6 +34,7 @@ from mddpg_cli.buffer import ReplayBuffer
 from mddpg_cli.config import TrainConfig
 from mddpg_cli.envs import EnvInfo, make_env
 from mddpg_cli.errors import DivergedError, MddpgError
+from mddpg_cli.memory import keep_freed_memory
 from mddpg_cli.noise import OUNoise, adapt_sigma, distance, perturb
 from mddpg_cli.population import PRECISIONS, Hyper, Population
 from mddpg_cli.records import (
@@ -122,6 +123,7 @@ class Trainer:
         self.device = resolve_device(c.device)
         if c.threads:
             torch.set_num_threads(c.threads)
+        keep_freed_memory()  # no page faults on every update's fresh tensors
         init_seed, torch_seed, numpy_seed, self.env_seed, self.eval_seed = _seeds(c.seed, 5)
         self.agents = c.agents
         self.envs = []

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import resource
+
 import pytest
 import torch
 
 from mddpg_cli.buffer import Batch
+from mddpg_cli.memory import keep_freed_memory
 from mddpg_cli.population import AGENT_TENSORS, Hyper, Population
 from tests.reference import ReferenceDDPG, flat_from_mlp, mlp_from_stack
 
@@ -198,3 +201,16 @@ def test_bf16_updates_follow_fp32_updates_and_keep_fp32_weights_and_adam_state()
     for name, start in before.items():
         moved_full, moved_low = getattr(full, name) - start, getattr(low, name) - start
         assert float(torch.nn.functional.cosine_similarity(moved_full, moved_low, dim=0)) > 0.99
+
+
+def test_updates_reuse_freed_memory_instead_of_faulting_in_fresh_pages() -> None:
+    if not keep_freed_memory():
+        pytest.skip("not glibc")
+    pop, batch = _population(3, hidden=256), _batch(3, 0, size=256)  # MB-sized activations
+    for _ in range(5):
+        pop.update(batch)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):
+        pop.update(batch)
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+    assert faults < 20 * 100  # glibc's defaults: about 400 page faults per update

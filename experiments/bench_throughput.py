@@ -4,8 +4,11 @@ and against the machine's own matmul rate, all measured in this one run.
 Identical settings everywhere: actor and critic 256-256, batch 256, one gradient update
 per collected transition per agent, learning starts after 1,000 steps, CPU. mddpg runs
 in float32 and, reported separately, with `--precision bf16`; SB3 runs in float32.
-Every measurement is a window of timed env steps after a warm-up; the configurations
-are interleaved over the repeats so machine noise hits them alike. mddpg runs through
+Every measurement runs in a fresh process and times a window of env steps after a
+warm-up; the configurations are interleaved over the repeats so machine noise hits them
+alike. `sb3` is SB3 as users run it, the yardstick of the ratios; `sb3-mallopt` is SB3
+with the malloc settings mddpg makes for itself (`mddpg_cli/memory.py`), to show what
+that part of mddpg's speed would give SB3. mddpg runs through
 `runner.execute`, the code path of `mddpg train`, database logging included.
 
 Prints one table (env steps/s, median and spread, ratio to SB3, fraction of the matmul
@@ -32,6 +35,8 @@ import torch
 HIDDEN, BATCH, LEARNING_STARTS = 256, 256, 1000
 ENVS = {"Pendulum-v1": (3, 1), "HalfCheetah-v5": (17, 6)}  # obs, act dims
 METHODS = ("ddpg", "ddpg-param", "multi")
+# SB3 as users run it, and SB3 with the malloc settings mddpg makes (`mddpg_cli.memory`).
+YARDSTICKS = ("sb3", "sb3-mallopt")
 
 
 # --------------------------------------------------------------------- the limit
@@ -159,6 +164,29 @@ def measure_sb3(env_id: str, threads: int, warmup: int, timed: int) -> dict[str,
     return {"steps_per_s": (s1 - s0) / (t1 - t0)}
 
 
+# --------------------------------------------------------------------- one measurement
+def measure(env: str, threads: int, name: str, precision: str, warmup: int, timed: int) -> Any:
+    if name == "sb3-mallopt":
+        from mddpg_cli.memory import keep_freed_memory
+
+        keep_freed_memory()
+    if name.startswith("sb3"):
+        return measure_sb3(env, threads, warmup, timed)
+    return measure_mddpg(name, env, threads, precision, warmup, timed)
+
+
+def measure_in_child(job: list[Any]) -> dict[str, Any]:
+    """`measure` in a fresh process: nothing (threads, allocator state) carries over."""
+    out = subprocess.run(
+        [sys.executable, __file__, "--one", json.dumps(job)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    return result
+
+
 # --------------------------------------------------------------------- memory
 MEMORY_PROBE = """
 import resource, sys, time, torch
@@ -211,11 +239,15 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--timed", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--methods", default=",".join([*METHODS, "sb3"]))
+    parser.add_argument("--methods", default=",".join([*METHODS, *YARDSTICKS]))
+    parser.add_argument("--one", help=argparse.SUPPRESS)  # a child: one measurement
     parser.add_argument("--precisions", default="fp32,bf16")
     parser.add_argument("--skip-memory", action="store_true")
     parser.add_argument("--out", default="bench_throughput.json")
     args = parser.parse_args()
+    if args.one:
+        print(json.dumps(measure(*json.loads(args.one))))
+        return 0
     envs = args.envs.split(",")
     threads = [int(t) for t in args.threads.split(",")]
     precisions = args.precisions.split(",")
@@ -225,7 +257,7 @@ def main() -> int:
         for env in envs
         for t in threads
         for name in args.methods.split(",")
-        for p in (precisions if name != "sb3" else ["fp32"])
+        for p in (precisions if not name.startswith("sb3") else ["fp32"])
     ]
     results: dict[tuple[str, int, str, str], list[dict[str, Any]]] = {c: [] for c in configs}
     peaks: dict[tuple[int, str], list[float]] = {(t, p): [] for t in threads for p in precisions}
@@ -234,10 +266,7 @@ def main() -> int:
         for t, p in peaks:
             peaks[(t, p)].append(matmul_peak(t, p))
         for env, t, name, p in configs:
-            if name == "sb3":
-                r = measure_sb3(env, t, args.warmup, args.timed)
-            else:
-                r = measure_mddpg(name, env, t, p, args.warmup, args.timed)
+            r = measure_in_child([env, t, name, p, args.warmup, args.timed])
             results[(env, t, name, p)].append(r)
             print(
                 f"  repeat {repeat}: {env:15s} {t} thread(s) {name:10s} {p}: "

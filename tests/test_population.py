@@ -86,9 +86,10 @@ def test_one_agent_update_equals_textbook_ddpg_with_torch_adam() -> None:
         torch.testing.assert_close(mine, flat_from_mlp(stack, theirs), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("width", [16, 64], ids=["narrow", "wide"])
+@pytest.mark.parametrize("width", [16, 64, 256], ids=["narrow", "wide", "benchmark"])
 def test_three_batched_agents_equal_three_independent_agents(threads: int, width: int) -> None:
-    """Wide layers on 2 threads run one GEMM per agent; all else runs batched GEMMs."""
+    """Wide layers on 2 threads run one GEMM per agent; all else runs batched GEMMs.
+    "benchmark" is the throughput benchmark's 256-256 networks and batch 256."""
     together = _population(3, hidden=width)
     together.actor.add_(0.01 * torch.randn_like(together.actor))  # make the agents differ
     alone = _copy_agents(together)

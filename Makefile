@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 # server the tests start on a loopback port.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install system-deps run test lint check-learning sample bench clean
+.PHONY: install system-deps run test lint check-learning check-bf16 sample bench clean
 
 install: system-deps $(STAMP)
 
@@ -41,6 +41,9 @@ test: lint
 
 check-learning: install
 	$(BIN)/python experiments/check_learning.py
+
+check-bf16: install
+	$(BIN)/python experiments/check_bf16.py
 
 sample: install
 	$(BIN)/python experiments/make_sample.py

@@ -34,9 +34,6 @@ import torch
 
 HIDDEN, BATCH, LEARNING_STARTS = 256, 256, 1000
 ENVS = {"Pendulum-v1": (3, 1), "HalfCheetah-v5": (17, 6)}  # obs, act dims
-METHODS = ("ddpg", "ddpg-param", "multi")
-# SB3 as users run it, and SB3 with the malloc settings mddpg makes (`mddpg_cli.memory`).
-YARDSTICKS = ("sb3", "sb3-mallopt")
 
 
 # --------------------------------------------------------------------- the limit
@@ -237,9 +234,11 @@ def main() -> int:
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--threads", default="1,2")
     parser.add_argument("--warmup", type=int, default=300)
-    parser.add_argument("--timed", type=int, default=2000)
+    parser.add_argument("--timed", type=int, default=1500)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--methods", default=",".join([*METHODS, *YARDSTICKS]))
+    # sb3: SB3 as users run it; sb3-mallopt: with mddpg's malloc settings. SB3 comes right
+    # after the two methods with targets, so their paired ratios are close in time.
+    parser.add_argument("--methods", default="ddpg,multi,sb3,ddpg-param,sb3-mallopt")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # a child: one measurement
     parser.add_argument("--precisions", default="fp32,bf16")
     parser.add_argument("--skip-memory", action="store_true")
@@ -279,8 +278,9 @@ def main() -> int:
     rows = []
     for env, t, name, p in configs:
         rates = [r["steps_per_s"] for r in results[(env, t, name, p)]]
-        yardstick = results.get((env, t, "sb3", "fp32"))
-        sb3 = statistics.median(r["steps_per_s"] for r in yardstick) if yardstick else float("nan")
+        # Each repeat's rate over SB3's in the same repeat, measured minutes apart at most.
+        yardstick = [r["steps_per_s"] for r in results.get((env, t, "sb3", "fp32"), [])]
+        ratios = [a / b for a, b in zip(rates, yardstick, strict=True)] if yardstick else [0.0]
         peak = statistics.median(peaks[(t, p)])
         obs, act = ENVS[env]
         achieved = statistics.median(rates) * update_flops(obs, act) / 1e9
@@ -292,7 +292,10 @@ def main() -> int:
             "steps_per_s": statistics.median(rates),
             "min": min(rates),
             "max": max(rates),
-            "vs_sb3": statistics.median(rates) / sb3,
+            "rates": rates,
+            "vs_sb3": statistics.median(ratios),
+            "vs_sb3_min": min(ratios),
+            "vs_sb3_max": max(ratios),
             "gflops": achieved,
             "peak_gflops": peak,
             "fraction_of_peak": achieved / peak,
@@ -315,7 +318,8 @@ def main() -> int:
         f"{update_flops(3, 1) / 1e9:.3f} GFLOP (Pendulum)\n"
     )
     print(
-        "| env | threads | method | precision | env steps/s (median, min-max) | vs SB3 | "
+        "| env | threads | method | precision | env steps/s (median, min-max) | "
+        "vs SB3 (median of paired ratios, min-max) | "
         "GFLOP/s | matmul peak | fraction of peak |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
@@ -325,7 +329,8 @@ def main() -> int:
         ]
         print(
             f"| {r['env']} | {r['threads']} | {r['method']} | {r['precision']} | "
-            f"{r['steps_per_s']:.0f} ({spread(rates)}) | {r['vs_sb3']:.2f}x | "
+            f"{r['steps_per_s']:.0f} ({spread(rates)}) | {r['vs_sb3']:.2f}x "
+            f"({r['vs_sb3_min']:.2f}-{r['vs_sb3_max']:.2f}) | "
             f"{r['gflops']:.0f} | {r['peak_gflops']:.0f} | {r['fraction_of_peak']:.0%} |"
         )
     print("\nwhere multi's time goes (share of the timed window):")

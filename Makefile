@@ -48,9 +48,10 @@ check-bf16: install
 sample: install
 	$(BIN)/python experiments/make_sample.py
 
+# BENCH_ARGS, e.g. "--repeats 1 --envs HalfCheetah-v5", goes to the script (--help lists all).
 bench: install
 	$(BIN)/python -m pip install --quiet -e '.[dev,ray,bench]'
-	$(BIN)/python experiments/bench_throughput.py
+	$(BIN)/python experiments/bench_throughput.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -11,6 +11,11 @@ soft target updates. Per-agent operations (select, broadcast) go slot by slot.
 
 For one member (E = 1) the layout is simply that member's parameters in order:
 that is the row stored in the database for `replay`.
+
+Training does not use autograd: a forward pass with a `Tape` keeps its activations,
+and `backward` writes the parameter gradients straight into a buffer laid out like
+the parameters (which Adam then steps whole) and returns only the input gradient
+asked for. The tests hold both against `nn.Linear` layers and autograd.
 """
 
 from __future__ import annotations

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from learning_run import train_to_final
 
 BUDGETS = {"Pendulum-v1": 20_000, "HalfCheetah-v5": 50_000}
 PRECISIONS = ("fp32", "bf16")
@@ -25,33 +26,16 @@ ALGO = "multi"
 
 def _one(job: tuple[str, str, int, str]) -> tuple[str, str, int, float, float]:
     env, precision, seed, db = job
-    from mddpg_cli.experiments import settings_for
-    from mddpg_cli.runner import execute, resolve
-    from mddpg_cli.store import Store
-
-    started = time.perf_counter()
-    config = resolve(
-        {
-            **settings_for(env, ALGO),
-            "algo": ALGO,
-            "env": env,
-            "seed": seed,
-            "steps": BUDGETS[env],
-            "eval_every": BUDGETS[env] // 5,
-            "precision": precision,
-            "threads": 1,
-        }
+    steps = BUDGETS[env]
+    run_id, final, seconds = train_to_final(
+        env, ALGO, seed, db, steps=steps, eval_every=steps // 5, precision=precision
     )
-    run_id, _ = execute(config, db)
-    run = Store(db).get_run(run_id)
-    assert run.final_return is not None
-    seconds = time.perf_counter() - started
     print(
-        f"  {env:15s} {precision} seed {seed}: {run.final_return:8.1f} "
-        f"({seconds:.0f} s, {BUDGETS[env] / seconds:.0f} env steps/s, run {run_id})",
+        f"  {env:15s} {precision} seed {seed}: {final:8.1f} "
+        f"({seconds:.0f} s, {steps / seconds:.0f} env steps/s, run {run_id})",
         flush=True,
     )
-    return env, precision, seed, run.final_return, seconds
+    return env, precision, seed, final, seconds
 
 
 def main() -> int:

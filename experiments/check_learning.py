@@ -13,6 +13,8 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
+from learning_run import train_to_final
+
 TARGETS = {"Pendulum-v1": (20_000, -200.0), "InvertedPendulum-v5": (30_000, 900.0)}
 ALGOS = ("ddpg", "ddpg-param", "multi")
 SEEDS = (0, 1)
@@ -20,30 +22,12 @@ SEEDS = (0, 1)
 
 def _one(job: tuple[str, str, int, str]) -> tuple[str, str, int, int, float]:
     algo, env, seed, db = job
-    from mddpg_cli.experiments import settings_for
-    from mddpg_cli.runner import execute, resolve
-    from mddpg_cli.store import Store
-
-    started = time.perf_counter()
-    config = resolve(
-        {
-            **settings_for(env, algo),
-            "algo": algo,
-            "env": env,
-            "seed": seed,
-            "steps": TARGETS[env][0],
-            "threads": 1,
-        }
-    )
-    run_id, _ = execute(config, db)
-    run = Store(db).get_run(run_id)
-    assert run.final_return is not None
+    run_id, final, seconds = train_to_final(env, algo, seed, db, steps=TARGETS[env][0])
     print(
-        f"  {env:22s} {algo:11s} seed {seed}: {run.final_return:8.1f} "
-        f"({time.perf_counter() - started:.0f} s, run {run_id})",
+        f"  {env:22s} {algo:11s} seed {seed}: {final:8.1f} ({seconds:.0f} s, run {run_id})",
         flush=True,
     )
-    return env, algo, seed, run_id, run.final_return
+    return env, algo, seed, run_id, final
 
 
 def main() -> int:

@@ -30,13 +30,6 @@ from mddpg_cli.networks import StackedMLP, Tape
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
 ADAM_BETAS = (0.9, 0.999)
-
-
-def native_bf16(device: torch.device) -> bool:
-    """Whether bf16 matrix products run on dedicated units (CUDA, AVX512-BF16 or AMX CPUs)."""
-    return device.type == "cuda" or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-
-
 ADAM_EPS = 1e-8
 
 # The per-agent tensors that make up an agent; `select`/`broadcast` move all of them.
@@ -51,6 +44,11 @@ AGENT_TENSORS = (
     "critic_v",
     "adam_step",
 )
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether bf16 matrix products run on dedicated units (CUDA, AVX512-BF16 or AMX CPUs)."""
+    return device.type == "cuda" or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,29 @@
+"""One training run of a learning check (`check_learning.py`, `check_bf16.py`).
+
+Each run takes its env's experiment file (the settings `compare` uses too), the given
+overrides and one torch thread, and goes through the code path of `mddpg train`.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+
+def train_to_final(
+    env: str, algo: str, seed: int, db: str, **overrides: Any
+) -> tuple[int, float, float]:
+    """Train one run into `db`; returns its run id, final eval return and wall seconds."""
+    from mddpg_cli.experiments import settings_for
+    from mddpg_cli.runner import execute, resolve
+    from mddpg_cli.store import Store
+
+    started = time.perf_counter()
+    config = resolve(
+        {**settings_for(env, algo), "algo": algo, "env": env, "seed": seed, "threads": 1}
+        | overrides
+    )
+    run_id, _ = execute(config, db)
+    run = Store(db).get_run(run_id)
+    assert run.final_return is not None
+    return run_id, run.final_return, time.perf_counter() - started

@@ -1,13 +1,17 @@
-"""The one replay buffer all agents share: preallocated ring arrays on the device.
+"""Replay buffers: one ring per run, all rings of a pack in one preallocated storage.
 
-It stores `(s, a, r, s', terminated)` with the action actually sent, in [-1, 1].
-`sample` returns the mini-batches of all N agents from one index draw and one
-gather per field: `[N, batch, ...]`.
+Each run has its own ring of `(s, a, r, s', terminated)` with the action actually
+sent, in [-1, 1]; a run's agents share that ring (Algorithm 1's one buffer). The
+rings of all runs trained together live side by side in one set of arrays on the
+device, so one step's transitions of every run go in with one write per field,
+and every agent's mini-batch comes out with one gather per field: `[L, batch, ...]`.
+Each run draws its mini-batch indices from its own generator, exactly as it would
+alone.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -22,56 +26,90 @@ class Batch(NamedTuple):
     terminated: Tensor  # [E, B, 1], 1.0 where the episode really ended (no bootstrap)
 
 
-class ReplayBuffer:
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
-        self.capacity = capacity
-        self.device = device
-        self.obs = torch.zeros(capacity, obs_dim, device=device)
-        self.act = torch.zeros(capacity, act_dim, device=device)
-        self.rew = torch.zeros(capacity, 1, device=device)
-        self.next_obs = torch.zeros(capacity, obs_dim, device=device)
-        self.terminated = torch.zeros(capacity, 1, device=device)
-        self.pos = 0  # next slot to write
-        self.size = 0
-        self.added = 0  # transitions ever added
+FIELDS = ("obs", "act", "rew", "next_obs", "terminated")
 
-    def __len__(self) -> int:
-        return self.size
+
+class ReplayBuffers:
+    """K ring buffers (`ring` k = run k of a pack) with capacities `capacities`."""
+
+    def __init__(
+        self, capacities: list[int], obs_dim: int, act_dim: int, device: torch.device
+    ) -> None:
+        self.device = device
+        self.capacity = np.asarray(capacities, dtype=np.int64)  # [K]
+        self.base = np.concatenate([[0], np.cumsum(self.capacity)[:-1]]).astype(np.int64)
+        total = int(self.capacity.sum())
+        self.obs = torch.zeros(total, obs_dim, device=device)
+        self.act = torch.zeros(total, act_dim, device=device)
+        self.rew = torch.zeros(total, 1, device=device)
+        self.next_obs = torch.zeros(total, obs_dim, device=device)
+        self.terminated = torch.zeros(total, 1, device=device)
+        rings = len(capacities)
+        self.pos = np.zeros(rings, dtype=np.int64)  # next slot to write, per ring
+        self.size = np.zeros(rings, dtype=np.int64)
+        self.added = np.zeros(rings, dtype=np.int64)  # transitions ever added, per ring
 
     def add(
         self,
+        rings: np.ndarray,
         obs: np.ndarray,
         act: np.ndarray,
         rew: np.ndarray,
         next_obs: np.ndarray,
         terminated: np.ndarray,
     ) -> None:
-        """Append L transitions (arrays with a leading dimension L)."""
-        n = len(rew)
-        idx = (self.pos + torch.arange(n)) % self.capacity
-        if self.device.type != "cpu":
-            idx = idx.to(self.device)
+        """Append L transitions; row i goes to ring `rings[i]` (rows grouped by ring, in order)."""
+        counts = np.bincount(rings, minlength=len(self.capacity))
+        rank = np.arange(len(rings)) - (np.cumsum(counts) - counts)[rings]  # place within ring
+        slots = self.base[rings] + (self.pos[rings] + rank) % self.capacity[rings]
+        idx = torch.from_numpy(slots).to(self.device)
         for store, values in ((self.obs, obs), (self.act, act), (self.next_obs, next_obs)):
-            store[idx] = torch.as_tensor(values, dtype=torch.float32, device=self.device)
-        self.rew[idx, 0] = torch.as_tensor(rew, dtype=torch.float32, device=self.device)
-        self.terminated[idx, 0] = torch.as_tensor(
-            terminated, dtype=torch.float32, device=self.device
-        )
-        self.pos = (self.pos + n) % self.capacity
-        self.size = min(self.size + n, self.capacity)
-        self.added += n
+            store[idx] = torch.as_tensor(values, dtype=torch.float32).to(self.device)
+        self.rew[idx, 0] = torch.as_tensor(rew, dtype=torch.float32).to(self.device)
+        self.terminated[idx, 0] = torch.as_tensor(terminated, dtype=torch.float32).to(self.device)
+        self.pos = (self.pos + counts) % self.capacity
+        self.size = np.minimum(self.size + counts, self.capacity)
+        self.added += counts
 
-    def sample(self, members: int, batch_size: int, generator: torch.Generator) -> Batch:
-        """Independent uniform mini-batches for `members` agents: `[members, batch, ...]`."""
+    def indices(
+        self, ring: int, members: int, batch_size: int, generator: torch.Generator
+    ) -> Tensor:
+        """Uniform mini-batch indices `[members, batch]` into ring `ring`, from its generator."""
         idx = torch.randint(
-            0, self.size, (members, batch_size), generator=generator, device=self.device
+            0, int(self.size[ring]), (members, batch_size), generator=generator, device=self.device
         )
-        return Batch(
-            self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.terminated[idx]
-        )
+        return idx + int(self.base[ring])
 
-    def states_since(self, added_before: int) -> Tensor:
-        """The states `s` of every transition added after `added` was `added_before`."""
-        count = min(self.added - added_before, self.capacity)
-        idx = (self.pos - count + torch.arange(count)) % self.capacity
-        return self.obs[idx.to(self.device)]  # [count, obs]
+    def gather(self, idx: Tensor) -> Batch:
+        """The transitions at `idx` `[L, batch]`: one gather per field."""
+        return Batch(*(getattr(self, name)[idx] for name in FIELDS))
+
+    def sample(self, ring: int, members: int, batch_size: int, generator: torch.Generator) -> Batch:
+        return self.gather(self.indices(ring, members, batch_size, generator))
+
+    def states_since(self, ring: int, added_before: int) -> Tensor:
+        """The states `s` of every transition ring `ring` got after it held `added_before`."""
+        count = min(int(self.added[ring]) - added_before, int(self.capacity[ring]))
+        order = (int(self.pos[ring]) - count + torch.arange(count)) % int(self.capacity[ring])
+        return self.obs[(order + int(self.base[ring])).to(self.device)]  # [count, obs]
+
+    def contents(self, ring: int) -> dict[str, Tensor]:
+        """Ring `ring`'s stored transitions, oldest slot first (CPU copies)."""
+        lo, size = int(self.base[ring]), int(self.size[ring])
+        return {name: getattr(self, name)[lo : lo + size].cpu().clone() for name in FIELDS}
+
+    def state_dict(self, ring: int) -> dict[str, Any]:
+        return {
+            **self.contents(ring),
+            "pos": int(self.pos[ring]),
+            "size": int(self.size[ring]),
+            "added": int(self.added[ring]),
+        }
+
+    def load_state_dict(self, ring: int, state: dict[str, Any]) -> None:
+        lo, size = int(self.base[ring]), state["size"]
+        if size > self.capacity[ring]:
+            raise ValueError("a checkpoint's buffer is larger than this run's ring")
+        for name in FIELDS:
+            getattr(self, name)[lo : lo + size] = state[name].to(self.device)
+        self.pos[ring], self.size[ring], self.added[ring] = state["pos"], size, state["added"]

@@ -226,6 +226,11 @@ def validate(config: TrainConfig) -> None:
             f"--agents {config.agents} applies to multi only; {config.algo} has one agent "
             "(drop --agents or use --algo multi)."
         )
+    if config.perturbed_training and config.algo != Algo.MULTI:
+        raise MddpgError(
+            f"--perturbed-training applies to multi only; {config.algo} trains its "
+            "unperturbed actor (drop --perturbed-training or use --algo multi)."
+        )
     if not config.env.strip():
         raise MddpgError("--env is empty; give a Gymnasium env id such as Pendulum-v1.")
     if config.alpha <= 1.0:

@@ -135,12 +135,19 @@ class StackedMLP:
             [s.view(params, 1).expand(members, *s.shape).reshape(-1) for s in self.slots]
         )
 
-    def broadcast(self, params: Tensor, member: int) -> None:
-        """Copy member `member` over every member, in place."""
+    def broadcast(self, params: Tensor, member: int, targets: range | None = None) -> None:
+        """Copy member `member` over the members `targets` (default: all), in place."""
         members = self.members(params)
+        span = slice(None) if targets is None else slice(targets.start, targets.stop)
         for s in self.slots:
-            block = s.view(params, members)
-            block.copy_(block[member].clone().expand_as(block))
+            block = s.view(params, members)[span]
+            block.copy_(s.view(params, members)[member].clone().expand_as(block))
+
+    def assign(self, params: Tensor, first: int, values: Tensor) -> None:
+        """Overwrite members `first, first + 1, ...` with the members of buffer `values`."""
+        members, count = self.members(params), self.members(values)
+        for s in self.slots:
+            s.view(params, members)[first : first + count].copy_(s.view(values, count))
 
     def rows(self, params: Tensor) -> Tensor:
         """`[E, P]`: member e's parameters in order (its one-member layout) in row e."""
@@ -264,7 +271,8 @@ class StackedMLP:
 
 
 LN_EPS = 1e-5  # F.layer_norm's default
-SKINNY = 8  # output widths up to this are computed as transposed products
+SKINNY = 8  # output widths up to this are computed as transposed products,
+SKINNY_ROWS = 64  # for batches of at least this many rows (a few rows: plain products)
 
 
 @dataclass
@@ -282,15 +290,20 @@ class Tape:
 def linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     """`x @ weight + bias` for every member: `[E, B, in] @ [E, in, out] + [E, 1, out]`.
 
-    A skinny output (the critic's Q, the actor's action) is computed as its transpose
-    `weight^T x^T`, which the GEMM kernels run several times faster; the result is a
-    transposed view. Members that would split unevenly over the threads (E = 3 on 2)
-    go one `addmm` each, every one using all threads.
+    A skinny output (the critic's Q, the actor's action) of a large batch is computed
+    as its transpose `weight^T x^T`, which the GEMM kernels run several times faster;
+    the result is a transposed view. A few rows (acting) go through plain products, and
+    a single output as dot products, whose results do not depend on the number of
+    members E: an agent acts alike alone and in a pack of any size. Members that would
+    split unevenly over the threads (E = 3 on 2) go one `addmm` each, every one using
+    all threads.
     """
-    if weight.shape[-1] <= SKINNY:
+    if weight.shape[-1] <= SKINNY and x.shape[1] >= SKINNY_ROWS:
         return torch.baddbmm(
             bias.transpose(1, 2), weight.transpose(1, 2), x.transpose(1, 2)
         ).transpose(1, 2)
+    if weight.shape[-1] == 1:  # a dot product per row; GEMM kernels for it vary with E
+        return (x * weight.transpose(1, 2)).sum(-1, keepdim=True) + bias
     if _per_member(x, weight):
         out = x.new_empty(x.shape[0], x.shape[1], weight.shape[-1])
         for e in range(x.shape[0]):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -18,7 +19,11 @@ from mddpg_cli.networks import StackedMLP
 
 
 class OUNoise:
-    """One Ornstein-Uhlenbeck process per agent: `[E, act_dim]`, reset each episode."""
+    """One Ornstein-Uhlenbeck process per agent: `[N, act_dim]`, reset each episode.
+
+    It lives on the host beside the envs, with its own numpy generator: the actions
+    go to the envs there anyway, and a run's noise stays its own inside a pack.
+    """
 
     def __init__(
         self,
@@ -28,21 +33,20 @@ class OUNoise:
         theta: float,
         sigma: float,
         dt: float,
-        generator: torch.Generator,
-        device: torch.device,
+        rng: np.random.Generator,
     ) -> None:
         self.theta = theta
         self.scale = sigma * math.sqrt(dt)
         self.dt = dt
-        self.generator = generator
-        self.state = torch.zeros(agents, act_dim, device=device)
+        self.rng = rng
+        self.state = np.zeros((agents, act_dim), dtype=np.float32)
 
     def reset(self) -> None:
-        self.state.zero_()
+        self.state[:] = 0.0
 
-    def sample(self) -> Tensor:
-        """Advance every agent's process one step and return it `[E, act_dim]`."""
-        shock = torch.randn(self.state.shape, generator=self.generator, device=self.state.device)
+    def sample(self) -> np.ndarray:
+        """Advance every agent's process one step and return it `[N, act_dim]`."""
+        shock = self.rng.standard_normal(self.state.shape, dtype=np.float32)
         self.state += -self.theta * self.state * self.dt + self.scale * shock
         return self.state
 

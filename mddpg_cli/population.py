@@ -31,6 +31,7 @@ from mddpg_cli.networks import StackedMLP, Tape
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
+ACT_ROWS = 8  # see `Population.act`
 
 # The per-agent tensors that make up an agent; `select`/`broadcast` move all of them.
 AGENT_TENSORS = (
@@ -105,7 +106,7 @@ class Population:
         critic_layer_norm: bool,
         final_init: float,
         hyper: Hyper,
-        generator: torch.Generator,
+        generator: torch.Generator | None,
         device: torch.device,
         precision: torch.dtype = torch.float32,
     ) -> None:
@@ -124,13 +125,10 @@ class Population:
             tanh_output=False,
             final_init=final_init,
         )
-        # Algorithm 1 line 1: one distributor, copied to every running agent.
-        actor = self.actor_net.repeat(self.actor_net.init(1, generator), agents).to(device)
-        critic = self.critic_net.repeat(self.critic_net.init(1, generator), agents).to(device)
-        self.actor = actor.clone()
-        self.actor_target = actor.clone()
-        self.critic = critic.clone()
-        self.critic_target = critic.clone()
+        self.actor = torch.zeros(agents * self.actor_net.size, device=device)
+        self.actor_target = torch.zeros_like(self.actor)
+        self.critic = torch.zeros(agents * self.critic_net.size, device=device)
+        self.critic_target = torch.zeros_like(self.critic)
         self.actor_m = torch.zeros_like(self.actor)
         self.actor_v = torch.zeros_like(self.actor)
         self.critic_m = torch.zeros_like(self.critic)
@@ -140,11 +138,49 @@ class Population:
         # made once: the buffers are only ever changed in place.
         self.actor_grad = torch.zeros_like(self.actor, dtype=precision)
         self.critic_grad = torch.zeros_like(self.critic, dtype=precision)
+        # Adam steps in fp32: bf16 gradients are copied here first.
+        self.actor_grad32 = self.actor_grad if precision == torch.float32 else self.actor.clone()
+        self.critic_grad32 = self.critic_grad if precision == torch.float32 else self.critic.clone()
+        # Adam and the target update step each agent's slots as tensors of their own,
+        # so an agent's arithmetic never depends on where it sits in the population
+        # (a kernel treats the ends of a long buffer differently from its middle): an
+        # agent steps bit for bit alike alone, in any pack, and when resumed elsewhere.
+        self._member_views = {
+            name: [net.member_views(getattr(self, name), [e]) for e in range(agents)]
+            for name, net in (
+                ("actor", self.actor_net),
+                ("actor_target", self.actor_net),
+                ("actor_m", self.actor_net),
+                ("actor_v", self.actor_net),
+                ("actor_grad32", self.actor_net),
+                ("critic", self.critic_net),
+                ("critic_target", self.critic_net),
+                ("critic_m", self.critic_net),
+                ("critic_v", self.critic_net),
+                ("critic_grad32", self.critic_net),
+            )
+        }
+        self._step_views = [self.adam_step[e, 0] for e in range(agents)]
         self._net_of_each = (self.actor_net, self.critic_net) * 2  # actor, critic, targets
         self._all_agents = self._layer_views(
             (self.actor, self.critic, self.actor_target, self.critic_target),
             (self.actor_grad, self.critic_grad),
         )
+        if generator is not None:
+            self.init_members(range(agents), generator)
+
+    def init_members(self, members: range, generator: torch.Generator) -> None:
+        """Algorithm 1 line 1: one fresh distributor (actor, critic, targets equal to
+        them, no Adam history) drawn from `generator`, copied to each of `members`."""
+        actor, critic = self.actor_net.init(1, generator), self.critic_net.init(1, generator)
+        fresh = {"actor": actor, "actor_target": actor, "critic": critic, "critic_target": critic}
+        for name, t in self.tensors().items():
+            net = self.net_of(name)
+            if net is None:  # the Adam step counts
+                t[members.start : members.stop] = 0
+                continue
+            one = fresh.get(name, torch.zeros(net.size))  # Adam moments start at zero
+            net.assign(t, members.start, net.repeat(one, len(members)))
 
     def tensors(self) -> dict[str, Tensor]:
         return {name: getattr(self, name) for name in AGENT_TENSORS}
@@ -179,33 +215,46 @@ class Population:
                 ):
                     view.copy_(value)
 
-    def broadcast(self, agent: int) -> None:
-        """Copy agent `agent` (actor, critic, both targets, Adam state) to every agent."""
+    def broadcast(self, agent: int, targets: range | None = None) -> None:
+        """Copy agent `agent` (actor, critic, both targets, Adam state) to the agents
+        `targets` (default: every agent)."""
+        span = slice(None) if targets is None else slice(targets.start, targets.stop)
         for name, t in self.tensors().items():
             net = self.net_of(name)
             if net is None:
-                t.copy_(t[agent].clone().expand_as(t))
+                t[span] = t[agent].clone()
             else:
-                net.broadcast(t, agent)
+                net.broadcast(t, agent, targets)
 
     def act(self, params: Tensor, obs: Tensor) -> Tensor:
-        """Deterministic actions `[E, act]` of the actor buffer `params` on obs `[E, obs]`."""
+        """Deterministic actions `[E, act]` of the actor buffer `params` on obs `[E, obs]`.
+
+        The one observation per member goes in as a block of ACT_ROWS rows: products of
+        a single row are computed by kernels that the GEMM library picks by the number
+        of members, so an agent's actions would depend on the size of its pack.
+        """
+        rows = obs.unsqueeze(1).expand(-1, ACT_ROWS, -1)  # [E, ACT_ROWS, obs]
         with torch.no_grad():
-            return self.actor_net(params, obs.unsqueeze(1)).squeeze(1)
+            return self.actor_net(params, rows)[:, 0]
 
     def update(self, batch: Batch, live: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """One DDPG step for the agents in `live` (all when None) on their own batches.
 
-        batch holds one mini-batch per live agent `[L, B, ...]`. Returns the critic
-        and actor losses `[L]` (detached, no host sync). Agents outside `live` keep
-        every tensor bit for bit: the live agents' networks are gathered for the
-        forward pass and their rows updated in place.
+        `batch` holds one mini-batch per agent of the population `[E, B, ...]`, or one
+        per live agent `[L, B, ...]`. With E rows every agent is computed and only the
+        live ones step (cheapest where per-operation overhead dominates: small networks,
+        most agents live); with L rows the live agents' networks are gathered first, so
+        the cost follows their number. Returns the live agents' critic and actor losses
+        `[L]` (detached, no host sync). Agents outside `live` keep every tensor bit for
+        bit.
         """
         nets = [self.actor, self.critic, self.actor_target, self.critic_target]
-        if live is None:
+        gathered = live is not None and batch.obs.shape[0] != self.agents
+        if not gathered:
             grads = (self.actor_grad, self.critic_grad)
             views = self._all_agents
         else:  # L-member copies
+            assert live is not None
             nets = [net.select(t, live) for net, t in zip(self._net_of_each, nets, strict=True)]
             grads = (
                 torch.empty_like(nets[0], dtype=self.precision),
@@ -248,7 +297,22 @@ class Population:
         )
         assert d_pi is not None
         self.actor_net.backward(actor, pi_tape, d_pi, actor_grad)
-        self._apply(live, *(g.float() for g in grads))  # Adam steps in fp32
+        rows = list(range(self.agents)) if live is None else live.tolist()
+        if gathered:  # the live agents' gradients into their rows of the step buffers
+            assert live is not None
+            for net, full, part in (
+                (self.actor_net, self.actor_grad32, grads[0]),
+                (self.critic_net, self.critic_grad32, grads[1]),
+            ):
+                for s, v in zip(net.slots, net.split(part), strict=True):
+                    s.view(full, self.agents).index_copy_(0, live, v.float())
+        else:
+            if self.precision != torch.float32:
+                self.actor_grad32.copy_(self.actor_grad)
+                self.critic_grad32.copy_(self.critic_grad)
+            if live is not None:
+                critic_loss, actor_loss = critic_loss[live], actor_loss[live]
+        self._apply(rows)
         return critic_loss, actor_loss
 
     def _layer_views(
@@ -273,52 +337,18 @@ class Population:
         next_q = self.critic_net(critic_target, torch.cat([b.next_obs, next_act], -1))
         return b.rew + self.hyper.gamma * (1.0 - b.terminated) * next_q
 
-    def _apply(self, live: Tensor | None, actor_grad: Tensor, critic_grad: Tensor) -> None:
-        """Adam and the soft target update of the updated agents, in place.
-
-        `*_grad` are gradient buffers of the updated agents, laid out like their parameters.
-        """
+    def _apply(self, rows: list[int]) -> None:
+        """Adam and the soft target update of the agents `rows`, in place, from the fp32
+        gradient buffers; each agent with its own step count."""
         h = self.hyper
-        in_sync = live is None and bool((self.adam_step == self.adam_step[0]).all())
-        rows = list(range(self.agents)) if live is None else live.tolist()
-        if live is None:
-            self.adam_step += 1
-        else:
-            self.adam_step[rows] += 1
-        for net, params, grads, m, v, target, lr in (
-            (
-                self.actor_net,
-                self.actor,
-                actor_grad,
-                self.actor_m,
-                self.actor_v,
-                self.actor_target,
-                h.actor_lr,
-            ),
-            (
-                self.critic_net,
-                self.critic,
-                critic_grad,
-                self.critic_m,
-                self.critic_v,
-                self.critic_target,
-                h.critic_lr,
-            ),
-        ):
-            if in_sync:  # the common case: every agent, one step count, the whole buffer
-                adam([params], [grads], [m], [v], [self.adam_step[0, 0]], lr)
-                target.lerp_(params, h.tau)
-                continue
-            # One tensor per (agent, slot), each with its agent's own step count.
-            steps = [self.adam_step[i, 0] for i in rows for _ in net.slots]
-            adam(
-                net.member_views(params, rows),
-                net.member_views(grads, list(range(len(rows)))),
-                net.member_views(m, rows),
-                net.member_views(v, rows),
-                steps,
-                lr,
-            )
-            torch._foreach_lerp_(
-                net.member_views(target, rows), net.member_views(params, rows), h.tau
-            )
+        self.adam_step[rows] += 1
+        views = self._member_views
+        for net, lr in (("actor", h.actor_lr), ("critic", h.critic_lr)):
+
+            def listed(name: str) -> list[Tensor]:
+                return [v for e in rows for v in views[name][e]]
+
+            params = listed(net)
+            steps = [self._step_views[e] for e in rows for _ in views[net][e]]
+            adam(params, listed(net + "_grad32"), listed(net + "_m"), listed(net + "_v"), steps, lr)
+            torch._foreach_lerp_(listed(net + "_target"), params, h.tau)

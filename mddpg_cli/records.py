@@ -27,6 +27,7 @@ class EpisodeRecord:
     actor_loss: float | None
     returns: list[float]  # one per agent
     lengths: list[int]
+    complete: bool = True  # False: the budget ended the episode before every agent was done
 
 
 @dataclass(frozen=True)
@@ -61,3 +62,7 @@ class MetricsSink(Protocol):
     def policy(self, snapshot: PolicySnapshot) -> None: ...
 
     def checkpoint(self, state: dict[str, Any]) -> None: ...
+
+    def end(self, status: str, message: str | None) -> None:
+        """The run ended: finished, diverged, or interrupted (checkpointed on request)."""
+        ...

@@ -1,12 +1,13 @@
-"""One training run from resolved settings to a finished row in the store.
+"""Training runs from resolved settings to finished rows in the store.
 
-Shared by `mddpg train` and the `compare` workers (local processes or Ray tasks):
-resolve the config, check the env, create (or resume) the run, train, and record how
-it ended (finished, interrupted, diverged or failed) whatever happens.
+Shared by `mddpg train` (a pack of one) and the `compare` workers (one pack each, in
+local processes or Ray tasks): resolve the configs, check the env, create (or resume)
+the runs, train them as one pack, and record how each ended (finished, interrupted,
+diverged or failed) whatever happens.
 
-Ctrl-C or SIGTERM asks the trainer to stop at the end of the current episode: its
-rows are written, a resumable checkpoint is saved, and the run is `interrupted`. A
-second Ctrl-C stops at once (the last periodic checkpoint is then the resume point).
+Ctrl-C or SIGTERM asks the pack to stop: each run finishes its current episode, writes
+its rows, saves a resumable checkpoint and is `interrupted`. A second Ctrl-C stops at
+once (the last periodic checkpoints are then the resume points).
 """
 
 from __future__ import annotations
@@ -21,9 +22,9 @@ from typing import Any
 from mddpg_cli.config import TrainConfig, build_config, load_experiment
 from mddpg_cli.errors import DivergedError, MddpgError
 from mddpg_cli.store import Store
-from mddpg_cli.trainer import Progress, StopRequested, Trainer, TrainResult
+from mddpg_cli.trainer import Pack, Progress, Run, TrainResult
 
-OnStart = Callable[[int, Trainer], None]
+OnStart = Callable[[int, Run], None]
 
 
 def resolve(settings: dict[str, Any], config_file: Path | None = None) -> TrainConfig:
@@ -44,16 +45,40 @@ def execute(
     progress: Callable[[Progress], None] | None = None,
     on_start: OnStart | None = None,
 ) -> tuple[int, TrainResult]:
-    """Train `config` into `db` as a new run; returns the run id and the result."""
-    trainer = Trainer(config)  # checks the env before anything is written
+    """Train `config` into `db` as a new run (a pack of one); returns its id and result."""
+    ((run_id, result),) = execute_pack(
+        [config],
+        db,
+        names=[name],
+        group=group,
+        progress=None if progress is None else lambda _k, p: progress(p),
+        on_start=on_start,
+    )
+    return run_id, _single(run_id, result)
+
+
+def execute_pack(
+    configs: list[TrainConfig],
+    db: str,
+    *,
+    names: list[str | None],
+    group: str | None = None,
+    progress: Callable[[int, Progress], None] | None = None,
+    on_start: OnStart | None = None,
+) -> list[tuple[int, TrainResult]]:
+    """Train `configs` as one pack into `db`, each a new run; returns (id, result) per run.
+
+    A run that diverges ends as `diverged` in its row and result; the others go on."""
+    pack = Pack(configs)  # checks the env before anything is written
     try:
         store = Store(db)
-        run_id = store.create_run(
-            config.to_dict(), device=str(trainer.device), name=name, group=group
-        )
-        return run_id, _train(store, run_id, trainer, progress, on_start)
+        run_ids = [
+            store.create_run(c.to_dict(), device=str(pack.device), name=n, group=group)
+            for c, n in zip(pack.configs, names, strict=True)
+        ]
+        return list(zip(run_ids, _train(store, run_ids, pack, progress, on_start), strict=True))
     finally:
-        trainer.close()
+        pack.close()
 
 
 def resume(
@@ -64,67 +89,90 @@ def resume(
     on_start: OnStart | None = None,
 ) -> tuple[int, TrainResult]:
     """Continue an interrupted run to its budget from its last checkpoint, same run id."""
+    ((run_id, result),) = resume_pack(
+        [run_id],
+        db,
+        progress=None if progress is None else lambda _k, p: progress(p),
+        on_start=on_start,
+    )
+    return run_id, _single(run_id, result)
+
+
+def resume_pack(
+    run_ids: list[int],
+    db: str,
+    *,
+    progress: Callable[[int, Progress], None] | None = None,
+    on_start: OnStart | None = None,
+) -> list[tuple[int, TrainResult]]:
+    """Continue interrupted runs, trained as one pack, each from its last checkpoint."""
     store = Store(db)  # marks runs whose process is gone as interrupted
-    run = store.get_run(run_id)
-    if run.status == "finished":
-        raise MddpgError(f"run {run_id} already finished; nothing to resume.")
-    if run.status == "running":
-        raise MddpgError(
-            f"run {run_id} is still running (pid {run.pid} on {run.host}); stop it first, or wait."
-        )
-    config = build_config(run.config).resolved()
-    trainer = Trainer(config)
+    runs = [store.get_run(run_id) for run_id in run_ids]
+    for run in runs:
+        if run.status == "finished":
+            raise MddpgError(f"run {run.id} already finished; nothing to resume.")
+        if run.status == "running":
+            raise MddpgError(
+                f"run {run.id} is still running (pid {run.pid} on {run.host}); stop it "
+                "first, or wait."
+            )
+    pack = Pack([build_config(run.config).resolved() for run in runs])
     try:
-        state = store.load_checkpoint(run)
-        if state is not None:
-            trainer.load_state_dict(state)
-        store.rewind(run_id, state["counters"] if state else None, trainer.best_snapshot)
-        return run_id, _train(store, run_id, trainer, progress, on_start)
+        for run, trainee in zip(runs, pack.runs, strict=True):
+            state = store.load_checkpoint(run)
+            if state is not None:
+                trainee.load_state_dict(state)
+            store.rewind(run.id, state["counters"] if state else None, trainee.best_snapshot)
+        return list(zip(run_ids, _train(store, run_ids, pack, progress, on_start), strict=True))
     finally:
-        trainer.close()
+        pack.close()
+
+
+def _single(run_id: int, result: TrainResult) -> TrainResult:
+    if result.status == "diverged":
+        raise DivergedError(f"run {run_id} diverged: {result.message}")
+    return result
 
 
 def _train(
     store: Store,
-    run_id: int,
-    trainer: Trainer,
-    progress: Callable[[Progress], None] | None,
+    run_ids: list[int],
+    pack: Pack,
+    progress: Callable[[int, Progress], None] | None,
     on_start: OnStart | None,
-) -> TrainResult:
+) -> list[TrainResult]:
+    """Run the pack; every run's row records how it ended, whatever happens."""
     if on_start is not None:
-        on_start(run_id, trainer)
+        for run_id, run in zip(run_ids, pack.runs, strict=True):
+            on_start(run_id, run)
     try:
-        with _graceful_stop(trainer):
-            result = trainer.run(store.sink(run_id), progress)
-    except DivergedError as exc:
-        store.finish_run(run_id, "diverged", str(exc))
-        raise DivergedError(f"run {run_id} diverged: {exc}") from None
-    except KeyboardInterrupt as exc:
-        saved = isinstance(exc, StopRequested)
-        store.finish_run(
-            run_id,
-            "interrupted",
-            f"interrupted at env step {trainer.env_steps}"
-            + ("" if saved else " (resumes from the last checkpoint)"),
-        )
+        with _graceful_stop(pack):
+            return pack.run([store.sink(run_id) for run_id in run_ids], progress)
+    except KeyboardInterrupt:  # a stop on request has already checkpointed and marked
+        for run_id, run in zip(run_ids, pack.runs, strict=True):
+            if run.training:
+                store.finish_run(
+                    run_id,
+                    "interrupted",
+                    f"interrupted at env step {run.env_steps} (resumes from the last checkpoint)",
+                )
         raise
     except BaseException as exc:
-        store.finish_run(run_id, "failed", f"{type(exc).__name__}: {exc}")
+        for run_id, run in zip(run_ids, pack.runs, strict=True):
+            if run.training:
+                store.finish_run(run_id, "failed", f"{type(exc).__name__}: {exc}")
         raise
-    store.finish_run(run_id, "finished")
-    store.remove_checkpoint(run_id)
-    return result
 
 
 @contextlib.contextmanager
-def _graceful_stop(trainer: Trainer) -> Iterator[None]:
+def _graceful_stop(pack: Pack) -> Iterator[None]:
     """First SIGINT/SIGTERM: stop at the episode's end; a second SIGINT: stop now."""
     if threading.current_thread() is not threading.main_thread():
         yield  # signal handlers live in the main thread only
         return
 
     def first(signum: int, _frame: Any) -> None:
-        trainer.request_stop()
+        pack.request_stop()
         if signal.getsignal(signal.SIGINT) is first:
             signal.signal(signal.SIGINT, signal.default_int_handler)
 

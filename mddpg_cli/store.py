@@ -592,6 +592,11 @@ class RunSink:
     def checkpoint(self, state: dict[str, Any]) -> None:
         self.store.save_checkpoint(self.run_id, state)
 
+    def end(self, status: str, message: str | None) -> None:
+        self.store.finish_run(self.run_id, status, message)
+        if status == "finished":
+            self.store.remove_checkpoint(self.run_id)
+
     def policy(self, snapshot: PolicySnapshot) -> None:
         with self.store.sessions.begin() as session:
             row = session.get(Policy, (self.run_id, snapshot.kind))

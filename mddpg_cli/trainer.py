@@ -1,26 +1,41 @@
-"""The training loop: Algorithm 1 of the paper, with ddpg and ddpg-param as N = 1.
+"""The training loop: Algorithm 1 of the paper, for a pack of runs trained as one batch.
 
-Per episode (DESIGN.md section 1, "multi, Algorithm 1 made exact"):
-  1-2. the distributor's weights are in every running agent (broadcast at the
-       end of the previous episode);
-  3.   with parameter noise each agent draws its own eps_i and acts with the
-       fixed theta + eps_i while it trains its unperturbed theta_i;
-  4-5. every agent that is not done acts `pi_i(s) (+ OU_i)`, its transition goes
-       into the one shared buffer, and it does one update on its own mini-batch;
-       a done agent stops stepping and updating;
-  6.   the agent with the highest episode return becomes the distributor, d is
-       measured between the distributor's start actor and the selected agent's
-       perturbed start actor on the states visited this episode, and sigma
-       adapts by eq. (5).
-ddpg (OU noise, no parameter noise) and ddpg-param (parameter noise, no OU) are
-the same loop with one agent. The budget counts the environment steps of all
-agents; if it ends inside an episode, that episode ends there.
+A pack is K runs of one env with the same network shapes (any mix of ddpg,
+ddpg-param and multi, any seeds), trained in one process over one population of
+E = sum of their agents. `mddpg train` is a pack of one. Everything a run owns
+stays its own: env copies, replay ring, OU noise, sigma, random generators, eval
+seeds, counters, budget, distributor, database row and checkpoint. So a run draws
+the same random numbers in a pack as alone, and Algorithm 1 holds per run:
 
-The trainer never prints and never touches SQL: it reports to a `MetricsSink`.
+`Run.start_episode` (lines 1-5): the distributor's weights are in every running
+    agent (broadcast at the previous episode's end); with parameter noise each
+    agent draws its own eps_i and acts with the fixed theta + eps_i while it trains
+    its unperturbed theta_i; each agent resets its own env copy.
+`Pack.step` (lines 6-12): every agent of every run that is not done acts
+    `pi_i(s) (+ OU_i)`, its transition goes into its run's buffer, and each of them
+    does one update on its own mini-batch from that buffer, all in one batched
+    update; a done agent stops stepping and updating.
+`Run.end_episode` (line 13): the agent with the highest episode return becomes the
+    distributor, d is measured between the distributor's start actor and the
+    selected agent's perturbed start actor on the states visited this episode,
+    and sigma adapts by eq. (5).
+
+Episode ends are per run: a run whose episode ends selects, adapts and broadcasts
+within its own agents and starts its next episode while the others go on. The
+budget counts the environment steps of all of a run's agents; if it ends inside an
+episode, that episode ends there (the record says it was cut short), and the
+selection runs among the agents that stepped in it.
+
+Evaluations run at episode ends, after the selection: the first episode end at or
+after each `eval_every` mark, placed at the env steps it ran at, on the policy that
+is current then (multi's new distributor, the baselines' live actor).
+
+The trainer never prints and never touches SQL: each run reports to its `MetricsSink`.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mddpg_cli.buffer import ReplayBuffer
+from mddpg_cli.buffer import ReplayBuffers
 from mddpg_cli.config import TrainConfig
 from mddpg_cli.envs import EnvInfo, make_env
 from mddpg_cli.errors import DivergedError, MddpgError
@@ -45,6 +60,27 @@ from mddpg_cli.records import (
     PolicySnapshot,
 )
 
+# Settings that enter the batched update or the process: the runs of one pack share them.
+# Everything else (method, seed, agents, budget, noise, schedules) is each run's own.
+PACK_KEYS = (
+    "env",
+    "hidden",
+    "critic_layer_norm",
+    "final_init",
+    "batch_size",
+    "gamma",
+    "tau",
+    "actor_lr",
+    "critic_lr",
+    "precision",
+    "device",
+    "threads",
+)
+
+
+def pack_key(config: TrainConfig) -> tuple[Any, ...]:
+    return tuple(getattr(config, name) for name in PACK_KEYS)
+
 
 @dataclass(frozen=True)
 class Progress:
@@ -58,6 +94,8 @@ class Progress:
 
 @dataclass
 class TrainResult:
+    status: str  # finished, stopped (checkpointed on request) or diverged
+    message: str | None
     env_steps: int
     agent_steps: int
     episodes: int
@@ -69,7 +107,7 @@ class TrainResult:
 
 
 class Stopwatch:
-    """Where a run's time goes: each `lap` charges the time since the last one to a name."""
+    """Where a pack's time goes: each `lap` charges the time since the last one to a name."""
 
     def __init__(self) -> None:
         self.totals: dict[str, float] = {}
@@ -81,7 +119,7 @@ class Stopwatch:
         self.last = now
 
 
-CHECKPOINT_FORMAT = "mddpg-checkpoint-v1"
+CHECKPOINT_FORMAT = "mddpg-checkpoint-v2"
 _COUNTERS = (
     "sigma",
     "env_steps",
@@ -100,7 +138,7 @@ _COUNTERS = (
 
 
 class StopRequested(KeyboardInterrupt):
-    """The run stopped at an episode end after `request_stop` (Ctrl-C, SIGTERM)."""
+    """The pack stopped at its runs' episode ends after `request_stop` (Ctrl-C, SIGTERM)."""
 
 
 def resolve_device(name: str) -> torch.device:
@@ -116,46 +154,35 @@ def _seeds(seed: int, count: int) -> list[int]:
     return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(count)]
 
 
-class Trainer:
-    def __init__(self, config: TrainConfig) -> None:
-        c = config.resolved()
+class Run:
+    """One run of a pack: its own state, and Algorithm 1's episode start and end.
+
+    Its agents are the population's members `members`; its buffer is ring `ring`.
+    """
+
+    def __init__(self, config: TrainConfig, ring: int, first: int, pack: Pack) -> None:
+        c = config
         self.config = c
-        self.device = resolve_device(c.device)
-        if c.threads:
-            torch.set_num_threads(c.threads)
-        keep_freed_memory()  # no page faults on every update's fresh tensors
-        init_seed, torch_seed, numpy_seed, self.env_seed, self.eval_seed = _seeds(c.seed, 5)
-        self.agents = c.agents
+        self.ring = ring
+        self.members = range(first, first + c.agents)
+        self.pack = pack
+        init_seed, torch_seed, numpy_seed, self.env_seed, self.eval_seed, ou_seed = _seeds(
+            c.seed, 6
+        )
         self.envs = []
-        for _ in range(self.agents):
+        for _ in self.members:
             env, self.info = make_env(c.env, max_episode_steps=c.max_episode_steps)
             self.envs.append(env)
-        self.eval_env, _ = make_env(c.env, max_episode_steps=c.max_episode_steps)
-        self.generator = torch.Generator(device=self.device).manual_seed(torch_seed)
+        self.generator = torch.Generator(device=pack.device).manual_seed(torch_seed)
         self.np_random = np.random.default_rng(numpy_seed)
-        self.population = Population(
-            self.info.obs_dim,
-            self.info.act_dim,
-            self.agents,
-            hidden=c.hidden,
-            critic_layer_norm=c.critic_layer_norm,
-            final_init=c.final_init,
-            hyper=Hyper(c.gamma, c.tau, c.actor_lr, c.critic_lr),
-            generator=torch.Generator().manual_seed(init_seed),
-            device=self.device,
-            precision=PRECISIONS[c.precision],
-        )
-        self.buffer = ReplayBuffer(
-            min(c.buffer_size, c.steps), self.info.obs_dim, self.info.act_dim, self.device
-        )
+        pack.population.init_members(self.members, torch.Generator().manual_seed(init_seed))
         self.ou = OUNoise(
-            self.agents,
+            c.agents,
             self.info.act_dim,
             theta=c.ou_theta,
             sigma=c.ou_sigma,
             dt=c.ou_dt,
-            generator=self.generator,
-            device=self.device,
+            rng=np.random.default_rng(ou_seed),
         )
         self.sigma = c.sigma0
         self.env_steps = 0
@@ -164,21 +191,199 @@ class Trainer:
         self.evals = 0
         self.next_eval = c.eval_every if c.eval_every else c.steps + 1
         self.next_adapt = c.adapt_every
+        self.next_checkpoint = c.checkpoint_every or c.steps + 1
         self.best_eval: float | None = None
         self.eval_history: list[float] = []
         self.last_return: float | None = None
         self.last_distance: float | None = None
         self.envs_seeded = False
-        self.next_checkpoint = c.checkpoint_every or c.steps + 1
         self.best_snapshot: PolicySnapshot | None = None
-        self.stop_requested = False
+        self.status = "training"  # then finished, stopped or diverged
+        self.message: str | None = None
         self.wall_before = 0.0  # wall time of earlier sessions of a resumed run
-        self.started = time.perf_counter()
-        self.clock = Stopwatch()
+        self.sink: MetricsSink | None = None
+        self.progress: Callable[[Progress], None] | None = None
+        self.running = np.zeros(c.agents, dtype=bool)  # agents still in this episode
 
-    def request_stop(self) -> None:
-        """Finish the current episode, save a checkpoint, then raise `StopRequested`."""
-        self.stop_requested = True
+    @property
+    def training(self) -> bool:
+        return self.status == "training"
+
+    # ------------------------------------------------------------ Algorithm 1
+    def start_episode(self) -> None:
+        """Lines 1-5: theta of the distributor, each agent's theta + eps_i, env resets."""
+        c, pop, pack, n = self.config, self.pack.population, self.pack, self.config.agents
+        self.start_actor = self.distributor().clone()  # one-member buffer
+        self.episode_sigma = self.sigma
+        self.perturbed_start: Tensor | None = None
+        if c.param_noise:
+            self.perturbed_start = perturb(
+                pop.actor_net,
+                pop.actor_net.repeat(self.start_actor, n),
+                self.sigma,
+                self.generator,
+                shared=c.shared_perturbation,
+            )
+            # Acting with theta + eps_i, fixed for the episode (perturbed training:
+            # the agents train theta + eps_i itself, so they act with their live actor).
+            target = pop.actor if c.perturbed_training else pack.perturbed
+            pop.actor_net.assign(target, self.members.start, self.perturbed_start)
+        for i, env in enumerate(self.envs):
+            seed = None if self.envs_seeded else self.env_seed + i
+            obs, _ = env.reset(seed=seed)
+            pack.obs[self.members.start + i] = obs
+        self.envs_seeded = True
+        self.ou.reset()
+        self.returns = np.zeros(n)
+        self.lengths = np.zeros(n, dtype=np.int64)
+        self.running[:] = True
+        self.added_before = int(pack.buffers.added[self.ring])
+        self.updates = 0
+
+    def live(self) -> np.ndarray:
+        """This step's acting agents (local indices): running ones, within the budget."""
+        return np.flatnonzero(self.running)[: self.config.steps - self.env_steps]
+
+    def noisy(self, actions: np.ndarray) -> np.ndarray:
+        """`clip(pi(s) + OU, -1, 1)` for this run's agents `[N, act]` (uniform in warm-up)."""
+        c = self.config
+        if self.env_steps < c.random_warmup:
+            return self.np_random.uniform(-1.0, 1.0, actions.shape).astype(np.float32)
+        if c.action_noise:
+            actions = np.clip(actions + self.ou.sample(), -1.0, 1.0)
+        if not np.isfinite(actions).all():
+            raise DivergedError(
+                f"the actor produced a non-finite action at env step {self.env_steps}; "
+                "lower the learning rates"
+            )
+        return actions
+
+    def end_episode(self) -> EpisodeRecord:
+        """Line 13: the best agent that stepped becomes the distributor (ties: lowest
+        index); d and eq. (5) from its perturbed start actor."""
+        c, pop, pack = self.config, self.pack.population, self.pack
+        complete = not self.running.any()  # False: the budget cut the episode short
+        stepped = self.lengths > 0
+        best = int(np.argmax(np.where(stepped, self.returns, -np.inf)))
+        if c.param_noise and not c.adapt_every and self.perturbed_start is not None:
+            if c.distance_states == "episode":
+                states = pack.buffers.states_since(self.ring, self.added_before)  # [G, obs]
+            else:
+                states = pack.buffers.sample(self.ring, 1, c.batch_size, self.generator).obs[0]
+            self.last_distance = distance(
+                pop.actor_net,
+                self.start_actor,
+                pop.actor_net.select(self.perturbed_start, [best]),
+                states,
+            )
+            self.sigma = self._adapted(self.last_distance)
+        if c.agents > 1:
+            pop.broadcast(self.members.start + best, self.members)
+        losses = pack.loss_sums[:, self.members.start : self.members.stop].sum(1).tolist()
+        pack.loss_sums[:, self.members.start : self.members.stop] = 0.0
+        critic_loss, actor_loss = (
+            (losses[0] / self.updates, losses[1] / self.updates) if self.updates else (None, None)
+        )
+        self._check_finite(critic_loss, actor_loss)
+        self.running[:] = False
+        self.last_return = float(self.returns[best])
+        self.episodes += 1
+        return EpisodeRecord(
+            index=self.episodes - 1,
+            env_steps=self.env_steps,
+            agent_steps=self.agent_steps,
+            wall_s=self.wall(),
+            selected_agent=best,
+            sigma=self.episode_sigma if c.param_noise else None,
+            distance=self.last_distance if c.param_noise else None,
+            critic_loss=critic_loss,
+            actor_loss=actor_loss,
+            returns=self.returns.tolist(),
+            lengths=self.lengths.tolist(),
+            complete=complete,
+        )
+
+    def after_episode(self, record: EpisodeRecord) -> None:
+        """Write the episode, then evaluate, stop, checkpoint or finish as due."""
+        c, sink = self.config, self.sink
+        assert sink is not None
+        sink.episode(record)
+        if self.env_steps >= c.steps:
+            final = self.evaluate()
+            sink.policy(self.snapshot("final", final.mean))
+            self.end("finished")
+            return
+        if self.env_steps >= self.next_eval:
+            while self.next_eval <= self.env_steps:
+                self.next_eval += c.eval_every
+            self.evaluate()
+        if self.pack.stop_requested:
+            sink.checkpoint(self.state_dict())
+            self.end("stopped", f"interrupted at env step {self.env_steps}")
+            return
+        if self.env_steps >= self.next_checkpoint:
+            self.next_checkpoint += c.checkpoint_every
+            sink.checkpoint(self.state_dict())
+
+    def end(self, status: str, message: str | None = None) -> None:
+        """The run is over (finished, diverged) or paused (stopped, with a checkpoint)."""
+        self.status, self.message = status, message
+        self.running[:] = False
+        if self.sink is not None:
+            self.sink.end("interrupted" if status == "stopped" else status, message)
+
+    # ------------------------------------------------------------ the pieces
+    def adapt_if_due(self) -> None:
+        """`adapt_every` mode (as OpenAI baselines): d of a fresh perturbation on replay states."""
+        c = self.config
+        if not (c.param_noise and c.adapt_every and self.env_steps >= self.next_adapt):
+            return
+        self.next_adapt += c.adapt_every
+        actor_net = self.pack.population.actor_net
+        states = self.pack.buffers.sample(self.ring, 1, c.batch_size, self.generator).obs[0]
+        theta = self.start_actor if c.agents > 1 else self.distributor()  # ddpg-param: live
+        tilde = perturb(actor_net, theta, self.sigma, self.generator)
+        self.last_distance = distance(actor_net, theta, tilde, states)
+        self.sigma = self._adapted(self.last_distance)
+
+    def _adapted(self, d: float) -> float:
+        c = self.config
+        return adapt_sigma(
+            self.sigma,
+            d,
+            delta=c.delta,
+            alpha=c.alpha,
+            sigma_min=c.sigma_min,
+            sigma_max=c.sigma_max,
+        )
+
+    def evaluate(self, actor: Tensor | None = None) -> EvalRecord:
+        """Deterministic episodes of the distributor (or `actor`) on the pack's eval envs."""
+        params = self.distributor() if actor is None else actor
+        returns = self.pack.evaluate(params, self.eval_seed, self.config.eval_episodes)
+        record = EvalRecord(self.evals, self.env_steps, self.agent_steps, self.wall(), returns)
+        self.evals += 1
+        self.eval_history.append(record.mean)
+        if self.sink is not None:
+            self.sink.evaluation(record)
+        if self.best_eval is None or record.mean > self.best_eval:
+            self.best_eval = record.mean
+            self.best_snapshot = self.snapshot("best", record.mean, params)
+            if self.sink is not None:
+                self.sink.policy(self.best_snapshot)
+        return record
+
+    def snapshot(
+        self, kind: str, eval_return: float | None, actor: Tensor | None = None
+    ) -> PolicySnapshot:
+        params = self.distributor() if actor is None else actor
+        return PolicySnapshot(
+            kind,
+            self.env_steps,
+            eval_return,
+            params.detach().cpu().numpy().astype(np.float32).copy(),
+            self.info_layout,
+        )
 
     @property
     def info_layout(self) -> dict[str, Any]:
@@ -193,291 +398,83 @@ class Trainer:
             "high": i.high.tolist(),
         }
 
-    def close(self) -> None:
-        for env in [*self.envs, self.eval_env]:
-            env.close()
-
-    # ---------------------------------------------------------------- the run
-    def run(
-        self, sink: MetricsSink, progress: Callable[[Progress], None] | None = None
-    ) -> TrainResult:
-        self.sink = sink
-        self.progress = progress
-        self.started = time.perf_counter()
-        self.clock = Stopwatch()
-        while self.env_steps < self.config.steps:
-            record = self._episode()
-            self.clock.lap("other")
-            sink.episode(record)
-            self.clock.lap("log")
-            if self.stop_requested:
-                sink.checkpoint(self.state_dict())
-                raise StopRequested(f"stopped at env step {self.env_steps}")
-            if self.env_steps >= self.next_checkpoint and self.env_steps < self.config.steps:
-                self.next_checkpoint += self.config.checkpoint_every
-                sink.checkpoint(self.state_dict())
-                self.clock.lap("log")
-            self._report()
-        self.clock.lap("other")
-        final = self._evaluate(self._distributor())
-        sink.policy(self._snapshot("final", final.mean))
-        self.clock.lap("eval")
-        return TrainResult(
-            self.env_steps,
-            self.agent_steps,
-            self.episodes,
-            self._wall(),
-            final.mean,
-            self.best_eval,
-            list(self.eval_history),
-            dict(self.clock.totals),
-        )
-
-    def _episode(self) -> EpisodeRecord:
-        c, pop, n = self.config, self.population, self.agents
-        # Algorithm 1 lines 2-3: theta of the distributor, and each agent's theta + eps_i.
-        start_actor = self._distributor().clone()  # one-member buffer
-        sigma = self.sigma
-        perturbed_start: Tensor | None = None
-        acting = pop.actor  # ddpg acts with its live actor
-        if c.param_noise:
-            perturbed_start = perturb(
-                pop.actor_net,
-                pop.actor_net.repeat(start_actor, n),
-                sigma,
-                self.generator,
-                shared=c.shared_perturbation,
-            )
-            if c.perturbed_training:
-                pop.actor.copy_(perturbed_start)
-            else:
-                acting = perturbed_start  # fixed for the episode; theta_i trains
-        # Evaluation during an episode uses the distributor of the episode's start.
-        eval_actor = start_actor if n > 1 else pop.actor  # ddpg: its live actor
-
-        # Line 5: each agent resets its own env copy.
-        obs = np.stack([self._reset(i) for i in range(n)])  # [E, obs]
-        self.envs_seeded = True
-        self.ou.reset()
-        returns = np.zeros(n)
-        lengths = np.zeros(n, dtype=np.int64)
-        running = np.ones(n, dtype=bool)
-        added_before = self.buffer.added
-        critic_loss_sum = torch.zeros((), device=self.device)
-        actor_loss_sum = torch.zeros((), device=self.device)
-        updates = 0
-
-        # Line 6: until every agent is done (or the budget ends).
-        while True:
-            live = np.flatnonzero(running)[: c.steps - self.env_steps]
-            if live.size == 0:
-                break
-            actions = self._actions(acting, obs)  # [E, act] in [-1, 1]
-            self.clock.lap("act")
-            next_obs = np.empty((live.size, self.info.obs_dim), dtype=np.float32)
-            rewards = np.empty(live.size)
-            terminated = np.zeros(live.size, dtype=bool)
-            for j, i in enumerate(live):
-                o, r, term, trunc, _ = self.envs[i].step(self.info.to_env(actions[i]))
-                next_obs[j], rewards[j], terminated[j] = o, r, term
-                if term or trunc:
-                    running[i] = False
-            self.clock.lap("env")
-            self.buffer.add(obs[live], actions[live], rewards, next_obs, terminated)
-            returns[live] += rewards
-            lengths[live] += 1
-            obs[live] = next_obs
-            self.env_steps += live.size
-            self.agent_steps += 1
-            self.clock.lap("buffer")
-
-            # Lines 11-12: each agent that stepped updates on its own mini-batch.
-            if self.buffer.size >= max(c.learning_starts, 1):
-                batch = self.buffer.sample(live.size, c.batch_size, self.generator)
-                subset = None if live.size == n else torch.as_tensor(live, device=self.device)
-                self.clock.lap("sample")
-                critic_loss, actor_loss = pop.update(batch, subset)
-                self.clock.lap("update")
-                critic_loss_sum += critic_loss.sum()
-                actor_loss_sum += actor_loss.sum()
-                updates += live.size
-            if c.param_noise and c.adapt_every and self.env_steps >= self.next_adapt:
-                self.next_adapt += c.adapt_every
-                self._adapt(eval_actor, self.buffer.sample(1, c.batch_size, self.generator).obs[0])
-            if self.env_steps >= self.next_eval and self.env_steps < c.steps:
-                self.next_eval += c.eval_every
-                self.clock.lap("other")
-                self._evaluate(eval_actor)
-                self.clock.lap("eval")
-            if self.agent_steps % 100 == 0:
-                self._report()
-
-        # Line 13: the best agent becomes the distributor (ties: lowest index).
-        best = int(np.argmax(returns))
-        if c.param_noise and not c.adapt_every and perturbed_start is not None:
-            if c.distance_states == "episode":
-                states = self.buffer.states_since(added_before)  # [G, obs], G = sum K_i
-            else:
-                states = self.buffer.sample(1, c.batch_size, self.generator).obs[0]
-            self.last_distance = distance(
-                pop.actor_net, start_actor, pop.actor_net.select(perturbed_start, [best]), states
-            )
-            self.sigma = self._adapted(self.last_distance)
-        if n > 1:
-            pop.broadcast(best)
-
-        critic_loss_mean = float(critic_loss_sum) / updates if updates else None
-        actor_loss_mean = float(actor_loss_sum) / updates if updates else None
-        self._check_finite(critic_loss_mean, actor_loss_mean)
-        self.last_return = float(returns[best])
-        self.episodes += 1
-        return EpisodeRecord(
-            index=self.episodes - 1,
-            env_steps=self.env_steps,
-            agent_steps=self.agent_steps,
-            wall_s=self._wall(),
-            selected_agent=best,
-            sigma=sigma if c.param_noise else None,
-            distance=self.last_distance if c.param_noise else None,
-            critic_loss=critic_loss_mean,
-            actor_loss=actor_loss_mean,
-            returns=returns.tolist(),
-            lengths=lengths.tolist(),
-        )
-
-    # ------------------------------------------------------------ the pieces
-    def _reset(self, i: int) -> np.ndarray:
-        seed = None if self.envs_seeded else self.env_seed + i
-        obs, _ = self.envs[i].reset(seed=seed)
-        return np.asarray(obs, dtype=np.float32)
-
-    def _actions(self, acting: Tensor, obs: np.ndarray) -> np.ndarray:
-        """`clip(pi(s) + OU, -1, 1)` for every agent (uniform during `random_warmup`)."""
-        c = self.config
-        if self.env_steps < c.random_warmup:
-            return self.np_random.uniform(-1.0, 1.0, (self.agents, self.info.act_dim)).astype(
-                np.float32
-            )
-        obs_t = torch.as_tensor(obs, device=self.device)
-        actions = self.population.act(acting, obs_t)  # [E, act]
-        if c.action_noise:
-            actions = (actions + self.ou.sample()).clamp_(-1.0, 1.0)
-        result = actions.cpu().numpy()
-        if not np.isfinite(result).all():
-            raise DivergedError(
-                f"the actor produced a non-finite action at env step {self.env_steps}; "
-                "lower the learning rates"
-            )
-        return result
-
-    def _adapted(self, d: float) -> float:
-        c = self.config
-        return adapt_sigma(
-            self.sigma,
-            d,
-            delta=c.delta,
-            alpha=c.alpha,
-            sigma_min=c.sigma_min,
-            sigma_max=c.sigma_max,
-        )
-
-    def _adapt(self, theta: Tensor, states: Tensor) -> None:
-        """`adapt_every` mode (as OpenAI baselines): d of a fresh perturbation on replay states."""
-        tilde = perturb(self.population.actor_net, theta, self.sigma, self.generator)
-        self.last_distance = distance(self.population.actor_net, theta, tilde, states)
-        self.sigma = self._adapted(self.last_distance)
-
-    def _evaluate(self, actor: Tensor) -> EvalRecord:
-        """Deterministic episodes of the unperturbed `actor` `[1, P]` on the eval env."""
-        c = self.config
-        returns = []
-        for k in range(c.eval_episodes):
-            o, _ = self.eval_env.reset(seed=self.eval_seed + k)
-            total, done = 0.0, False
-            while not done:
-                obs_t = torch.as_tensor(
-                    np.asarray(o, dtype=np.float32), device=self.device
-                ).unsqueeze(0)
-                action = self.population.act(actor, obs_t)[0].cpu().numpy()
-                o, r, term, trunc, _ = self.eval_env.step(self.info.to_env(action))
-                total += float(r)
-                done = term or trunc
-            returns.append(total)
-        record = EvalRecord(self.evals, self.env_steps, self.agent_steps, self._wall(), returns)
-        self.evals += 1
-        self.eval_history.append(record.mean)
-        self.sink.evaluation(record)
-        if self.best_eval is None or record.mean > self.best_eval:
-            self.best_eval = record.mean
-            self.best_snapshot = self._snapshot("best", record.mean, actor)
-            self.sink.policy(self.best_snapshot)
-        return record
-
-    def _snapshot(
-        self, kind: str, eval_return: float | None, actor: Tensor | None = None
-    ) -> PolicySnapshot:
-        params = self._distributor() if actor is None else actor
-        return PolicySnapshot(
-            kind,
-            self.env_steps,
-            eval_return,
-            params.detach().cpu().numpy().astype(np.float32).copy(),
-            self.info_layout,
-        )
-
     def _check_finite(self, *losses: float | None) -> None:
-        pop = self.population
+        pop = self.pack.population
         for name, value in zip(("critic loss", "actor loss"), losses, strict=True):
             if value is not None and not np.isfinite(value):
                 raise DivergedError(
                     f"the {name} became non-finite by env step {self.env_steps}; "
                     "lower the learning rates"
                 )
-        for name in ("actor", "critic"):
-            if not torch.isfinite(getattr(pop, name)).all():
+        for name, net in (("actor", pop.actor_net), ("critic", pop.critic_net)):
+            mine = net.select(getattr(pop, name), list(self.members))
+            if not torch.isfinite(mine).all():
                 raise DivergedError(
                     f"the {name} parameters became non-finite by env step {self.env_steps}; "
                     "lower the learning rates"
                 )
 
-    def _distributor(self) -> Tensor:
-        """Agent 0's actor as a one-member buffer (after a selection every agent holds it)."""
-        pop = self.population
-        return pop.actor if self.agents == 1 else pop.actor_net.select(pop.actor, [0])
+    def distributor(self) -> Tensor:
+        """The run's first agent's actor as a one-member buffer (after a selection every
+        agent of the run holds it; with one agent it is the live actor)."""
+        pop = self.pack.population
+        return pop.actor_net.select(pop.actor, [self.members.start])
 
-    def _wall(self) -> float:
-        return self.wall_before + time.perf_counter() - self.started
+    def wall(self) -> float:
+        return self.wall_before + time.perf_counter() - self.pack.started
+
+    def report(self) -> None:
+        if self.progress is None:
+            return
+        wall = self.wall()
+        self.progress(
+            Progress(
+                self.env_steps,
+                self.config.steps,
+                self.episodes,
+                self.last_return,
+                self.sigma if self.config.param_noise else None,
+                self.env_steps / wall if wall > 0 else 0.0,
+            )
+        )
+
+    def result(self) -> TrainResult:
+        return TrainResult(
+            self.status,
+            self.message,
+            self.env_steps,
+            self.agent_steps,
+            self.episodes,
+            self.wall(),
+            self.eval_history[-1] if self.status == "finished" else None,
+            self.best_eval,
+            list(self.eval_history),
+            dict(self.pack.clock.totals),
+        )
 
     # ------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
         """Everything the run's future depends on, at an episode boundary (CPU tensors).
 
-        Networks, Adam state, the replay buffer, OU state, sigma, every random
-        generator (torch, numpy, each training env's) and the counters. The eval env
-        needs none: every evaluation resets it with fixed seeds.
+        Its agents' networks and Adam states (one-member rows, so the run can resume at
+        any place of any pack), its replay ring, OU state, sigma, every random generator
+        (torch, numpy, OU, each training env's) and the counters. The eval envs need
+        none: every evaluation resets them with fixed seeds.
         """
-        b = self.buffer
+        pop = self.pack.population
         return {
             "format": CHECKPOINT_FORMAT,
-            "population": {
-                k: v.detach().cpu().clone() for k, v in self.population.tensors().items()
-            },
-            "buffer": {
-                "obs": b.obs[: b.size].cpu(),
-                "act": b.act[: b.size].cpu(),
-                "rew": b.rew[: b.size].cpu(),
-                "next_obs": b.next_obs[: b.size].cpu(),
-                "terminated": b.terminated[: b.size].cpu(),
-                "pos": b.pos,
-                "size": b.size,
-                "added": b.added,
-            },
-            "ou": self.ou.state.cpu().clone(),
+            "agents": [
+                {k: v.detach().cpu().clone() for k, v in pop.agent(e).items()} for e in self.members
+            ],
+            "buffer": self.pack.buffers.state_dict(self.ring),
+            "ou": torch.from_numpy(self.ou.state.copy()),
+            "ou_generator": self.ou.rng.bit_generator.state,
             "torch_generator": self.generator.get_state(),
             "numpy_generator": self.np_random.bit_generator.state,
             "envs": [env.unwrapped.np_random.bit_generator.state for env in self.envs],
             "counters": {name: getattr(self, name) for name in _COUNTERS},
-            "wall_s": self._wall(),
+            "wall_s": self.wall(),
             "best_snapshot": None
             if self.best_snapshot is None
             else {
@@ -493,12 +490,12 @@ class Trainer:
                 "the checkpoint was written by another mddpg version; it cannot "
                 "be resumed (train a new run)."
             )
-        self.population.load({k: v.to(self.device) for k, v in state["population"].items()})
-        b, saved = self.buffer, state["buffer"]
-        for name in ("obs", "act", "rew", "next_obs", "terminated"):
-            getattr(b, name)[: saved["size"]] = saved[name].to(self.device)
-        b.pos, b.size, b.added = saved["pos"], saved["size"], saved["added"]
-        self.ou.state.copy_(state["ou"].to(self.device))
+        pop = self.pack.population
+        for e, tensors in zip(self.members, state["agents"], strict=True):
+            pop.set_agent(e, {k: v.to(pop.actor.device) for k, v in tensors.items()})
+        self.pack.buffers.load_state_dict(self.ring, state["buffer"])
+        self.ou.state[:] = state["ou"].numpy()
+        self.ou.rng.bit_generator.state = state["ou_generator"]
         self.generator.set_state(state["torch_generator"])
         self.np_random.bit_generator.state = state["numpy_generator"]
         for env, env_state in zip(self.envs, state["envs"], strict=True):
@@ -519,17 +516,244 @@ class Trainer:
             )
         )
 
-    def _report(self) -> None:
-        if self.progress is None:
-            return
-        wall = self._wall()
-        self.progress(
-            Progress(
-                self.env_steps,
-                self.config.steps,
-                self.episodes,
-                self.last_return,
-                self.sigma if self.config.param_noise else None,
-                self.env_steps / wall if wall > 0 else 0.0,
-            )
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+class Pack:
+    """K runs of one env trained over one population of E = sum of their agents."""
+
+    def __init__(self, configs: list[TrainConfig]) -> None:
+        configs = [c.resolved() for c in configs]
+        if not configs:
+            raise MddpgError("a pack needs at least one run.")
+        c = configs[0]
+        for other in configs[1:]:
+            if pack_key(other) != pack_key(c):
+                differ = [k for k in PACK_KEYS if getattr(other, k) != getattr(c, k)]
+                raise MddpgError(
+                    f"runs of one pack must share {', '.join(differ)}; train them in "
+                    "separate packs."
+                )
+        self.configs = configs
+        self.device = resolve_device(c.device)
+        if c.threads:
+            torch.set_num_threads(c.threads)
+        keep_freed_memory()  # no page faults on every update's fresh tensors
+        # The env's own time limit: evaluation ignores a run's --max-episode-steps.
+        eval_env, info = make_env(c.env)
+        self.eval_envs = [eval_env] + [
+            make_env(c.env)[0] for _ in range(max(x.eval_episodes for x in configs) - 1)
+        ]
+        self.agents = sum(x.agents for x in configs)
+        self.population = Population(
+            info.obs_dim,
+            info.act_dim,
+            self.agents,
+            hidden=c.hidden,
+            critic_layer_norm=c.critic_layer_norm,
+            final_init=c.final_init,
+            hyper=Hyper(c.gamma, c.tau, c.actor_lr, c.critic_lr),
+            generator=None,  # each run draws its own distributor
+            device=self.device,
+            precision=PRECISIONS[c.precision],
         )
+        self.buffers = ReplayBuffers(
+            [min(x.buffer_size, x.steps) for x in configs], info.obs_dim, info.act_dim, self.device
+        )
+        self.obs = np.zeros((self.agents, info.obs_dim), dtype=np.float32)  # [E, obs]
+        self.perturbed = self.population.actor.clone()  # theta + eps_i of the acting agents
+        self.loss_sums = torch.zeros(2, self.agents, device=self.device)  # critic, actor
+        # Mini-batch rows for agents that compute but do not step (any stored rows do).
+        self.no_batch = torch.zeros(
+            self.agents, c.batch_size, dtype=torch.int64, device=self.device
+        )
+        self.runs: list[Run] = []
+        first = 0
+        for k, config in enumerate(configs):
+            self.runs.append(Run(config, k, first, self))
+            first += config.agents
+        # Members that act with their live actor (ddpg, and perturbed training).
+        live_actor = [not r.config.param_noise or r.config.perturbed_training for r in self.runs]
+        self.acts_live: Tensor | None = None
+        if any(live_actor) and not all(live_actor):
+            mask = torch.zeros(self.agents, dtype=torch.bool)
+            for run, follows in zip(self.runs, live_actor, strict=True):
+                mask[run.members.start : run.members.stop] = follows
+            net = self.population.actor_net
+            self.acts_live = net.from_rows(mask[:, None].expand(-1, net.size).float()).bool()
+            self.acts_live = self.acts_live.to(self.device)
+        self.all_live_actor = all(live_actor)
+        self.stop_requested = False
+        self.started = time.perf_counter()
+        self.clock = Stopwatch()
+
+    def request_stop(self) -> None:
+        """Every run finishes its current episode, saves a checkpoint and stops."""
+        self.stop_requested = True
+
+    def close(self) -> None:
+        for run in self.runs:
+            run.close()
+        for env in self.eval_envs:
+            env.close()
+
+    # ---------------------------------------------------------------- the run
+    def run(
+        self,
+        sinks: list[MetricsSink],
+        progress: Callable[[int, Progress], None] | None = None,
+    ) -> list[TrainResult]:
+        """Train every run to its budget (or until stopped). A run that diverges ends
+        `diverged` and the others go on. Raises `StopRequested` once every run that
+        was training has stopped after `request_stop`."""
+        self.started = time.perf_counter()
+        self.clock = Stopwatch()
+        for k, (run, sink) in enumerate(zip(self.runs, sinks, strict=True)):
+            run.sink = sink
+            if progress is not None:
+                run.progress = lambda p, k=k: progress(k, p)
+            if run.env_steps >= run.config.steps:
+                run.status = "finished"
+            elif run.training:
+                self._guard(run, run.start_episode)
+        while any(run.training for run in self.runs):
+            self.step()
+        self.clock.lap("other")
+        if any(run.status == "stopped" for run in self.runs):
+            raise StopRequested(
+                "stopped at env step " + ", ".join(str(run.env_steps) for run in self.runs)
+            )
+        return [run.result() for run in self.runs]
+
+    def step(self) -> None:
+        """Lines 6-12 for every run at once: all live agents act, step their envs, store
+        their transitions and do one batched update, each on its own run's mini-batch."""
+        pop, clock = self.population, self.clock
+        obs = torch.as_tensor(self.obs, device=self.device)
+        mean_actions = pop.act(self._acting(), obs).cpu().numpy()  # [E, act], one forward
+        runs, live, chosen = [], [], []  # the runs that act, their live agents and actions
+        for run in self.runs:
+            if not run.training:
+                continue
+            idx = run.live()
+            lo, hi = run.members.start, run.members.stop
+            noisy: np.ndarray | None = self._guard(
+                run, functools.partial(run.noisy, mean_actions[lo:hi])
+            )
+            if noisy is not None:
+                runs.append(run)
+                live.append(idx)
+                chosen.append(noisy[idx])
+        acting = list(zip(runs, live, strict=True))
+        members = np.concatenate([run.members.start + idx for run, idx in acting])
+        rings = np.concatenate([np.full(idx.size, run.ring) for run, idx in acting])
+        actions = np.concatenate(chosen)  # [L, act] in [-1, 1]
+        clock.lap("act")
+
+        next_obs = np.empty((members.size, self.obs.shape[1]), dtype=np.float32)
+        rewards = np.empty(members.size)
+        terminated = np.zeros(members.size, dtype=bool)
+        at = 0
+        for run, idx in zip(runs, live, strict=True):
+            for i in idx:
+                o, r, term, trunc, _ = run.envs[i].step(run.info.to_env(actions[at]))
+                next_obs[at], rewards[at], terminated[at] = o, r, term
+                if term or trunc:
+                    run.running[i] = False
+                at += 1
+        clock.lap("env")
+
+        self.buffers.add(rings, self.obs[members], actions, rewards, next_obs, terminated)
+        self.obs[members] = next_obs
+        at = 0
+        for run, idx in zip(runs, live, strict=True):
+            run.returns[idx] += rewards[at : at + idx.size]
+            run.lengths[idx] += 1
+            run.env_steps += idx.size
+            run.agent_steps += 1
+            at += idx.size
+        clock.lap("buffer")
+
+        # Lines 11-12: each agent that stepped updates on its own mini-batch.
+        learning = [
+            (run, idx)
+            for run, idx in zip(runs, live, strict=True)
+            if run.training and self.buffers.size[run.ring] >= max(run.config.learning_starts, 1)
+        ]
+        if learning:
+            batch_size = self.configs[0].batch_size
+            idx_all = torch.cat(
+                [self.buffers.indices(r.ring, i.size, batch_size, r.generator) for r, i in learning]
+            )
+            updated = np.concatenate([r.members.start + i for r, i in learning])
+            subset = None
+            if updated.size < self.agents:
+                subset = torch.as_tensor(updated, device=self.device)
+                if 2 * updated.size >= self.agents:  # compute all, step the live: cheaper
+                    idx_all = self.no_batch.index_copy(0, subset, idx_all)
+            batch = self.buffers.gather(idx_all)
+            clock.lap("sample")
+            critic_loss, actor_loss = pop.update(batch, subset)
+            if subset is None:
+                self.loss_sums += torch.stack([critic_loss, actor_loss])
+            else:
+                self.loss_sums.index_add_(1, subset, torch.stack([critic_loss, actor_loss]))
+            for run, idx in learning:
+                run.updates += idx.size
+            clock.lap("update")
+
+        for run in runs:
+            if not run.training:
+                continue
+            self._guard(run, run.adapt_if_due)
+            if not run.live().size:
+                clock.lap("other")
+                record = self._guard(run, run.end_episode)
+                if record is not None:
+                    run.after_episode(record)
+                    if run.training:
+                        self._guard(run, run.start_episode)
+                clock.lap("log")
+            if run.agent_steps % 100 == 0 or not run.training:
+                run.report()
+        clock.lap("other")
+
+    def _acting(self) -> Tensor:
+        """The actor each member acts with: its live actor or its fixed theta + eps_i."""
+        pop = self.population
+        if self.all_live_actor:
+            return pop.actor
+        if self.acts_live is None:
+            return self.perturbed
+        return torch.where(self.acts_live, pop.actor, self.perturbed)
+
+    def _guard(self, run: Run, step: Callable[[], Any]) -> Any:
+        """Call `step`; a run that diverges ends `diverged`, the pack goes on without it."""
+        try:
+            return step()
+        except DivergedError as exc:
+            run.end("diverged", str(exc))
+            return None
+
+    def evaluate(self, actor: Tensor, seed: int, episodes: int) -> list[float]:
+        """Deterministic returns of the one-member `actor` on `episodes` eval envs, the
+        k-th reset with `seed + k`; the episodes run side by side, one batched act per step."""
+        envs = self.eval_envs[:episodes]
+        obs = np.stack([env.reset(seed=seed + k)[0] for k, env in enumerate(envs)])
+        obs = obs.astype(np.float32)
+        info = self.runs[0].info
+        returns = np.zeros(episodes)
+        going = np.ones(episodes, dtype=bool)
+        while going.any():
+            idx = np.flatnonzero(going)
+            with torch.no_grad():
+                x = torch.as_tensor(obs[idx], device=self.device).unsqueeze(0)  # [1, L, obs]
+                actions = self.population.actor_net(actor, x)[0].cpu().numpy()
+            for j, k in enumerate(idx):
+                o, r, term, trunc, _ = envs[k].step(info.to_env(actions[j]))
+                obs[k] = o
+                returns[k] += float(r)
+                going[k] = not (term or trunc)
+        return returns.tolist()

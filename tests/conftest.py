@@ -13,6 +13,7 @@ import torch
 
 from mddpg_cli.config import TrainConfig, build_config
 from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
+from mddpg_cli.trainer import Pack
 
 torch.set_num_threads(1)
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -47,6 +48,11 @@ def tiny_config(**overrides: Any) -> TrainConfig:
     return build_config({**TINY, **overrides}).resolved()
 
 
+def solo(**overrides: Any) -> Pack:
+    """A pack of one tiny run (what `mddpg train` trains)."""
+    return Pack([tiny_config(**overrides)])
+
+
 @dataclass
 class ListSink:
     episodes: list[EpisodeRecord] = field(default_factory=list)
@@ -66,6 +72,11 @@ class ListSink:
 
     def checkpoint(self, state: dict[str, Any]) -> None:
         self.checkpoints.append(state)
+
+    ends: list[tuple[str, str | None]] = field(default_factory=list)
+
+    def end(self, status: str, message: str | None) -> None:
+        self.ends.append((status, message))
 
 
 @pytest.fixture

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from mddpg_cli.networks import StackedMLP
@@ -93,17 +94,16 @@ def test_ou_noise_is_correlated_and_resets_to_zero() -> None:
         theta=0.15,
         sigma=0.2,
         dt=1e-2,
-        generator=torch.Generator().manual_seed(0),
-        device=torch.device("cpu"),
+        rng=np.random.default_rng(0),
     )
-    first = ou.sample().clone()
-    second = ou.sample().clone()
+    first = ou.sample().copy()
+    second = ou.sample().copy()
     assert first.shape == (2, 3)
     # One step moves the process by about sigma * sqrt(dt) = 0.02, not by its full scale.
-    assert float((second - first).abs().max()) < 0.1
-    assert not torch.equal(first[0], first[1])  # each agent has its own process
+    assert float(np.abs(second - first).max()) < 0.1
+    assert not np.array_equal(first[0], first[1])  # each agent has its own process
     ou.reset()
-    assert torch.equal(ou.state, torch.zeros(2, 3))
+    assert not ou.state.any()
 
 
 def test_ou_noise_stationary_std_matches_theory() -> None:
@@ -113,8 +113,7 @@ def test_ou_noise_stationary_std_matches_theory() -> None:
         theta=0.15,
         sigma=0.2,
         dt=1e-2,
-        generator=torch.Generator().manual_seed(0),
-        device=torch.device("cpu"),
+        rng=np.random.default_rng(0),
     )
     for _ in range(3000):
         ou.sample()

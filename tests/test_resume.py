@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from mddpg_cli.trainer import StopRequested, Trainer
-from tests.conftest import TINY_CLI, ListSink, tiny_config
+from mddpg_cli.trainer import StopRequested
+from tests.conftest import TINY_CLI, ListSink, solo
 
 SETTINGS = dict(algo="multi", env="Pendulum-v1", steps=2400, eval_every=500, checkpoint_every=600)
 
@@ -25,22 +25,22 @@ def _returns(sink: ListSink) -> list[tuple[list[float], float | None, float | No
 
 def test_a_run_resumed_from_its_checkpoint_equals_one_never_stopped() -> None:
     reference = ListSink()
-    Trainer(tiny_config(**SETTINGS)).run(reference)
+    solo(**SETTINGS).run([reference])
 
     first = ListSink()
-    stopping = Trainer(tiny_config(**SETTINGS))
+    stopping = solo(**SETTINGS)
 
-    def stop_soon(p) -> None:  # type: ignore[no-untyped-def]
+    def stop_soon(_run: int, p) -> None:  # type: ignore[no-untyped-def]
         if p.env_steps >= 900:
             stopping.request_stop()
 
     with pytest.raises(StopRequested):
-        stopping.run(first, progress=stop_soon)
+        stopping.run([first], progress=stop_soon)
     assert first.episodes[-1].env_steps == 1200  # it finished the episode it was in
-    resumed = Trainer(tiny_config(**SETTINGS))
-    resumed.load_state_dict(first.checkpoints[-1])
+    resumed = solo(**SETTINGS)
+    resumed.runs[0].load_state_dict(first.checkpoints[-1])
     second = ListSink()
-    resumed.run(second)
+    resumed.run([second])
     assert _returns(first) + _returns(second) == _returns(reference)
     assert [e.returns for e in first.evaluations + second.evaluations] == [
         e.returns for e in reference.evaluations
@@ -49,7 +49,7 @@ def test_a_run_resumed_from_its_checkpoint_equals_one_never_stopped() -> None:
 
 def test_periodic_checkpoints_are_taken_at_episode_ends() -> None:
     sink = ListSink()
-    Trainer(tiny_config(**SETTINGS)).run(sink)
+    solo(**SETTINGS).run([sink])
     assert [c["counters"]["env_steps"] for c in sink.checkpoints] == [600, 1200, 1800]
 
 

@@ -5,22 +5,22 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from mddpg_cli.trainer import Trainer
-from tests.conftest import ListSink, tiny_config
+from mddpg_cli.trainer import Run
+from tests.conftest import ListSink, solo
 
 
-def _train(sink: ListSink, **settings: object) -> Trainer:
-    trainer = Trainer(tiny_config(**settings))
-    trainer.run(sink)
-    trainer.close()
-    return trainer
+def _train(sink: ListSink, **settings: object) -> Run:
+    pack = solo(**settings)
+    pack.run([sink])
+    pack.close()
+    return pack.runs[0]
 
 
 def test_budget_counts_the_steps_of_all_agents(sink: ListSink) -> None:
-    trainer = _train(sink, algo="multi", env="Pendulum-v1", steps=1000)
-    assert trainer.env_steps == 1000
+    run = _train(sink, algo="multi", env="Pendulum-v1", steps=1000)
+    assert run.env_steps == 1000
     # Three agents step together, so one agent takes about a third of the steps.
-    assert trainer.agent_steps == sum(max(r.lengths) for r in sink.episodes)
+    assert run.agent_steps == sum(max(r.lengths) for r in sink.episodes)
     assert sum(sum(r.lengths) for r in sink.episodes) == 1000
     assert sink.episodes[-1].env_steps == 1000
 
@@ -33,21 +33,21 @@ def test_budget_ending_inside_an_episode_ends_that_episode(sink: ListSink) -> No
 
 
 def test_distributor_is_the_agent_with_the_highest_return(sink: ListSink) -> None:
-    trainer = Trainer(tiny_config(algo="multi", env="Pendulum-v1", steps=1200))
+    pack = solo(algo="multi", env="Pendulum-v1", steps=1200)
     selected: list[tuple[int, list[float], torch.Tensor]] = []
 
     class Watching(ListSink):
         def episode(self, record) -> None:  # type: ignore[no-untyped-def]
             super().episode(record)
-            selected.append((record.selected_agent, record.returns, trainer.population.actor))
+            selected.append((record.selected_agent, record.returns, pack.population.actor))
 
     watcher = Watching()
-    trainer.run(watcher)
+    pack.run([watcher])
     for agent, returns, _ in selected:
         assert agent == int(np.argmax(returns))
         assert returns[agent] == max(returns)
     # After the selection every agent holds the distributor's weights.
-    pop = trainer.population
+    pop = pack.population
     for name, value in pop.agent(0).items():
         assert all(torch.equal(value, pop.agent(e)[name]) for e in range(1, 3)), name
     assert len({agent for agent, _, _ in selected}) > 1 or len(selected) < 3
@@ -67,15 +67,15 @@ def test_done_agents_stop_while_the_others_go_on(sink: ListSink) -> None:
 
 
 def test_termination_is_stored_and_truncation_is_not() -> None:
-    trainer = Trainer(tiny_config(algo="ddpg", env="InvertedPendulum-v5", steps=300))
-    trainer.run(ListSink())
-    terminated = trainer.buffer.terminated[: trainer.buffer.size, 0]
-    episodes = trainer.episodes
+    pack = solo(algo="ddpg", env="InvertedPendulum-v5", steps=300)
+    pack.run([ListSink()])
+    terminated = pack.buffers.contents(0)["terminated"][:, 0]
+    episodes = pack.runs[0].episodes
     # Every finished InvertedPendulum episode of a weak policy ends by falling over.
     assert int(terminated.sum()) in (episodes - 1, episodes)
-    pendulum = Trainer(tiny_config(algo="ddpg", env="Pendulum-v1", steps=400))
-    pendulum.run(ListSink())
-    assert int(pendulum.buffer.terminated[:400].sum()) == 0  # only time-limit truncations
+    pendulum = solo(algo="ddpg", env="Pendulum-v1", steps=400)
+    pendulum.run([ListSink()])
+    assert int(pendulum.buffers.terminated[:400].sum()) == 0  # only time-limit truncations
 
 
 def test_same_seed_gives_identical_episode_returns() -> None:
@@ -108,31 +108,31 @@ def test_ddpg_has_no_parameter_noise_and_ddpg_param_adapts_sigma() -> None:
         assert abs(after - expected) < 1e-12  # type: ignore[operator]
 
 
-def _count_adaptations(trainer: Trainer) -> list[float]:
+def _count_adaptations(run: Run) -> list[float]:
     distances: list[float] = []
-    adapted = trainer._adapted
+    adapted = run._adapted
 
     def spy(d: float) -> float:
         distances.append(d)
         return adapted(d)
 
-    trainer._adapted = spy  # type: ignore[method-assign]
+    run._adapted = spy  # type: ignore[method-assign]
     return distances
 
 
 def test_sigma_adapts_once_per_episode_by_default(sink: ListSink) -> None:
-    trainer = Trainer(tiny_config(algo="ddpg-param", env="Pendulum-v1", steps=600))
-    distances = _count_adaptations(trainer)
-    trainer.run(sink)
+    pack = solo(algo="ddpg-param", env="Pendulum-v1", steps=600)
+    distances = _count_adaptations(pack.runs[0])
+    pack.run([sink])
     assert len(distances) == 3 == len(sink.episodes)
 
 
 def test_adapt_every_adapts_sigma_inside_episodes(sink: ListSink) -> None:
-    trainer = Trainer(tiny_config(algo="ddpg-param", env="Pendulum-v1", steps=200, adapt_every=50))
-    distances = _count_adaptations(trainer)
-    trainer.run(sink)
+    pack = solo(algo="ddpg-param", env="Pendulum-v1", steps=200, adapt_every=50)
+    distances = _count_adaptations(pack.runs[0])
+    pack.run([sink])
     assert len(distances) == 4  # at env steps 50, 100, 150 and 200, none at episode end
-    assert trainer.sigma != 0.1
+    assert pack.runs[0].sigma != 0.1
 
 
 def test_shared_perturbation_gives_every_agent_the_same_behaviour(sink: ListSink) -> None:
@@ -150,43 +150,41 @@ def test_shared_perturbation_gives_every_agent_the_same_behaviour(sink: ListSink
     assert len(set(returns)) == 3  # different env seeds
 
 
-def test_evaluations_run_on_schedule_and_at_the_end(sink: ListSink) -> None:
+def test_evaluations_run_at_the_first_episode_end_after_each_mark_and_at_the_end(
+    sink: ListSink,
+) -> None:
     _train(sink, algo="ddpg", env="Pendulum-v1", steps=1000, eval_every=300)
-    assert [e.env_steps for e in sink.evaluations] == [300, 600, 900, 1000]
+    # Pendulum episodes end every 200 steps: the marks 300, 600 and 900 are evaluated at
+    # 400, 600 and (with the final evaluation) 1000.
+    assert [e.env_steps for e in sink.evaluations] == [400, 600, 1000]
     kinds = [p.kind for p in sink.policies]
     assert kinds[-1] == "final" and "best" in kinds
 
 
 def test_evaluation_is_deterministic_for_a_fixed_policy() -> None:
-    trainer = Trainer(tiny_config(algo="ddpg", env="Pendulum-v1", steps=200))
-    trainer.sink = ListSink()
-    a = trainer._evaluate(trainer.population.actor)
-    b = trainer._evaluate(trainer.population.actor)
+    run = solo(algo="ddpg", env="Pendulum-v1", steps=200).runs[0]
+    a, b = run.evaluate(), run.evaluate()
     assert a.returns == b.returns
 
 
 def test_perturbed_training_keeps_the_noise_in_the_trained_agent(sink: ListSink) -> None:
-    trainer = Trainer(
-        tiny_config(
-            algo="multi",
-            env="Pendulum-v1",
-            steps=600,
-            perturbed_training=True,
-            learning_starts=10_000,
-        )
+    pack = solo(
+        algo="multi",
+        env="Pendulum-v1",
+        steps=600,
+        perturbed_training=True,
+        learning_starts=10_000,
     )
-    start = trainer.population.agent(0)["actor"]
-    trainer.run(sink)
+    start = pack.population.agent(0)["actor"]
+    pack.run([sink])
     # No updates ran, so the distributor differs from its start only by the kept noise.
-    assert not torch.equal(trainer.population.agent(0)["actor"], start)
+    assert not torch.equal(pack.population.agent(0)["actor"], start)
 
 
 def test_unperturbed_training_without_updates_leaves_the_distributor_unchanged(
     sink: ListSink,
 ) -> None:
-    trainer = Trainer(
-        tiny_config(algo="multi", env="Pendulum-v1", steps=600, learning_starts=10_000)
-    )
-    start = trainer.population.agent(0)["actor"]
-    trainer.run(sink)
-    assert torch.equal(trainer.population.agent(0)["actor"], start)
+    pack = solo(algo="multi", env="Pendulum-v1", steps=600, learning_starts=10_000)
+    start = pack.population.agent(0)["actor"]
+    pack.run([sink])
+    assert torch.equal(pack.population.agent(0)["actor"], start)

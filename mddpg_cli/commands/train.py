@@ -154,10 +154,10 @@ def run_train(
 
         current.append(run_id)
         verb = f"resuming at env step {trainer.env_steps}" if resume else "training"
-        device = str(trainer.device)
+        device = str(trainer.pack.device)
         if config.precision == "bf16":
             device += ", bf16 matmuls"
-            if not native_bf16(trainer.device):
+            if not native_bf16(trainer.pack.device):
                 device += " (this CPU has no bf16 units: expect them slower than fp32)"
         err.print(
             f"run {run_id}: {verb}, {config.algo} on {config.env}, {config.agents} agent(s), "

@@ -80,7 +80,7 @@ def guarded(fn: F) -> F:
 
 
 def _register() -> None:
-    from mddpg_cli.commands import compare, export, plot, replay, runs, train
+    from mddpg_cli.commands import compare, db, export, plot, replay, runs, train
 
     app.command("train", help=train.HELP)(guarded(train.command()))
     app.command("runs")(guarded(runs.runs))
@@ -89,6 +89,10 @@ def _register() -> None:
     app.command("export")(guarded(export.export))
     app.command("replay")(guarded(replay.replay))
     app.command("compare")(guarded(compare.compare))
+    schema = typer.Typer(help=db.HELP, no_args_is_help=True)
+    schema.command("current")(guarded(db.current))
+    schema.command("upgrade", help=db.UPGRADE_HELP)(guarded(db.upgrade))
+    app.add_typer(schema, name="db")
 
 
 _register()

@@ -4,6 +4,12 @@ SQLite by default (foreign keys on, WAL, a busy timeout, set by a connect
 listener on our engine); any SQLAlchemy URL works. Writes are batched: one short
 transaction per episode (its row and its per-agent rows), per evaluation and
 per stored policy; never one per environment step.
+
+The schema is versioned by Alembic (`mddpg_cli/migrations`): a new database is
+made by running every migration, an older one is refused until `mddpg db
+upgrade` has migrated it (after a backup copy of an SQLite file). Opening never
+creates a file unless asked (`create=True`: train, compare), and never writes to
+a file that is not an SQLite database: it is checked before SQLite touches it.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import os
 import platform
 import socket
 import sqlite3
+import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata
@@ -24,6 +31,7 @@ import numpy as np
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     DateTime,
     Float,
     ForeignKey,
@@ -35,19 +43,25 @@ from sqlalchemy import (
     delete,
     event,
     inspect,
+    make_url,
     select,
+    text,
 )
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import ArgumentError, DatabaseError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+from sqlalchemy.pool import NullPool
 
+from mddpg_cli import migrations
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
 
 if TYPE_CHECKING:
     import pandas as pd
 
-SCHEMA_VERSION = 1
+# The newest migration in mddpg_cli/migrations/versions (a test keeps the two equal).
+SCHEMA_REVISION = "2"
+SQLITE_HEADER = b"SQLite format 3\x00"
 RUN_STATUSES = ("running", "finished", "interrupted", "failed", "diverged")
 
 
@@ -89,6 +103,7 @@ class Run(Base):
     wall_s: Mapped[float] = mapped_column(Float, default=0.0)
     final_return: Mapped[float | None] = mapped_column(Float)
     best_return: Mapped[float | None] = mapped_column(Float)
+    pack: Mapped[str | None] = mapped_column(String(64), default=None)  # runs trained together
 
 
 class Episode(Base):
@@ -105,6 +120,8 @@ class Episode(Base):
     distance: Mapped[float | None] = mapped_column(Float)
     critic_loss: Mapped[float | None] = mapped_column(Float)
     actor_loss: Mapped[float | None] = mapped_column(Float)
+    # True: ran to its end; False: the budget cut it off; None: not recorded (revision 1).
+    complete: Mapped[bool | None] = mapped_column(Boolean, default=None)
 
 
 class AgentEpisode(Base):
@@ -219,12 +236,211 @@ class RunFilter:
     limit: int | None = None
 
 
-class Store:
-    """Opens (and if new, creates) a run database."""
+def sqlite_file(url: str) -> Path | None:
+    """The file behind an SQLite URL (also `sqlite:///file:PATH?uri=true`); None for a
+    server or an in-memory database."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite" or not parsed.database:
+        return None
+    name = parsed.database
+    if name.startswith("file:"):  # an SQLite URI filename
+        name = name.removeprefix("file:").split("?")[0]
+        name = name.removeprefix("//localhost").removeprefix("//")  # file:///abs -> /abs
+        if parsed.query.get("mode") == "memory":
+            return None
+    return None if name == ":memory:" else Path(name).expanduser()
 
-    def __init__(self, target: str) -> None:
-        self.url = database_url(target)
+
+def _check_sqlite_file(path: Path, target: str, *, create: bool) -> None:
+    """Refuse, before SQLite can create or touch it, a missing file (unless `create`) and
+    a file that is not an SQLite database (SQLite would turn it into one, or fail later)."""
+    if not path.exists():
+        if create:
+            return
+        raise MddpgError(
+            f"no database at --db {target} (no such file); check the path with "
+            f"`ls {path.parent}`; only `mddpg train` and `mddpg compare` create one."
+        )
+    if path.is_dir():
+        raise MddpgError(f"--db {target} is a directory; give a file path such as {path}/runs.db.")
+    with open(path, "rb") as f:
+        header = f.read(len(SQLITE_HEADER))
+    if header and header != SQLITE_HEADER:  # an empty file is an empty SQLite database
+        raise MddpgError(
+            f"cannot open --db {target}: it is not an SQLite database and was left as it "
+            "was; point --db at an mddpg database or a new file."
+        )
+
+
+def _sqlite_transactional(dbapi_connection: Any, _record: Any) -> None:
+    # pysqlite runs DDL outside transactions; let SQLAlchemy's BEGIN cover migrations too.
+    dbapi_connection.isolation_level = None
+
+
+def _plain_engine(url: str, target: str) -> Engine:
+    """An engine without our pragmas and without a pool, to read the schema revision (the
+    WAL pragma would rewrite a refused file's header) and to run migrations (a migration
+    that rebuilds a table must not cascade deletes through foreign keys)."""
+    try:
+        engine = create_engine(url, poolclass=NullPool)
+    except (ArgumentError, SQLAlchemyError, ImportError) as exc:
+        raise MddpgError(
+            f"cannot use --db {target}: {exc}; give a path or a valid SQLAlchemy URL."
+        ) from None
+    if engine.dialect.name == "sqlite":
+        event.listen(engine, "connect", _sqlite_transactional)
+        event.listen(engine, "begin", lambda con: con.exec_driver_sql("BEGIN"))
+    return engine
+
+
+@dataclass(frozen=True)
+class Schema:
+    """Which schema revision a database has; None for a database without tables."""
+
+    revision: str | None
+    stamped: bool  # False: written by the first release (no alembic_version table yet)
+
+
+def _read_schema(con: Connection, target: str) -> Schema:
+    tables = set(inspect(con).get_table_names())
+    if not tables:
+        return Schema(None, stamped=False)
+    if "alembic_version" in tables:
+        versions = list(con.execute(text("SELECT version_num FROM alembic_version")).scalars())
+        if len(versions) == 1:
+            return Schema(str(versions[0]), stamped=True)
+        raise MddpgError(
+            f"--db {target} records {len(versions)} schema revisions instead of one; "
+            "its alembic_version table is damaged."
+        )
+    if {"meta", "runs"} <= tables:
+        version = con.execute(text("SELECT value FROM meta WHERE key = 'schema_version'")).scalar()
+        if version == "1":
+            return Schema("1", stamped=False)
+        raise MddpgError(
+            f"{target} has schema version {version}, which no mddpg release wrote; "
+            "use a new --db file."
+        )
+    raise MddpgError(
+        f"--db {target} is a database of something else (tables: "
+        f"{', '.join(sorted(tables)[:5])}); point --db at an mddpg database or a new file."
+    )
+
+
+def _refuse_revision(schema: Schema, target: str) -> None:
+    """An open database must be at head: older ones are upgraded on request only."""
+    if schema.revision is not None and not migrations.known(schema.revision):
+        raise MddpgError(
+            f"--db {target} has schema revision {schema.revision}, newer than this mddpg "
+            f"knows (up to {SCHEMA_REVISION}); install a newer mddpg to read it."
+        )
+    raise MddpgError(
+        f"--db {target} has schema revision {schema.revision} and this mddpg needs "
+        f"{SCHEMA_REVISION}; run `mddpg db upgrade --db {target}` (it keeps a backup)."
+    )
+
+
+def _cannot_open(target: str, exc: BaseException) -> MddpgError:
+    if isinstance(exc, OperationalError):
+        return MddpgError(f"cannot open --db {target} ({_short(exc)}).")
+    return MddpgError(
+        f"cannot open --db {target} as a run database ({_short(exc)}); "
+        "point --db at an mddpg database or a new file."
+    )
+
+
+def _checked_engine(target: str, *, create: bool) -> tuple[str, Engine, Path | None]:
+    """The URL, a plain engine and the SQLite file (if any) of `target`, checked."""
+    url = database_url(target)
+    try:
+        file = sqlite_file(url)
+    except ArgumentError as exc:
+        raise MddpgError(
+            f"cannot use --db {target}: {exc}; give a path or a valid SQLAlchemy URL."
+        ) from None
+    if file is not None:
+        _check_sqlite_file(file, target, create=create)
+    return url, _plain_engine(url, target), file
+
+
+def schema_of(target: str) -> Schema:
+    """The schema revision of an existing database, read without writing anything."""
+    _, engine, _ = _checked_engine(target, create=False)
+    try:
+        with engine.connect() as con:
+            return _read_schema(con, target)
+    except (DatabaseError, sqlite3.DatabaseError) as exc:
+        raise _cannot_open(target, exc) from None
+    finally:
+        engine.dispose()
+
+
+@dataclass(frozen=True)
+class Upgrade:
+    before: str
+    after: str
+    backup: Path | None  # the copy of an SQLite file made first
+
+
+def upgrade_database(target: str) -> Upgrade:
+    """Migrate an existing database to this mddpg's revision, in one transaction; an
+    SQLite file is copied beside itself first."""
+    _, engine, file = _checked_engine(target, create=False)
+    try:
+        with engine.connect() as con:
+            schema = _read_schema(con, target)
+        if schema.revision is None:
+            raise MddpgError(
+                f"--db {target} has no mddpg tables, so nothing to upgrade; check the path."
+            )
+        if schema.revision == SCHEMA_REVISION:
+            return Upgrade(schema.revision, schema.revision, None)
+        if not migrations.known(schema.revision):
+            _refuse_revision(schema, target)
+        backup = _backup(file, schema.revision) if file is not None else None
+        try:
+            with engine.begin() as con:
+                migrations.upgrade(con, stamp=None if schema.stamped else schema.revision)
+        except (SQLAlchemyError, sqlite3.Error) as exc:
+            kept = f"; a copy from before is {backup}" if backup is not None else ""
+            raise MddpgError(
+                f"upgrading --db {target} failed ({_short(exc)}); it was left at revision "
+                f"{schema.revision}{kept}."
+            ) from None
+    except (DatabaseError, sqlite3.DatabaseError) as exc:
+        raise _cannot_open(target, exc) from None
+    finally:
+        engine.dispose()
+    return Upgrade(schema.revision, SCHEMA_REVISION, backup)
+
+
+def _backup(file: Path, revision: str) -> Path:
+    """A consistent copy (SQLite's backup API, which also takes what is still in the WAL)."""
+    copy = file.with_name(f"{file.name}.rev{revision}-{time.strftime('%Y%m%d-%H%M%S')}.bak")
+    source = sqlite3.connect(file)
+    try:
+        destination = sqlite3.connect(copy)
+        with contextlib.closing(destination):
+            source.backup(destination)
+    finally:
+        source.close()
+    return copy
+
+
+class Store:
+    """Opens a run database at this mddpg's schema revision.
+
+    `create=True` (train, compare) makes a new database where none is; `create=False`
+    (every command that only reads) refuses a missing file or an empty database.
+    """
+
+    def __init__(self, target: str, *, create: bool = True) -> None:
         self.target = target
+        self.url, plain, _ = _checked_engine(target, create=create)
+        try:
+            self._prepare(plain, create)
+        finally:
+            plain.dispose()
         try:
             self.engine: Engine = create_engine(self.url)
         except (ArgumentError, SQLAlchemyError, ImportError) as exc:
@@ -234,45 +450,26 @@ class Store:
         if self.engine.dialect.name == "sqlite":
             event.listen(self.engine, "connect", _on_sqlite_connect)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
-        self._prepare()
         with contextlib.suppress(OperationalError):  # a read-only file can still be read
             self.mark_gone_runs()
 
-    def _prepare(self) -> None:
+    def _prepare(self, plain: Engine, create: bool) -> None:
+        """Check the revision; a database without tables gets every migration, if asked."""
         try:
-            self._check_columns()
-            Base.metadata.create_all(self.engine)
-            with self.sessions.begin() as session:
-                row = session.get(Meta, "schema_version")
-                if row is None:
-                    session.add(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
-                elif row.value != str(SCHEMA_VERSION):
-                    raise MddpgError(
-                        f"{self.target} has schema version {row.value}, this mddpg reads "
-                        f"version {SCHEMA_VERSION}; use the matching mddpg version."
-                    )
-        except (DatabaseError, sqlite3.DatabaseError) as exc:
-            raise MddpgError(
-                f"cannot open --db {self.target} as a run database ({_short(exc)}); "
-                "point --db at an mddpg database or a new file."
-            ) from None
-        except OperationalError as exc:
-            raise MddpgError(f"cannot open --db {self.target} ({_short(exc)}).") from None
-
-    def _check_columns(self) -> None:
-        """Refuse tables that exist with other columns than this version writes."""
-        inspector = inspect(self.engine)
-        existing = set(inspector.get_table_names())
-        for table in Base.metadata.sorted_tables:
-            if table.name not in existing:
-                continue
-            have = {c["name"] for c in inspector.get_columns(table.name)}
-            missing = {c.name for c in table.columns} - have
-            if missing:
+            with plain.connect() as con:
+                schema = _read_schema(con, self.target)
+            if schema.revision is None and create:
+                with plain.begin() as con:
+                    migrations.upgrade(con)
+            elif schema.revision is None:
                 raise MddpgError(
-                    f"{self.target} was written by an incompatible mddpg version (table "
-                    f"{table.name} lacks {', '.join(sorted(missing))}); use a new --db file."
+                    f"--db {self.target} is an empty database without runs; check the path, "
+                    "or train into it first."
                 )
+            elif schema.revision != SCHEMA_REVISION:
+                _refuse_revision(schema, self.target)
+        except (DatabaseError, sqlite3.DatabaseError) as exc:  # OperationalError included
+            raise _cannot_open(self.target, exc) from None
 
     def session(self) -> Session:
         return self.sessions()

@@ -10,7 +10,7 @@ import pytest
 
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
-from mddpg_cli.store import SCHEMA_VERSION, RunFilter, Store, database_url
+from mddpg_cli.store import SCHEMA_REVISION, Base, RunFilter, Store, database_url
 from tests.conftest import tiny_config
 
 
@@ -100,14 +100,37 @@ def test_finishing_a_run_records_status_message_and_end_time(db_url: str) -> Non
     assert run.versions["torch"] and run.pid > 0
 
 
-def test_a_database_of_another_schema_version_is_refused(tmp_path: Path) -> None:
+def test_the_store_expects_the_newest_migration() -> None:
+    from mddpg_cli import migrations
+
+    assert migrations.head() == SCHEMA_REVISION
+
+
+def test_a_new_database_is_made_by_the_migrations_and_matches_the_models(db_url: str) -> None:
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    store = Store(db_url)
+    with store.engine.connect() as con:
+        assert compare_metadata(MigrationContext.configure(con), Base.metadata) == []
+        revision = con.exec_driver_sql("select version_num from alembic_version").scalar()
+        meta = con.exec_driver_sql("select value from meta where key = 'schema_version'")
+        assert (revision, meta.scalar()) == (SCHEMA_REVISION, SCHEMA_REVISION)
+
+
+def test_a_database_of_a_newer_revision_is_refused(tmp_path: Path) -> None:
     _store(str(tmp_path / "runs.db"))
     with sqlite3.connect(tmp_path / "runs.db") as con:
-        con.execute(
-            "update meta set value = ? where key = 'schema_version'", (str(SCHEMA_VERSION + 1),)
-        )
-    with pytest.raises(MddpgError, match="schema version"):
+        con.execute("update alembic_version set version_num = '99'")
+    with pytest.raises(MddpgError, match="revision 99, newer than this mddpg"):
         Store(str(tmp_path / "runs.db"))
+
+
+def test_new_columns_start_empty(db_url: str) -> None:
+    store, run_id = _store(db_url)
+    store.sink(run_id).episode(_episode(0, [-300.0, -100.0, -200.0]))
+    assert store.get_run(run_id).pack is None
+    assert store.episodes(run_id)[0].complete is None
 
 
 def test_paths_become_sqlite_urls_and_urls_pass_through(tmp_path: Path) -> None:

@@ -1,0 +1,1 @@
+"""One script per schema revision, oldest first (r1_baseline, r2_...)."""

@@ -95,11 +95,10 @@ def compare(
 
     if out is not None:
         plots.check_output(out)
-    store = Store(db)
     if report:
         if group is None:
             raise MddpgError("--report needs --group NAME (see `mddpg runs`).")
-        _report(store, group, out)
+        _report(Store(db, create=False), group, out)
         return
     if seeds < 1:
         raise MddpgError(f"--seeds must be at least 1, got {seeds}.")
@@ -124,6 +123,7 @@ def compare(
     algo_names = grid.parse_list(algos, tuple(a.value for a in Algo), "algos")
     job_list = grid.build_grid(env_ids, algo_names, seeds, steps, _parse_sets(overrides or []))
     _check_envs(env_ids, job_list)
+    store = Store(db, create=not resume)  # only now: a refused grid leaves no new file
     kept = 0
     if resume:
         if group is None or not grid.group_runs(store, group):

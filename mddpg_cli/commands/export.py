@@ -43,7 +43,7 @@ def export(
     """Export one table of the selected runs (CSV or Parquet)."""
     check_output_file(out, "--out", (".csv", ".parquet"))
     suffix = out.suffix.lower()
-    store = Store(db)
+    store = Store(db, create=False)
     ids = select_runs(store, run_ids, group=group, env=env, algo=algo)
     frame = read_frame(store, str(table.value), ids)
     if suffix == ".csv":

@@ -47,7 +47,7 @@ def plot(
     if smooth < 1:
         raise MddpgError(f"--smooth must be at least 1, got {smooth}.")
     plots.check_output(out)
-    store = Store(db)
+    store = Store(db, create=False)
     ids = select_runs(store, run_ids, group=group, env=env, algo=algo)
     fig = plots.figure(store, ids, y=str(y.value), x=str(x.value), window=smooth)
     typer.echo(str(plots.write(fig, out)))

@@ -53,7 +53,7 @@ def replay(
         playback.check_video_path(video)
     if render:
         playback.check_display()
-    store = Store(db)
+    store = Store(db, create=False)
     run = store.get_run(run_id)
     policy = store.policy(run_id, checkpoint.value)
     result = playback.replay(

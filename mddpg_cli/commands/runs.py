@@ -35,7 +35,9 @@ def runs(
         )
     if limit is not None and not 1 <= limit <= 10**9:
         raise MddpgError(f"--limit must be between 1 and 1000000000, got {limit}.")
-    rows = Store(db).runs(RunFilter(env_id=env, algo=algo, status=status, group=group, limit=limit))
+    rows = Store(db, create=False).runs(
+        RunFilter(env_id=env, algo=algo, status=status, group=group, limit=limit)
+    )
     table = Table(title=f"{len(rows)} run(s) in {db}")
     for column in (
         "id",
@@ -75,7 +77,7 @@ def show(
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Show one run: status, final numbers, evaluations and its full config."""
-    store = Store(db)
+    store = Store(db, create=False)
     run = store.get_run(run_id)
     out = stdout_console()
     summary = Table(title=f"run {run.id}: {run.algo} on {run.env_id}", show_header=False)

@@ -130,7 +130,7 @@ def run_train(
     from mddpg_cli.store import Store
 
     if resume is not None:
-        config = build_config(Store(db).get_run(resume).config).resolved()
+        config = build_config(Store(db, create=False).get_run(resume).config).resolved()
     else:
         config = runner.resolve(settings, config_file)
     err = Console(stderr=True)

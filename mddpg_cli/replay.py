@@ -2,11 +2,20 @@
 
 Everything needed comes from the database: the actor's raw float32 weights and
 their layout (obs/action sizes, hidden width, action bounds).
+
+Videos are rendered off-screen, on a machine without a GPU by Mesa's software
+renderer (llvmpipe, which uses every core unless LP_NUM_THREADS says otherwise).
+There the cost of a frame is almost all shadow mapping and multisampling, hardly
+the resolution: MuJoCo's defaults (a 4096-pixel shadow map, 4x multisampling,
+reflections) take about 90 ms a frame for HalfCheetah, the fast quality (a
+1024-pixel shadow map, none of the rest) about 15 ms. Rendering every K-th step
+divides the cost by K again; the video then plays at fps / K, still in real time.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +31,7 @@ from mddpg_cli.records import POLICY_FORMAT
 from mddpg_cli.store import Policy
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
+FAST_SHADOW_SIZE = 1024  # pixels; MuJoCo's default 4096 costs 4x the time for a softer edge
 
 
 @dataclass(frozen=True)
@@ -29,6 +39,23 @@ class ReplayResult:
     returns: list[float]
     lengths: list[int]
     frames: int
+
+
+@dataclass(frozen=True)
+class ReplayProgress:
+    episode: int  # 0-based
+    steps: int  # taken in this episode so far
+    max_steps: int | None  # the env's time limit
+    frames: int  # written to the video so far, all episodes
+    done: bool  # the episode has ended
+
+
+@dataclass(frozen=True)
+class VideoOptions:
+    width: int = 480
+    height: int = 270
+    every: int = 1  # render every K-th step
+    fast: bool = True  # no multisampling, no reflections, a small shadow map
 
 
 def actor_from_policy(policy: Policy) -> tuple[StackedMLP, torch.Tensor]:
@@ -71,25 +98,17 @@ def replay(
     video: Path | None = None,
     render: bool = False,
     max_episode_steps: int = 0,
-    size: int = 480,
+    options: VideoOptions | None = None,
+    progress: Callable[[ReplayProgress], None] | None = None,
 ) -> ReplayResult:
     net, params = actor_from_policy(policy)
-    mode = "human" if render else ("rgb_array" if video is not None else None)
-    env, info = make_env(env_id, max_episode_steps=max_episode_steps, render_mode=mode)
-    if mode == "rgb_array" and hasattr(env.unwrapped, "mujoco_renderer"):
-        # MuJoCo envs: our frame size, and the model's tracking camera where it has one
-        # (HalfCheetah runs out of the default view).
-        options: dict[str, Any] = {"width": size, "height": size}
-        if _has_camera(getattr(env.unwrapped, "model"), "track"):  # noqa: B009
-            options["camera_name"] = "track"
-        env.close()
-        env, info = make_env(
-            env_id, max_episode_steps=max_episode_steps, render_mode=mode, **options
-        )
+    look = options or VideoOptions()
+    env, info = _make(env_id, max_episode_steps, render, video is not None, look)
     if info.obs_dim != policy.layout["obs_dim"] or info.act_dim != policy.layout["act_dim"]:
+        env.close()
         raise MddpgError(f"env {env_id} does not match the stored policy's sizes.")
-    writer = open_video(video, fps=int(env.metadata.get("render_fps", 30))) if video else None
-    gif = video is not None and video.suffix.lower() == ".gif"
+    fps = float(env.metadata.get("render_fps", 30)) / look.every
+    writer = open_video(video, fps=fps) if video is not None else None
     frames = 0  # written
     returns, lengths = [], []
     try:
@@ -97,7 +116,7 @@ def replay(
             obs, _ = env.reset(seed=seed + k)
             total, steps, done = 0.0, 0, False
             while not done:
-                if writer is not None and (not gif or steps % 2 == 0):  # gif: every 2nd frame
+                if writer is not None and steps % look.every == 0:
                     writer.append_data(_render(env))
                     frames += 1
                 with torch.no_grad():
@@ -107,6 +126,8 @@ def replay(
                 total += float(reward)
                 steps += 1
                 done = terminated or truncated
+                if progress is not None:
+                    progress(ReplayProgress(k, steps, info.max_episode_steps, frames, done))
             returns.append(total)
             lengths.append(steps)
     finally:
@@ -114,6 +135,33 @@ def replay(
         if writer is not None:
             writer.close()
     return ReplayResult(returns, lengths, frames)
+
+
+def _make(
+    env_id: str, max_episode_steps: int, render: bool, record: bool, look: VideoOptions
+) -> tuple[Any, Any]:
+    """The env in the render mode needed; a recorded MuJoCo env at our frame size, with its
+    tracking camera where it has one (HalfCheetah runs out of the default view)."""
+    mode = "human" if render else ("rgb_array" if record else None)
+    env, info = make_env(env_id, max_episode_steps=max_episode_steps, render_mode=mode)
+    if mode != "rgb_array" or not hasattr(env.unwrapped, "mujoco_renderer"):
+        return env, info
+    kwargs: dict[str, Any] = {"width": look.width, "height": look.height}
+    if _has_camera(getattr(env.unwrapped, "model"), "track"):  # noqa: B009
+        kwargs["camera_name"] = "track"
+    env.close()
+    env, info = make_env(env_id, max_episode_steps=max_episode_steps, render_mode=mode, **kwargs)
+    if look.fast:
+        _fast_rendering(getattr(env.unwrapped, "model"))  # noqa: B009
+    return env, info
+
+
+def _fast_rendering(model: Any) -> None:
+    """Cheaper looks, set before the first frame creates the GL context. Each of these
+    fields only changes the picture, never the physics."""
+    model.vis.quality.offsamples = 0  # no multisampling
+    model.vis.quality.shadowsize = FAST_SHADOW_SIZE
+    model.mat_reflectance[:] = 0.0  # no mirrored floor (a second pass over the scene)
 
 
 def _has_camera(model: Any, name: str) -> bool:
@@ -134,10 +182,10 @@ def _render(env: Any) -> np.ndarray:
         ) from None
 
 
-def open_video(path: Path, fps: int) -> Any:
+def open_video(path: Path, fps: float) -> Any:
     """A frame writer: frames stream to the file, never all in memory."""
     import imageio.v2 as imageio
 
     if path.suffix.lower() == ".gif":
-        return imageio.get_writer(path, mode="I", duration=2000 / fps, loop=0)
+        return imageio.get_writer(path, mode="I", duration=1000 / fps, loop=0)
     return imageio.get_writer(path, fps=fps, macro_block_size=1)

@@ -78,6 +78,84 @@ def test_video_is_rendered_off_screen_with_one_frame_per_step(
     assert frames[..., :3].std() > 5  # a picture, not a flat colour
 
 
+def _record(db: Path, video: Path, *args: str) -> tuple[int, np.ndarray]:
+    """Replay one InvertedPendulum episode to `video`; its length and its frames."""
+    result = runner.invoke(
+        app,
+        [
+            *("replay", str(_run(db, "InvertedPendulum-v5")), "--episodes", "1"),
+            *("--video", str(video), "--db", str(db), *args),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    length = int(result.stdout.split("episode 0: return ")[1].split("(")[1].split()[0])
+    return length, iio.imread(video, index=None)
+
+
+def test_every_k_th_step_is_recorded_and_played_at_fps_over_k(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    import gymnasium as gym
+
+    db, _, _ = grid_db
+    video = tmp_path / "every3.mp4"
+    length, frames = _record(db, video, "--every", "3")
+    assert frames.shape[0] == (length + 2) // 3  # steps 0, 3, 6, ...
+    fps = gym.make("InvertedPendulum-v5").metadata["render_fps"]
+    assert iio.immeta(video)["fps"] == pytest.approx(fps / 3, abs=0.01)
+    assert frames[..., :3].std() > 5
+
+
+def test_size_sets_the_frame_size(grid_db: tuple[Path, str, Any], tmp_path: Path) -> None:
+    db, _, _ = grid_db
+    _, frames = _record(db, tmp_path / "small.mp4", "--size", "320x240")
+    assert frames.shape[1:] == (240, 320, 3)
+    assert frames.std() > 5
+
+
+def test_fast_and_full_quality_draw_the_same_scene_differently(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db, _, _ = grid_db
+    _, fast = _record(db, tmp_path / "fast.mp4", "--every", "50")
+    _, full = _record(db, tmp_path / "full.mp4", "--every", "50", "--quality", "full")
+    assert fast.shape == full.shape and fast.shape[1:] == (270, 480, 3)
+    first_fast, first_full = fast[0].astype(float), full[0].astype(float)
+    assert first_fast.std() > 5 and first_full.std() > 5
+    assert 0 < np.abs(first_fast - first_full).mean() < 20  # only the edges are smoothed
+
+
+def test_fast_quality_drops_reflections_and_keeps_the_picture() -> None:
+    from mddpg_cli.replay import VideoOptions, _make
+
+    pictures = []
+    for fast in (True, False):
+        env, _ = _make("HalfCheetah-v5", 0, False, True, VideoOptions(320, 240, 1, fast))
+        env.reset(seed=0)
+        pictures.append(np.asarray(env.render(), dtype=float))
+        model = env.unwrapped.model
+        assert bool(model.vis.quality.offsamples == 0) is fast
+        assert bool(model.mat_reflectance.max() == 0) is fast
+        env.close()
+    fast_frame, full_frame = pictures
+    assert fast_frame.shape == (240, 320, 3) and fast_frame.std() > 5
+    floor = np.s_[160:, :]  # the cheetah's mirror image in the floor is gone
+    assert np.abs(fast_frame[floor] - full_frame[floor]).mean() > 1
+    sky = np.s_[:80, :]
+    assert np.abs(fast_frame[sky] - full_frame[sky]).mean() < 1
+
+
+def test_replay_shows_progress_on_stderr(grid_db: tuple[Path, str, Any]) -> None:
+    db, _, _ = grid_db
+    result = runner.invoke(
+        app, ["replay", str(_run(db, "Pendulum-v1")), "--episodes", "2", "--db", str(db)]
+    )
+    assert result.exit_code == 0, result.output
+    assert "episode 1/2" in result.stderr and "episode 2/2" in result.stderr
+    assert "200/200 steps" in result.stderr  # Pendulum's episodes always run 200 steps
+    assert "episode 1/2" not in result.stdout
+
+
 def test_best_checkpoint_is_playable(grid_db: tuple[Path, str, Any]) -> None:
     db, _, _ = grid_db
     result = runner.invoke(
@@ -95,6 +173,9 @@ def test_best_checkpoint_is_playable(grid_db: tuple[Path, str, Any]) -> None:
         (["1", "--episodes", "0"], "--episodes must be at least 1"),
         (["1", "--video", "clip.avi"], "unknown suffix"),
         (["1", "--video", "/no/such/dir/clip.mp4"], "does not exist"),
+        (["1", "--every", "0"], "--every must be at least 1"),
+        (["1", "--size", "480"], "--size must be WIDTHxHEIGHT"),
+        (["1", "--size", "8x8"], "each side must be 16 to 4096 pixels"),
     ],
 )
 def test_bad_replay_input_is_one_line(

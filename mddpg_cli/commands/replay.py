@@ -4,18 +4,35 @@ from __future__ import annotations
 
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+)
 
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import Store
 
+if TYPE_CHECKING:
+    from mddpg_cli.replay import ReplayProgress
+
 
 class Checkpoint(StrEnum):
     final = "final"
     best = "best"
+
+
+class Quality(StrEnum):
+    fast = "fast"
+    full = "full"
 
 
 def replay(
@@ -40,6 +57,30 @@ def replay(
     render: Annotated[
         bool, typer.Option("--render", help="Show the episodes in a window (needs a display).")
     ] = False,
+    size: Annotated[
+        str,
+        typer.Option(
+            "--size",
+            help="Video frame size WIDTHxHEIGHT in pixels (MuJoCo envs; classic-control "
+            "envs draw at their own size).",
+        ),
+    ] = "480x270",
+    every: Annotated[
+        int | None,
+        typer.Option(
+            "--every",
+            help="Record every K-th step; the video plays at the env's fps / K, so still "
+            "in real time (default: 1 for .mp4, 2 for .gif).",
+        ),
+    ] = None,
+    quality: Annotated[
+        Quality,
+        typer.Option(
+            "--quality",
+            help="fast: no multisampling or reflections and a small shadow map, about 6x "
+            "faster on a CPU; full: MuJoCo's own settings.",
+        ),
+    ] = Quality.fast,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Play a stored policy deterministically and print each return and their mean."""
@@ -49,6 +90,9 @@ def replay(
         raise MddpgError(f"--episodes must be at least 1, got {episodes}.")
     if seed < 0:
         raise MddpgError(f"--seed must be at least 0, got {seed}.")
+    if every is not None and every < 1:
+        raise MddpgError(f"--every must be at least 1, got {every}.")
+    width, height = _parse_size(size)
     if video is not None:
         playback.check_video_path(video)
     if render:
@@ -56,15 +100,43 @@ def replay(
     store = Store(db, create=False)
     run = store.get_run(run_id)
     policy = store.policy(run_id, checkpoint.value)
-    result = playback.replay(
-        policy,
-        run.env_id,
-        episodes=episodes,
-        seed=seed,
-        video=video,
-        render=render,
-        max_episode_steps=int(run.config.get("max_episode_steps", 0)),
+    gif = video is not None and video.suffix.lower() == ".gif"
+    options = playback.VideoOptions(
+        width=width,
+        height=height,
+        every=every or (2 if gif else 1),  # a GIF of every step is large and slow to play
+        fast=quality is Quality.fast,
     )
+    bar = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("steps, {task.fields[frames]} frames"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+    )
+    tasks: list[TaskID] = []
+
+    def show(p: ReplayProgress) -> None:
+        if len(tasks) <= p.episode:
+            tasks.append(
+                bar.add_task(f"episode {p.episode + 1}/{episodes}", total=p.max_steps, frames=0)
+            )
+        total = p.steps if p.done else p.max_steps  # an episode may end before its limit
+        bar.update(tasks[p.episode], completed=p.steps, total=total, frames=p.frames)
+
+    with bar:
+        result = playback.replay(
+            policy,
+            run.env_id,
+            episodes=episodes,
+            seed=seed,
+            video=video,
+            render=render,
+            max_episode_steps=int(run.config.get("max_episode_steps", 0)),
+            options=options,
+            progress=show,
+        )
     out = stdout_console()
     out.print(
         f"run {run_id} ({run.algo} on {run.env_id}), {checkpoint.value} policy from env "
@@ -76,3 +148,13 @@ def replay(
     out.print(f"mean return {mean:.1f} over {episodes} episode(s)")
     if video is not None:
         out.print(f"video {video} ({result.frames} frames)")
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    width, sep, height = text.lower().partition("x")
+    if not (sep and width.isdigit() and height.isdigit()):
+        raise MddpgError(f"--size must be WIDTHxHEIGHT, e.g. 480x270; got {text!r}.")
+    w, h = int(width), int(height)
+    if not (16 <= w <= 4096 and 16 <= h <= 4096):
+        raise MddpgError(f"--size {text}: each side must be 16 to 4096 pixels.")
+    return w, h

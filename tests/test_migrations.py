@@ -1,6 +1,7 @@
-"""Schema migrations: a database of the first release (runs.db.sample is one) is refused
-until `mddpg db upgrade`, which keeps every row; a revision-1 database built from the
-baseline migration upgrades on SQLite and PostgreSQL alike."""
+"""Schema migrations: a database of the first release (tests/data/release-1.db, that
+release's runs.db.sample) is refused until `mddpg db upgrade`, which keeps every row; a
+revision-1 database built from the baseline migration upgrades on SQLite and PostgreSQL
+alike."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from mddpg_cli.store import SCHEMA_REVISION, Base, Store, database_url
 from tests.conftest import TINY_CLI
 
 runner = CliRunner()
-SAMPLE = Path(__file__).parent.parent / "runs.db.sample"  # written by the first release
+SAMPLE = Path(__file__).parent / "data" / "release-1.db"  # runs.db.sample of the first release
 MODELS = {table.name: table for table in Base.metadata.sorted_tables}
 KEYS = {"runs": "id", "episodes": "run_id, idx", "agent_episodes": "run_id, episode, agent"}
 
@@ -81,6 +82,13 @@ def _store_rows(store: Store, columns: dict[str, list[str]]) -> dict[str, list[d
         for kind in ("best", "final"):
             tables["policies"].append(values(store.policy(run.id, kind), "policies"))
     return tables
+
+
+def test_the_shipped_sample_database_is_at_the_current_revision() -> None:
+    from mddpg_cli.store import schema_of
+
+    sample = Path(__file__).parent.parent / "runs.db.sample"
+    assert schema_of(str(sample)).revision == SCHEMA_REVISION
 
 
 def test_a_release_1_database_is_recognised_as_revision_1(release_1_db: Path) -> None:

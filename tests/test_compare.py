@@ -87,7 +87,7 @@ BAD = [
     (["--address", "ray://x:1"], "applies to --backend ray only"),
     (["--backend", "ray", "--address", "ray://127.0.0.1:1"], "cannot share a local SQLite"),
     (["--report"], "--report needs --group"),
-    (["--report", "--group", "missing"], "no runs in group 'missing'"),
+    (["--report", "--group", "missing"], "no database at --db"),
     (["--out", "fig.jpeg"], "unknown suffix"),
 ]
 
@@ -102,9 +102,7 @@ def test_bad_compare_input_is_one_line_and_writes_nothing(
     )
     assert result.exit_code == 1, result.output
     assert message in result.stderr and result.stderr.count("\n") == 1, result.stderr
-    if db.exists():
-        with sqlite3.connect(db) as con:
-            assert con.execute("select count(*) from runs").fetchone() == (0,)
+    assert not db.exists()  # a refused grid creates no database
 
 
 def test_statistics_follow_their_definitions() -> None:

@@ -110,3 +110,15 @@ def test_sqlite_urls_and_uri_filenames_name_their_file(tmp_path: Path) -> None:
     assert sqlite_file(f"sqlite:///file:{tmp_path}/a.db?mode=ro&uri=true") == tmp_path / "a.db"
     assert sqlite_file("sqlite://") is None
     assert sqlite_file("postgresql://u@localhost/db") is None
+
+
+def test_reporting_a_group_missing_from_an_existing_database_names_the_group(
+    tmp_path: Path,
+) -> None:
+    from mddpg_cli.store import Store
+
+    db = tmp_path / "runs.db"
+    Store(str(db))
+    result = runner.invoke(app, ["compare", "--report", "--group", "missing", "--db", str(db)])
+    assert result.exit_code == 1, result.output
+    assert "no runs in group 'missing'" in result.stderr and result.stderr.count("\n") == 1

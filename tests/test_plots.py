@@ -10,10 +10,16 @@ import numpy as np
 import pandas as pd
 import pytest
 from matplotlib import image
+from matplotlib.figure import Figure
+from matplotlib.transforms import Bbox
 from typer.testing import CliRunner
 
+from mddpg_cli import plots
 from mddpg_cli.cli import app
-from mddpg_cli.plots import METHODS, smooth
+from mddpg_cli.experiments import threshold
+from mddpg_cli.plots import METHODS, THRESHOLD_COLOUR, smooth
+from mddpg_cli.store import RunFilter, Store
+from tests.conftest import TINY_CLI
 
 runner = CliRunner()
 
@@ -22,9 +28,20 @@ def _pixels(path: Path) -> np.ndarray:
     return image.imread(path)[..., :3]  # [H, W, 3] floats in [0, 1]
 
 
-def _has_colour(pixels: np.ndarray, hex_colour: str, tolerance: float = 0.04) -> bool:
+def _crop(pixels: np.ndarray, box: Bbox) -> np.ndarray:
+    """The part of a saved figure's pixels inside `box` (figure-fraction coordinates)."""
+    height, width = pixels.shape[:2]
+    top, bottom = int((1 - box.y1) * height), int((1 - box.y0) * height)
+    return pixels[top:bottom, int(box.x0 * width) : int(box.x1 * width)]
+
+
+def _colour_count(pixels: np.ndarray, hex_colour: str, tolerance: float = 0.04) -> int:
     rgb = np.array([int(hex_colour[i : i + 2], 16) / 255 for i in (1, 3, 5)])
-    return bool((np.abs(pixels - rgb).max(axis=-1) < tolerance).sum() > 200)
+    return int((np.abs(pixels - rgb).max(axis=-1) < tolerance).sum())
+
+
+def _has_colour(pixels: np.ndarray, hex_colour: str, tolerance: float = 0.04) -> bool:
+    return _colour_count(pixels, hex_colour, tolerance) > 200
 
 
 def test_group_figure_has_a_panel_per_env_and_a_line_per_method(
@@ -149,3 +166,264 @@ def test_export_refuses_an_unknown_suffix(grid_db: tuple[Path, str, Any]) -> Non
     db, group, _ = grid_db
     result = runner.invoke(app, ["export", "--group", group, "--out", "x.xlsx", "--db", str(db)])
     assert result.exit_code == 1 and "unknown suffix" in result.stderr
+
+
+# ------------------------------------------------- lines that do not mislead
+@pytest.fixture(scope="module")
+def settings_db(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, int]]:
+    """Tiny real ddpg runs on Pendulum-v1: two seeds at ou_sigma 0.2, one at 0.5 with the
+    same seed as the first, and a short run (one evaluation, at 200 steps) at 0.2."""
+    db = tmp_path_factory.mktemp("settings") / "runs.db"
+    runs = {
+        "a": ["--seed", "0", "--ou-sigma", "0.2", "--steps", "600", "--eval-every", "200"],
+        "b": ["--seed", "0", "--ou-sigma", "0.5", "--steps", "600", "--eval-every", "200"],
+        "c": ["--seed", "1", "--ou-sigma", "0.2", "--steps", "600", "--eval-every", "200"],
+        "short": ["--seed", "2", "--ou-sigma", "0.2", "--steps", "200", "--eval-every", "0"],
+    }
+    ids = {}
+    for name, args in runs.items():
+        result = runner.invoke(
+            app,
+            ["train", "--db", str(db), *TINY_CLI, "--algo", "ddpg", "--env", "Pendulum-v1", *args],
+        )
+        assert result.exit_code == 0, result.output
+        ids[name] = int(result.stdout.split("run ")[1].split()[0])
+    return db, ids
+
+
+def _evals(db: Path, run_id: int, x: str = "env_steps") -> tuple[np.ndarray, np.ndarray]:
+    """A run's evaluations straight from SQL: x (env_steps or wall_s) and mean return."""
+    with sqlite3.connect(db) as con:
+        rows = con.execute(
+            f"select {x}, mean_return from evaluations where run_id = ? order by idx",
+            (run_id,),
+        ).fetchall()
+    return np.array([r[0] for r in rows], float), np.array([r[1] for r in rows], float)
+
+
+def _figure(db: Path, ids: list[int], out: Path, **kwargs: Any) -> Figure:
+    fig = plots.figure(Store(str(db)), ids, **kwargs)
+    plots.write(fig, out)
+    return fig
+
+
+def test_same_seed_runs_with_different_ou_sigma_are_two_lines(
+    settings_db: tuple[Path, dict[str, int]],
+) -> None:
+    db, ids = settings_db
+    lines = plots.lines(Store(str(db)), [ids["a"], ids["b"]])
+    assert [line.label for line in lines] == [
+        "DDPG (OU action noise), ou_sigma=0.2",
+        "DDPG (OU action noise), ou_sigma=0.5",
+    ]
+    assert [line.run_ids for line in lines] == [(ids["a"],), (ids["b"],)]
+    for line, run in zip(lines, ["a", "b"], strict=True):
+        x, mean = _evals(db, ids[run])
+        np.testing.assert_array_equal(line.x, x)
+        np.testing.assert_allclose(line.mean, mean)  # each run its own line, not averaged
+
+
+def test_lines_of_one_method_differ_in_style_and_the_legend_names_them(
+    settings_db: tuple[Path, dict[str, int]], tmp_path: Path
+) -> None:
+    db, ids = settings_db
+    both = _figure(db, [ids["a"], ids["b"]], tmp_path / "both.png")
+    one = _figure(db, [ids["a"]], tmp_path / "one.png")
+    drawn = [
+        ln
+        for ln in both.axes[0].get_lines()
+        if ln.get_linestyle() != "None" and ln.get_color() != THRESHOLD_COLOUR
+    ]
+    assert {ln.get_color() for ln in drawn} == {METHODS["ddpg"][0]}
+    assert len({ln.get_linestyle() for ln in drawn}) == 2
+    texts = [t.get_text() for t in both.legends[0].get_texts()]
+    assert any("ou_sigma=0.2" in t for t in texts) and any("ou_sigma=0.5" in t for t in texts)
+    # Two lines draw clearly more of the method's colour inside the panel than one.
+    blue = METHODS["ddpg"][0]
+    panel_both = _crop(_pixels(tmp_path / "both.png"), both.axes[0].get_position())
+    panel_one = _crop(_pixels(tmp_path / "one.png"), one.axes[0].get_position())
+    assert _colour_count(panel_both, blue) > 1.3 * _colour_count(panel_one, blue) > 0
+
+
+def test_the_cli_plots_same_seed_runs_as_two_lines(
+    settings_db: tuple[Path, dict[str, int]], tmp_path: Path
+) -> None:
+    db, ids = settings_db
+    out = tmp_path / "fig.png"
+    result = runner.invoke(
+        app, ["plot", str(ids["a"]), str(ids["b"]), "--db", str(db), "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip() == str(out) and f"writing figure {out}" in result.stderr
+    assert _has_colour(_pixels(out), METHODS["ddpg"][0])
+
+
+def test_by_chooses_the_keys_and_labels_lines_by_them(
+    settings_db: tuple[Path, dict[str, int]],
+) -> None:
+    db, ids = settings_db
+    chosen = [ids["a"], ids["b"], ids["c"]]
+    lines = plots.lines(Store(str(db)), chosen, by=plots.grouping_keys(["ou_sigma,hidden"]))
+    assert [line.label for line in lines] == [
+        "DDPG (OU action noise), ou_sigma=0.2, hidden=32",
+        "DDPG (OU action noise), ou_sigma=0.5, hidden=32",
+    ]
+    assert [line.run_ids for line in lines] == [(ids["a"], ids["c"]), (ids["b"],)]
+
+
+def test_by_that_would_average_different_settings_is_refused(
+    settings_db: tuple[Path, dict[str, int]], tmp_path: Path
+) -> None:
+    db, ids = settings_db
+    out = tmp_path / "fig.png"
+    result = runner.invoke(
+        app,
+        [
+            "plot",
+            str(ids["a"]),
+            str(ids["b"]),
+            "--by",
+            "hidden",
+            "--db",
+            str(db),
+            "--out",
+            str(out),
+        ],
+    )
+    assert result.exit_code == 1, result.output
+    assert "differ in ou_sigma" in result.stderr and "--by ou_sigma" in result.stderr
+    assert result.stderr.count("\n") == 1 and not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("by", "message"), [("sigma", "--by 'sigma' is not a setting"), ("env", "--by env")]
+)
+def test_by_an_unknown_or_fixed_key_is_one_line(
+    settings_db: tuple[Path, dict[str, int]], by: str, message: str
+) -> None:
+    db, ids = settings_db
+    result = runner.invoke(app, ["plot", str(ids["a"]), "--by", by, "--db", str(db)])
+    assert result.exit_code == 1, result.output
+    assert message in result.stderr and result.stderr.count("\n") == 1, result.stderr
+
+
+def test_a_short_run_never_extends_its_line(settings_db: tuple[Path, dict[str, int]]) -> None:
+    db, ids = settings_db
+    (line,) = plots.lines(Store(str(db)), [ids["a"], ids["c"], ids["short"]])
+    assert line.run_ids == tuple(sorted([ids["a"], ids["c"], ids["short"]]))
+    (short_x,), (short_y,) = _evals(db, ids["short"])
+    (xa, ya), (xc, yc) = _evals(db, ids["a"]), _evals(db, ids["c"])
+    np.testing.assert_array_equal(xa, xc)
+    np.testing.assert_array_equal(line.x, xa)  # the short run adds no x of its own
+    at_short = line.x == short_x
+    np.testing.assert_array_equal(line.runs, np.where(at_short, 3, 2))
+    expected = np.where(at_short, (ya + yc + short_y) / 3, (ya + yc) / 2)
+    np.testing.assert_allclose(line.mean, expected)
+    assert line.low is not None and line.high is not None and not np.isnan(line.low).any()
+
+
+def test_a_run_stops_counting_after_its_last_evaluation_on_any_clock(
+    settings_db: tuple[Path, dict[str, int]],
+) -> None:
+    db, ids = settings_db
+    (line,) = plots.lines(Store(str(db)), [ids["a"], ids["short"]], x="wall")
+    wall_a, returns_a = _evals(db, ids["a"], "wall_s")
+    (wall_short,), _ = _evals(db, ids["short"], "wall_s")
+    # On the wall clock the short run's only evaluation falls between run a's points.
+    past = line.x > wall_short
+    assert past.any() and line.x.max() == wall_a[-1]
+    np.testing.assert_array_equal(line.runs[past], 1)
+    np.testing.assert_allclose(line.mean[past], np.interp(line.x[past], wall_a, returns_a))
+
+
+def test_a_run_with_one_evaluation_is_marked(
+    settings_db: tuple[Path, dict[str, int]], tmp_path: Path
+) -> None:
+    db, ids = settings_db
+    (line,) = plots.lines(Store(str(db)), [ids["short"]])
+    (x,), (y,) = _evals(db, ids["short"])
+    assert line.single == ((ids["short"], x, y),)
+    fig = _figure(db, [ids["short"]], tmp_path / "one.png")
+    texts = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "1 evaluation (a run's only point)" in texts
+    markers = [ln for ln in fig.axes[0].get_lines() if ln.get_marker() == "D"]
+    assert [(ln.get_xdata()[0], ln.get_ydata()[0]) for ln in markers] == [(x, y)]
+    # The marker shows in the panel: enough of the method's colour for a diamond, not a dot.
+    panel = _crop(_pixels(tmp_path / "one.png"), fig.axes[0].get_position())
+    assert _colour_count(panel, METHODS["ddpg"][0], tolerance=0.1) > 40
+
+
+def test_runs_with_many_evaluations_are_not_marked(
+    settings_db: tuple[Path, dict[str, int]], tmp_path: Path
+) -> None:
+    db, ids = settings_db
+    fig = _figure(db, [ids["a"], ids["c"]], tmp_path / "two.png")
+    assert not [ln for ln in fig.axes[0].get_lines() if ln.get_marker() == "D"]
+    assert not any("1 evaluation" in t.get_text() for t in fig.legends[0].get_texts())
+
+
+def test_the_figure_has_one_legend_outside_every_panel(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db, group, _ = grid_db
+    store = Store(str(db))
+    ids = [r.id for r in store.runs(RunFilter(group=group))]
+    out = tmp_path / "fig.png"
+    fig = _figure(db, ids, out)
+    assert len(fig.legends) == 1
+    assert all(ax.get_legend() is None for ax in fig.axes)
+    legend = fig.legends[0].get_window_extent().transformed(fig.transFigure.inverted())
+    for ax in fig.axes:
+        assert not legend.overlaps(ax.get_position()), ax.get_title()
+    texts = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert sum(METHODS["multi"][1] in t for t in texts) == 1  # once, not once per panel
+    pixels = _crop(_pixels(out), legend)
+    for colour, _ in METHODS.values():
+        assert _colour_count(pixels, colour) > 20, colour  # the handles, below the panels
+
+
+def test_return_panels_draw_the_envs_threshold(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db, group, _ = grid_db
+    ids = [r.id for r in Store(str(db)).runs(RunFilter(group=group)) if r.env_id == "Pendulum-v1"]
+    out = tmp_path / "fig.png"
+    fig = _figure(db, ids, out)
+    level = threshold("Pendulum-v1")
+    assert level is not None
+    (line,) = [ln for ln in fig.axes[0].get_lines() if ln.get_color() == THRESHOLD_COLOUR]
+    assert line.get_linestyle() == "--" and set(line.get_ydata()) == {level}
+    assert "return threshold (the env's experiment file)" in [
+        t.get_text() for t in fig.legends[0].get_texts()
+    ]
+    # A dashed red row across the panel: many red pixels in one row.
+    panel = _crop(_pixels(out), fig.axes[0].get_position())
+    rgb = np.array([int(THRESHOLD_COLOUR[i : i + 2], 16) / 255 for i in (1, 3, 5)])
+    red_per_row = (np.abs(panel - rgb).max(axis=-1) < 0.08).sum(axis=1)
+    assert red_per_row.max() > 0.4 * panel.shape[1]
+
+
+def test_other_panels_draw_no_threshold(grid_db: tuple[Path, str, Any], tmp_path: Path) -> None:
+    db, group, _ = grid_db
+    ids = [r.id for r in Store(str(db)).runs(RunFilter(group=group)) if r.env_id == "Pendulum-v1"]
+    out = tmp_path / "fig.png"
+    fig = _figure(db, ids, out, y="sigma")
+    assert not [ln for ln in fig.axes[0].get_lines() if ln.get_color() == THRESHOLD_COLOUR]
+    panel = _crop(_pixels(out), fig.axes[0].get_position())
+    assert _colour_count(panel, THRESHOLD_COLOUR, tolerance=0.08) == 0
+
+
+def test_compare_report_says_which_figure_it_writes_and_replaces(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db, group, _ = grid_db
+    out = tmp_path / f"{group}.png"
+    args = ["compare", "--report", "--group", group, "--db", str(db), "--out", str(out)]
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    assert f"writing figure {out}" in first.stderr and "replacing" not in first.stderr
+    before = out.stat().st_mtime_ns
+    second = runner.invoke(app, args)
+    assert second.exit_code == 0, second.output
+    assert f"replacing the existing figure {out}" in second.stderr
+    assert out.stat().st_mtime_ns >= before and f"figure {out}" in second.stdout

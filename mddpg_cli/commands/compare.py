@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
+from mddpg_cli.commands.options import DEFAULT_DB, DbOption, announce_figure, stdout_console
 from mddpg_cli.config import PAPER_ENVS, Algo
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import Store, database_url
@@ -255,5 +255,6 @@ def _report(store: Store, group: str, out: Path | None) -> None:
     fig = plots.figure(
         store, ids, title=f"group {group}: evaluation return (mean over seeds, 95% CI)"
     )
-    path = plots.write(fig, out or Path(f"{group}.png"))
-    typer.echo(f"figure {path}")
+    path = out or Path(f"{group}.png")
+    announce_figure(path)
+    typer.echo(f"figure {plots.write(fig, path)}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -19,6 +20,14 @@ DbOption = Annotated[
         "postgresql://user@host/db.",
     ),
 ]
+
+
+def announce_figure(path: Path) -> None:
+    """Say on stderr which figure file is about to be written, and if it replaces one."""
+    if path.exists():
+        typer.echo(f"replacing the existing figure {path}", err=True)
+    else:
+        typer.echo(f"writing figure {path}", err=True)
 
 
 def stdout_console() -> Console:

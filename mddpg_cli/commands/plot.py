@@ -16,6 +16,7 @@ from mddpg_cli.commands.options import (
     EnvOption,
     GroupOption,
     RunIdsArgument,
+    announce_figure,
 )
 from mddpg_cli.commands.select import select_runs
 from mddpg_cli.errors import MddpgError
@@ -38,16 +39,28 @@ def plot(
     smooth: Annotated[
         int, typer.Option("--smooth", help="Moving-average window in points (1: none).")
     ] = 1,
+    by: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--by",
+            help="Split each method's runs into lines by these settings (repeatable or a "
+            "comma list, e.g. --by ou_sigma,hidden). Default: by every learning setting "
+            "that differs among the runs; runs that differ in more than their seed are "
+            "never averaged.",
+        ),
+    ] = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Write the Figure-4 plot: one panel per env, one line per method, mean over seeds with
-    a 95% band."""
+    """Write the Figure-4 plot: one panel per env, one line per method and setting, the mean
+    over seeds with a 95% band."""
     from mddpg_cli import plots  # matplotlib and scipy load only when plotting
 
     if smooth < 1:
         raise MddpgError(f"--smooth must be at least 1, got {smooth}.")
+    keys = plots.grouping_keys(by) if by else None
     plots.check_output(out)
     store = Store(db)
     ids = select_runs(store, run_ids, group=group, env=env, algo=algo)
-    fig = plots.figure(store, ids, y=str(y.value), x=str(x.value), window=smooth)
+    fig = plots.figure(store, ids, y=str(y.value), x=str(x.value), window=smooth, by=keys)
+    announce_figure(out)
     typer.echo(str(plots.write(fig, out)))

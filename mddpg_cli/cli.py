@@ -9,25 +9,46 @@ from __future__ import annotations
 import functools
 import sys
 from collections.abc import Callable
-from typing import Any, NoReturn, TypeVar
+from typing import Annotated, Any, NoReturn, TypeVar
 
 import typer
 from sqlalchemy.exc import SQLAlchemyError
-from typer.core import TyperGroup
+from typer.core import TyperCommand, TyperGroup
 
+from mddpg_cli import __version__
 from mddpg_cli.errors import MddpgError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def _flags_without_type(params: list[Any]) -> list[Any]:
+    """Typer's help shows `<bool>` after a flag although a flag takes no value; blank it."""
+    for param in params:
+        if getattr(param, "is_flag", False):
+            param.metavar = ""
+    return params
+
+
+class Command(TyperCommand):
+    """A command whose flags (--help, --render, ...) show no value type in --help."""
+
+    def get_params(self, ctx: Any) -> list[Any]:
+        return _flags_without_type(super().get_params(ctx))
+
+
 class OneLineErrors(TyperGroup):
     """Usage errors (a bad type, an unknown option) as one line, like every other error."""
+
+    def get_params(self, ctx: Any) -> list[Any]:
+        return _flags_without_type(super().get_params(ctx))
 
     def main(self, *args: Any, **kwargs: Any) -> Any:
         standalone = kwargs.pop("standalone_mode", True)
         try:
             code = super().main(*args, **{**kwargs, "standalone_mode": False})
         except Exception as exc:
+            if type(exc).__name__ == "NoArgsIsHelpError":
+                sys.exit(0)  # bare `mddpg`: the help is printed already; asking for it is fine
             # Typer's vendored Click usage errors carry `format_message` and `exit_code`.
             if not standalone or not hasattr(exc, "format_message"):
                 raise
@@ -45,9 +66,27 @@ app = typer.Typer(
     name="mddpg",
     help="Train and compare DDPG, DDPG + parameter noise and Multi-DDPG; every run goes to SQL.",
     no_args_is_help=True,
-    add_completion=False,
+    rich_markup_mode="markdown",  # help paragraphs reflow; `code` stands out
     pretty_exceptions_enable=False,
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"mddpg {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_print_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
+) -> None:
+    """The options of `mddpg` itself (its help text is the app's)."""
 
 
 def _fail(message: str) -> NoReturn:
@@ -82,13 +121,14 @@ def guarded(fn: F) -> F:
 def _register() -> None:
     from mddpg_cli.commands import compare, export, plot, replay, runs, train
 
-    app.command("train", help=train.HELP)(guarded(train.command()))
-    app.command("runs")(guarded(runs.runs))
-    app.command("show")(guarded(runs.show))
-    app.command("plot")(guarded(plot.plot))
-    app.command("export")(guarded(export.export))
-    app.command("replay")(guarded(replay.replay))
-    app.command("compare")(guarded(compare.compare))
+    app.command("train", help=train.HELP, cls=Command)(guarded(train.command()))
+    app.command("runs", cls=Command)(guarded(runs.runs))
+    app.command("groups", cls=Command)(guarded(runs.groups))
+    app.command("show", cls=Command)(guarded(runs.show))
+    app.command("plot", cls=Command)(guarded(plot.plot))
+    app.command("export", cls=Command)(guarded(export.export))
+    app.command("replay", cls=Command)(guarded(replay.replay))
+    app.command("compare", cls=Command)(guarded(compare.compare))
 
 
 _register()

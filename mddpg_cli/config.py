@@ -121,7 +121,11 @@ class TrainConfig:
         "literal 'perturb the distributor, then copy').",
     )
     perturbed_training: bool = _f(
-        False, "multi: train theta + eps itself (literal eq. (3); noise piles up, see DESIGN.md)."
+        False,
+        "multi: train theta + eps itself, the literal eq. (3). Off by default: the noise "
+        "then piles up episode after episode (on InvertedPendulum it drove the actor's "
+        "weight RMS from 0.04 to 2.7; its tanh saturated and it stalled at 318 while both "
+        "baselines reached 1000).",
     )
 
     max_episode_steps: int = _f(

@@ -4,12 +4,17 @@ Definitions follow rliable (Agarwal et al., 2021) where it has one: the
 interquartile mean (IQM) of the runs' final scores, the probability of
 improvement P(X > Y) (the Mann-Whitney U statistic over n * m), and percentile
 bootstrap confidence intervals (scipy.stats.bootstrap).
+
+Intervals need seeds: below `MIN_SEEDS` there is none (the bootstrap of two seeds only
+spans their min and max, which is no 95% interval), and below `FEW_SEEDS` one is rough
+(the percentile bootstrap is too narrow at so few); `interval_quality` says which.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -18,6 +23,15 @@ from scipy import stats as sps
 CONFIDENCE = 0.95
 RESAMPLES = 2000
 X_COLUMNS = {"env_steps": "env_steps", "agent_steps": "agent_steps", "wall": "wall_s"}
+MIN_SEEDS = 3  # fewer seeds: no interval
+FEW_SEEDS = 5  # fewer seeds: a rough interval, marked as such
+
+
+def interval_quality(seeds: int) -> Literal["none", "rough", "ok"]:
+    """What `seeds` seeds allow: no interval, a rough one, or a sound one."""
+    if seeds < MIN_SEEDS:
+        return "none"
+    return "rough" if seeds < FEW_SEEDS else "ok"
 
 
 def mean_ci(values: np.ndarray, seed: int = 0) -> tuple[float, float]:
@@ -90,8 +104,8 @@ class Row:
     algo: str
     seeds: int
     final_mean: float
-    ci_low: float
-    ci_high: float
+    ci_low: float | None  # None below MIN_SEEDS seeds
+    ci_high: float | None
     iqm: float
     auc: float
     threshold: float | None
@@ -122,7 +136,7 @@ def summarize(
         if not finals:
             continue
         final = np.array(finals)
-        low, high = mean_ci(final)
+        low, high = mean_ci(final) if len(final) >= MIN_SEEDS else (None, None)
         rows.append(
             Row(
                 str(env),

@@ -488,9 +488,10 @@ class Store:
         with self.session() as session:
             row = session.get(Policy, (run_id, kind))
         if row is None:
+            other = "final" if kind == "best" else "best"
             raise MddpgError(
                 f"run {run_id} has no stored {kind} policy; it may not have "
-                "finished an evaluation (try --checkpoint best or another run)."
+                f"finished an evaluation (try --checkpoint {other} or another run)."
             )
         return row
 

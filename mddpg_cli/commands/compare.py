@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from mddpg_cli.commands.formats import FormatOption, OutputFormat, print_records
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.config import PAPER_ENVS, Algo
 from mddpg_cli.errors import MddpgError
@@ -39,18 +40,20 @@ def compare(
         int | None,
         typer.Option(
             "--steps",
-            help="Budget per run in total env steps (default: each env's experiment file).",
+            help="Budget per run in total env steps; without it, each env's experiment file "
+            "sets it.",
         ),
     ] = None,
     jobs: Annotated[
-        int | None, typer.Option("--jobs", help="Runs at once (default: the number of CPU cores).")
+        int | None,
+        typer.Option("--jobs", help="Runs at once; without it, one per CPU core."),
     ] = None,
     group: Annotated[
         str | None,
         typer.Option(
             "--group",
-            help="Name of the group (default: compare-DATE-TIME). With --report: the "
-            "stored group to report.",
+            help="Name of the group; without it, compare-DATE-TIME. With --report or "
+            "--resume: the stored group (`mddpg groups` lists them).",
         ),
     ] = None,
     backend: Annotated[
@@ -59,7 +62,7 @@ def compare(
     address: Annotated[
         str | None,
         typer.Option(
-            "--address", help="Ray cluster address (default: start a local Ray instance)."
+            "--address", help="Ray cluster address; without it, a local Ray instance starts."
         ),
     ] = None,
     resume: Annotated[
@@ -71,11 +74,14 @@ def compare(
         ),
     ] = False,
     report: Annotated[
-        bool, typer.Option("--report", help="Only report the stored --group; train nothing.")
+        bool,
+        typer.Option(
+            "--report", help="Only report the stored --group (and write its figure); train nothing."
+        ),
     ] = False,
     out: Annotated[
         Path | None,
-        typer.Option("--out", help="Figure file (.png, .svg, .pdf; default: GROUP.png)."),
+        typer.Option("--out", help="Figure file: .png, .svg or .pdf; without it, GROUP.png."),
     ] = None,
     overrides: Annotated[
         list[str] | None,
@@ -85,11 +91,16 @@ def compare(
             "--set hidden=64 --set eval_every=1000.",
         ),
     ] = None,
+    fmt: FormatOption = OutputFormat.table,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Train every method x env x seed as one group in parallel, then print the comparison
-    table (mean and 95% CI over seeds, IQM, AUC, steps to threshold, P(multi > baseline))
-    and write the group's figure."""
+    and write the group's figure.
+
+    Per env and method over seeds: the final mean with its 95% CI, IQM, AUC, env steps
+    to the env's threshold and P(multi > method). An interval needs 3 seeds; below 5 it
+    is marked rough.
+    """
     from mddpg_cli import compare as grid
     from mddpg_cli import plots
 
@@ -98,8 +109,8 @@ def compare(
     store = Store(db)
     if report:
         if group is None:
-            raise MddpgError("--report needs --group NAME (see `mddpg runs`).")
-        _report(store, group, out)
+            raise MddpgError("--report needs --group NAME; `mddpg groups` lists them.")
+        _report(store, group, out, fmt)
         return
     if seeds < 1:
         raise MddpgError(f"--seeds must be at least 1, got {seeds}.")
@@ -128,7 +139,7 @@ def compare(
     if resume:
         if group is None or not grid.group_runs(store, group):
             raise MddpgError(
-                "--resume needs the --group NAME of a stored group (see `mddpg runs`)."
+                "--resume needs the --group NAME of a stored group; `mddpg groups` lists them."
             )
         job_list, kept = grid.plan_resume(store, group, job_list)
     group = group or time.strftime("compare-%Y%m%d-%H%M%S")
@@ -170,7 +181,7 @@ def compare(
     err.print(f"group {group} finished in {time.perf_counter() - started:.0f} s")
     for error in errors:
         err.print(f"[red]a run failed:[/] {error}")
-    _report(store, group, out)
+    _report(store, group, out, fmt)
     if errors:
         raise MddpgError(
             f"{len(errors)} run(s) of group {group} failed; see `mddpg runs --group {group}`."
@@ -246,14 +257,19 @@ def _progress_table(store: Store, group: str, total: int) -> Table:
     return table
 
 
-def _report(store: Store, group: str, out: Path | None) -> None:
+def _report(store: Store, group: str, out: Path | None, fmt: OutputFormat) -> None:
     from mddpg_cli import plots
-    from mddpg_cli.report import group_report
+    from mddpg_cli.report import FIELDS, group_report, render
 
-    table, ids = group_report(store, group)
-    stdout_console().print(table)
+    report = group_report(store, group)
+    if fmt is OutputFormat.table:
+        console = stdout_console()
+        console.print(render(report, console))
+    else:
+        print_records(report.records, fmt, FIELDS)
     fig = plots.figure(
-        store, ids, title=f"group {group}: evaluation return (mean over seeds, 95% CI)"
+        store, report.run_ids, title=f"group {group}: evaluation return (mean over seeds, 95% CI)"
     )
     path = plots.write(fig, out or Path(f"{group}.png"))
-    typer.echo(f"figure {path}")
+    # A script reading JSON or CSV from stdout gets nothing else there.
+    typer.echo(f"figure {path}", err=fmt is not OutputFormat.table)

@@ -1,7 +1,11 @@
-"""`mddpg export`: a table of stored runs to CSV or Parquet through pandas."""
+"""`mddpg export`: a table of stored runs to CSV or Parquet through pandas.
+
+Every row names its run (env, algo, seed, group, name), so one file stands alone.
+"""
 
 from __future__ import annotations
 
+import sys
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -22,6 +26,7 @@ from mddpg_cli.outputs import check_output_file
 from mddpg_cli.store import TABLES, Store, read_frame
 
 TableName = StrEnum("TableName", {k: k for k in TABLES})  # type: ignore[misc]
+RUN_COLUMNS = ["run_id", "env_id", "algo", "seed", "group_name", "name"]
 
 
 def export(
@@ -35,18 +40,26 @@ def export(
             "--table", help="Which rows: runs, episodes, agents (per-agent returns) or evals."
         ),
     ] = TableName.evals,  # type: ignore[attr-defined]
-    out: Annotated[Path, typer.Option("--out", help="Output file: .csv or .parquet.")] = Path(
-        "export.csv"
-    ),
+    out: Annotated[
+        Path, typer.Option("--out", help="Output file: .csv or .parquet; - writes CSV to stdout.")
+    ] = Path("export.csv"),
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Export one table of the selected runs (CSV or Parquet)."""
-    check_output_file(out, "--out", (".csv", ".parquet"))
-    suffix = out.suffix.lower()
+    to_stdout = str(out) == "-"
+    if not to_stdout:
+        check_output_file(out, "--out", (".csv", ".parquet"))
     store = Store(db)
     ids = select_runs(store, run_ids, group=group, env=env, algo=algo)
     frame = read_frame(store, str(table.value), ids)
-    if suffix == ".csv":
+    if table.value != "runs":
+        runs = read_frame(store, "runs", ids)[RUN_COLUMNS]
+        frame = runs.merge(frame, on="run_id", how="right")
+    if to_stdout:
+        frame.to_csv(sys.stdout, index=False)
+        typer.echo(f"{len(frame)} rows", err=True)
+        return
+    if out.suffix.lower() == ".csv":
         frame.to_csv(out, index=False)
     else:
         try:

@@ -8,7 +8,11 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
+from mddpg_cli.config import Algo
+
 DEFAULT_DB = "runs.db"
+ALGOS = tuple(a.value for a in Algo)
+ALGO_METAVAR = f"<{'|'.join(ALGOS)}>"  # the choices in --help, as Typer shows an enum's
 
 DbOption = Annotated[
     str,
@@ -28,6 +32,12 @@ def stdout_console() -> Console:
 
 # Choosing stored runs (plot, export): by id, by group, or by env (and method).
 RunIdsArgument = Annotated[list[int] | None, typer.Argument(help="Run ids (see `mddpg runs`).")]
-GroupOption = Annotated[str | None, typer.Option("--group", help="Every run of this group.")]
+GroupOption = Annotated[
+    str | None,
+    typer.Option("--group", help="Every run of this group (`mddpg groups` lists them)."),
+]
 EnvOption = Annotated[str | None, typer.Option("--env", help="Every run on this env id.")]
-AlgoOption = Annotated[str | None, typer.Option("--algo", help="With --env: only this method.")]
+AlgoOption = Annotated[
+    str | None,
+    typer.Option("--algo", metavar=ALGO_METAVAR, help="With --env: only this method."),
+]

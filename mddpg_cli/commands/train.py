@@ -30,25 +30,45 @@ HELP = (
 
 # Options shown first in --help; the rest are grouped as hyper-parameters.
 _MAIN = ("algo", "env", "steps", "seed", "agents", "device", "threads")
+_NO = "no_"  # prefix of the parameters of the hidden --no-SWITCH options
 
 
-def _setting_parameter(name: str) -> inspect.Parameter:
+def _setting_parameters(name: str) -> list[inspect.Parameter]:
+    """The option of one config field (a switch also gets a hidden --no-SWITCH)."""
     f = FIELDS[name]
     kind = field_type(name)
     flag = "--" + name.replace("_", "-")
-    decls = (f"{flag}/--no-{flag[2:]}",) if kind is bool else (flag,)
+    choices = f.metadata["choices"]
+    text = f.metadata["help"]
+    if kind is bool:
+        text += f" {flag.replace('--', '--no-', 1)} turns it off again (over --config)."
     option = typer.Option(
-        *decls,
-        help=f"{f.metadata['help']} (default: {f.default})",
-        show_default=False,
+        flag,
+        help=text,
+        metavar=f"<{'|'.join(choices)}>" if choices else None,
         rich_help_panel="Run" if name in _MAIN else "Hyper-parameters",
     )
-    return inspect.Parameter(
-        name,
-        inspect.Parameter.KEYWORD_ONLY,
-        default=None,
-        annotation=Annotated[kind | None, option],
-    )  # type: ignore[valid-type]
+    # The real default shows as [default: x] like every other option's; `train` keeps
+    # only the options given on the command line, so an experiment file still applies.
+    params = [
+        inspect.Parameter(
+            name,
+            inspect.Parameter.KEYWORD_ONLY,
+            default=f.default,
+            annotation=Annotated[kind, option],
+        )
+    ]
+    if kind is bool:  # hidden: a second column of --no-... would squeeze the help text
+        negative = typer.Option(flag.replace("--", "--no-", 1), hidden=True)
+        params.append(
+            inspect.Parameter(
+                _NO + name,
+                inspect.Parameter.KEYWORD_ONLY,
+                default=False,
+                annotation=Annotated[bool, negative],
+            )
+        )
+    return params
 
 
 def _fixed_parameters() -> list[inspect.Parameter]:
@@ -97,12 +117,18 @@ def _fixed_parameters() -> list[inspect.Parameter]:
 def command() -> Any:
     """The `train` command function, with one keyword option per config field."""
 
-    def train(**kwargs: Any) -> None:
+    def train(ctx: typer.Context, **kwargs: Any) -> None:
         config_file = kwargs.pop("config_file")
         db = kwargs.pop("db")
         name = kwargs.pop("name")
         resume = kwargs.pop("resume")
-        settings = {k: v for k, v in kwargs.items() if v is not None}
+        typed = {k for k in kwargs if _given(ctx, k)}
+        settings = {k: kwargs[k] for k in typed if k in FIELDS}
+        for switch in (k.removeprefix(_NO) for k in typed if k not in FIELDS):
+            if switch in settings:
+                flag = switch.replace("_", "-")
+                raise MddpgError(f"give --{flag} or --no-{flag}, not both.")
+            settings[switch] = False
         if resume is not None and (settings or config_file or name):
             given = ", ".join("--" + k.replace("_", "-") for k in settings) or "--config/--name"
             raise MddpgError(
@@ -110,10 +136,19 @@ def command() -> Any:
             )
         run_train(settings, config_file=config_file, db=db, name=name, resume=resume)
 
-    params = _fixed_parameters() + [_setting_parameter(n) for n in FIELDS]
+    context = inspect.Parameter(
+        "ctx", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=typer.Context
+    )
+    params = [context, *_fixed_parameters()]
+    params += [p for n in FIELDS for p in _setting_parameters(n)]
     train.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     train.__annotations__ = {p.name: p.annotation for p in params}
     return train
+
+
+def _given(ctx: typer.Context, name: str) -> bool:
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name == "COMMANDLINE"
 
 
 def run_train(
@@ -182,6 +217,9 @@ def run_train(
             run_id, result = runner.resume(resume, db, progress=show, on_start=started)
         else:
             run_id, result = runner.execute(config, db, name=name, progress=show, on_start=started)
+        # The last progress report comes before the last episode is counted: end the bar
+        # on the stored numbers.
+        bar.update(task, completed=result.env_steps, episodes=result.episodes)
     except KeyboardInterrupt:
         if bar.live.is_started:
             bar.stop()

@@ -145,7 +145,7 @@ def render(report: Report, console: Console) -> RenderableType:
         reach_label = "steps to threshold" if limit is None else f"steps to {limit:.0f}"
         labels = ["seeds", "final mean", "95% CI", "IQM", "AUC", reach_label]
         labels.append(f"P({CHALLENGER} > method)")
-        columns = [Column("", labels, wraps=True)]
+        columns = [Column("", labels)]
         for r in rows:
             used |= {r["ci_quality"], r["p_ci_quality"]}
             ci = interval_cell(r["ci_low"], r["ci_high"], r["ci_quality"])
@@ -162,7 +162,6 @@ def render(report: Report, console: Console) -> RenderableType:
                         _p_cell(r),
                     ],
                     justify="right",
-                    wraps=True,
                 )
             )
         parts += [Text(""), fitted_table(console, env, columns)]

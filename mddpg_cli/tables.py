@@ -2,7 +2,8 @@
 
 A column that identifies a run (id, algo, env, seed, status) or is the point of the
 table is never cut; the least important of the others are left out, and the caption
-says which, until the rest fits. Free text wraps at its spaces. Nothing ends in "…".
+says which, until the rest fits. Cells wrap at spaces, never inside a word; nothing
+ends in "…".
 """
 
 from __future__ import annotations
@@ -24,9 +25,6 @@ class Column:
     # column with the highest number is the first left out when the table is too wide.
     priority: int = 0
     justify: Literal["left", "right"] = "left"
-    # Cells of unbounded length (env ids, names) may break over lines if nothing else is
-    # left to drop; short bounded ones (ids, algos, statuses) never need to.
-    wraps: bool = False
 
     def widest(self) -> int:
         return max(cell_len(text) for text in (self.header, *self.cells))
@@ -39,36 +37,45 @@ class Column:
 def fitted_table(console: Console, title: str, columns: list[Column]) -> Table:
     """A table of `columns` no wider than `console`, leaving out low-priority columns.
 
-    Free-text columns wrap at their spaces when that makes the rest fit; rich would
-    squeeze them further and break words, so their widths are set here.
+    Columns wrap at spaces (a header "final eval" over two lines, a name) when that makes
+    the rest fit; rich would squeeze them further and break words, so their widths are
+    set here, each at least its longest word.
     """
-    shown = list(columns)
-    left_out: list[str] = []
-    while True:
-        table = _table(title, shown, left_out)
-        natural = console.measure(table, options=console.options.update_width(10**6)).maximum
-        if natural <= console.width:
-            return table
-        gaps = natural - sum(c.widest() for c in shown)  # padding and dividers
-        slack = console.width - gaps - sum(c.narrowest() if c.wraps else c.widest() for c in shown)
-        if slack >= 0:
-            return _table(title, shown, left_out, _wrapped_widths(shown, slack))
-        optional = [c for c in shown if c.priority > 0]
-        if not optional:  # only essential columns: let rich fold them rather than cut them
-            return _table(title, shown, left_out, folding=True)
-        drop = max(optional, key=lambda c: c.priority)
-        shown.remove(drop)
-        left_out.insert(0, drop.header)
+    shown = [c for c in columns if c.priority == 0]
+    for candidate in sorted((c for c in columns if c.priority > 0), key=lambda c: c.priority):
+        trial = [c for c in columns if c in shown or c is candidate]
+        if _slack(console, title, trial) >= 0:
+            shown = trial
+    left_out = [c.header for c in columns if c not in shown]
+    table = _table(title, shown, left_out)
+    if _natural(console, table) <= console.width:
+        return table
+    slack = _slack(console, title, shown)
+    if slack < 0:  # even the essential columns do not fit: rich folds them, never cuts
+        return _table(title, shown, left_out, folding=True)
+    return _table(title, shown, left_out, _wrapped_widths(shown, slack))
+
+
+def _natural(console: Console, table: Table) -> int:
+    # Measured unbounded: rich reports a table squeezed to the console as fitting it.
+    return console.measure(table, options=console.options.update_width(10**6)).maximum
+
+
+def _slack(console: Console, title: str, columns: list[Column]) -> int:
+    """Width to spare with every column at its longest word (negative: does not fit)."""
+    gaps = _natural(console, _table(title, columns, [])) - sum(c.widest() for c in columns)
+    return console.width - gaps - sum(c.narrowest() for c in columns)
 
 
 def _wrapped_widths(columns: list[Column], slack: int) -> list[int | None]:
-    """Each free-text column at its longest word plus a share of `slack` by its length."""
-    spare = [c.widest() - c.narrowest() if c.wraps else 0 for c in columns]
-    total = sum(spare) or 1
-    return [
-        c.narrowest() + slack * extra // total if c.wraps else None
-        for c, extra in zip(columns, spare, strict=True)
-    ]
+    """Each column at its longest word, then `slack` spent on the columns that need the
+    least to stay on one line (a two-word header before a long name)."""
+    widths = [c.narrowest() for c in columns]
+    for i in sorted(range(len(columns)), key=lambda i: columns[i].widest() - widths[i]):
+        grow = min(columns[i].widest() - widths[i], slack)
+        widths[i] += grow
+        slack -= grow
+    return list(widths)
 
 
 def _table(
@@ -99,8 +106,8 @@ def _table(
             column.header,
             justify=column.justify,
             width=width,
-            no_wrap=not (column.wraps or folding),
-            overflow="fold",  # what must give way breaks over lines instead of ending in "…"
+            no_wrap=not (widths or folding),
+            overflow="fold",  # a word longer than the screen breaks over lines, never "…"
         )
     for row in zip(*(c.cells for c in columns), strict=True):
         table.add_row(*row)

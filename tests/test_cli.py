@@ -367,3 +367,286 @@ def test_a_full_disk_is_one_line_and_leaves_the_database_sound(small_disk: Path)
     filler.unlink()
     assert rows(db, "PRAGMA integrity_check") == [("ok",)]
     assert rows(db, "select id, status, env_steps from runs")[: len(before)] == before
+
+
+# ------------------------------------------------------------ output formats
+def _stored_runs(db: Path) -> list[dict[str, Any]]:
+    with sqlite3.connect(db) as con:
+        con.row_factory = sqlite3.Row
+        return [dict(r) for r in con.execute("select * from runs order by id")]
+
+
+@pytest.fixture
+def listed_db(tmp_path: Path) -> Path:
+    """Three runs unlike each other: a long env id and a name, a plain one, and an
+    interrupted one of a compare group."""
+    import dataclasses
+
+    from tests.conftest import tiny_config
+
+    db = tmp_path / "runs.db"
+    long_env = ("--algo", "ddpg-param", "--env", "InvertedDoublePendulum-v5")
+    assert train(db, *long_env, "--steps", "200", "--name", "first try")[0] == 0
+    assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0
+    store = Store(str(db))
+    config = dataclasses.asdict(tiny_config(algo="multi", env="HalfCheetah-v5"))
+    run_id = store.create_run(config, device="cpu", group="compare-20250101-120000")
+    store.finish_run(run_id, "interrupted")
+    return db
+
+
+def test_runs_json_has_every_run_as_stored(listed_db: Path) -> None:
+    import json
+
+    result = runner.invoke(app, ["runs", "--db", str(listed_db), "--format", "json"])
+    assert result.exit_code == 0, result.output
+    listed = json.loads(result.stdout)
+    stored = _stored_runs(listed_db)
+    assert [r["run_id"] for r in listed] == [r["id"] for r in stored] == [1, 2, 3]
+    for got, row in zip(listed, stored, strict=True):
+        for key in ("name", "group_name", "algo", "env_id", "seed", "status", "env_steps"):
+            assert got[key] == row[key], key
+        assert got["final_return"] == row["final_return"]
+    assert listed[2]["group_name"] == "compare-20250101-120000"
+    assert listed[2]["status"] == "interrupted"
+
+
+def test_runs_csv_has_a_header_and_one_row_per_run(listed_db: Path) -> None:
+    import csv
+    import io
+
+    result = runner.invoke(app, ["runs", "--db", str(listed_db), "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    rows_read = list(csv.DictReader(io.StringIO(result.stdout)))
+    stored = _stored_runs(listed_db)
+    assert [int(r["run_id"]) for r in rows_read] == [r["id"] for r in stored]
+    assert [r["env_id"] for r in rows_read] == [r["env_id"] for r in stored]
+    assert [r["name"] for r in rows_read] == ["first try", "", ""]
+    assert float(rows_read[0]["final_return"]) == pytest.approx(stored[0]["final_return"])
+
+
+def test_show_json_has_the_run_its_config_and_evaluations(listed_db: Path) -> None:
+    import json
+
+    result = runner.invoke(app, ["show", "1", "--db", str(listed_db), "--format", "json"])
+    assert result.exit_code == 0, result.output
+    shown = json.loads(result.stdout)
+    assert (shown["run_id"], shown["env_id"], shown["name"]) == (
+        1,
+        "InvertedDoublePendulum-v5",
+        "first try",
+    )
+    assert shown["config"] == Store(str(listed_db)).get_run(1).config
+    evals = rows(listed_db, "select env_steps, mean_return from evaluations where run_id = 1")
+    assert [(e["env_steps"], e["mean_return"]) for e in shown["evaluations"]] == evals
+
+
+def test_show_csv_is_one_row_with_the_config(listed_db: Path) -> None:
+    import csv
+    import io
+    import json
+
+    result = runner.invoke(app, ["show", "2", "--db", str(listed_db), "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    (row,) = list(csv.DictReader(io.StringIO(result.stdout)))
+    assert (row["run_id"], row["algo"]) == ("2", "ddpg")
+    assert json.loads(row["config"])["hidden"] == 32
+
+
+def test_runs_table_shows_the_group_column_when_runs_differ_in_it(listed_db: Path) -> None:
+    result = runner.invoke(app, ["runs", "--db", str(listed_db)])
+    assert result.exit_code == 0, result.output
+    header = next(line for line in result.stdout.splitlines() if line.startswith("id "))
+    assert "group" in header and "name" in header
+    assert "compare-20250101-120000" in result.stdout
+
+
+def test_runs_table_leaves_out_an_all_empty_name_column(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0
+    result = runner.invoke(app, ["runs", "--db", str(db)])
+    header = next(line for line in result.stdout.splitlines() if line.startswith("id "))
+    assert "name" not in header and "group" not in header
+
+
+def test_runs_table_fits_80_columns_of_a_real_terminal_uncut(listed_db: Path) -> None:
+    from tests.terminal import in_terminal
+
+    code, lines = in_terminal(["runs", "--db", str(listed_db)], columns=80)
+    screen = "\n".join(lines)
+    assert code == 0, screen
+    assert max(len(line) for line in lines) <= 80, screen
+    assert "…" not in screen
+    for run in _stored_runs(listed_db):  # each run's identity whole, on one line
+        assert any(
+            line.split()[:2] == [str(run["id"]), run["algo"]]
+            and f" {run['env_id']} " in line
+            and f" {run['status']} " in line
+            for line in lines
+        ), (run["id"], screen)
+
+
+@pytest.mark.parametrize("command", [["groups"], ["show", "1"]])
+def test_other_tables_fit_80_columns_of_a_real_terminal(
+    listed_db: Path, command: list[str]
+) -> None:
+    from tests.terminal import in_terminal
+
+    code, lines = in_terminal([*command, "--db", str(listed_db)], columns=80)
+    assert code == 0, "\n".join(lines)
+    # show's config and versions lines stay whole for copying; the tables above them fit
+    tables = [line for line in lines if not line.startswith(("config ", "versions "))]
+    assert max(len(line) for line in tables) <= 80, "\n".join(lines)
+    assert "…" not in "\n".join(tables)
+
+
+def test_groups_lists_each_group_with_its_run_counts(tmp_path: Path) -> None:
+    import dataclasses
+    import json
+
+    from tests.conftest import tiny_config
+
+    db = tmp_path / "runs.db"
+    store = Store(str(db))
+    for group, seed, status in [("a", 0, "finished"), ("a", 1, "failed"), ("b", 0, "finished")]:
+        config = dataclasses.asdict(tiny_config(algo="ddpg", seed=seed))
+        store.finish_run(store.create_run(config, device="cpu", group=group), status)
+    store.create_run(dataclasses.asdict(tiny_config()), device="cpu")  # in no group
+    result = runner.invoke(app, ["groups", "--db", str(db), "--format", "json"])
+    assert result.exit_code == 0, result.output
+    listed = {g["group_name"]: (g["runs"], g["finished"]) for g in json.loads(result.stdout)}
+    assert listed == {"a": (2, 1), "b": (1, 1)}
+    table = runner.invoke(app, ["groups", "--db", str(db)])
+    assert "2 group(s)" in table.stdout
+
+
+def test_a_missing_group_points_to_mddpg_groups(tmp_path: Path) -> None:
+    result = runner.invoke(
+        app, ["compare", "--report", "--group", "nope", "--db", str(tmp_path / "runs.db")]
+    )
+    assert result.exit_code == 1
+    assert "`mddpg groups` lists the groups" in result.stderr
+
+
+# ------------------------------------------------------------------- help
+def _help(*command: str) -> str:
+    result = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "80"})
+    assert result.exit_code == 0, result.output
+    return result.stdout
+
+
+@pytest.mark.parametrize(
+    ("command", "flag"),
+    [
+        ([], "--help"),
+        ([], "--version"),
+        (["train"], "--critic-layer-norm"),
+        (["replay"], "--render"),
+        (["compare"], "--report"),
+        (["compare"], "--resume"),
+    ],
+)
+def test_help_shows_no_value_type_after_a_flag(command: list[str], flag: str) -> None:
+    text = _help(*command)
+    assert "<bool>" not in text
+    line = next(line for line in text.splitlines() if line.startswith(f"│ {flag} "))
+    assert not line.split(flag, 1)[1].split()[0].startswith("<"), line
+
+
+@pytest.mark.parametrize("command", ["train", "runs"])
+def test_algo_help_lists_the_choices(command: str) -> None:
+    assert "<ddpg|ddpg-param|multi>" in _help(command)
+
+
+@pytest.mark.parametrize("command", ["train", "runs", "compare", "export", "plot", "replay"])
+def test_defaults_are_written_one_way(command: str) -> None:
+    text = _help(command)
+    assert "(default:" not in text
+    if command == "train":
+        assert "[default: 0.99]" in text  # --gamma
+
+
+def test_hyper_parameter_help_keeps_a_readable_width_at_80_columns() -> None:
+    (line,) = [line for line in _help("train").splitlines() if "--gamma" in line]
+    assert len(line) <= 80 and line.index("Discount") <= 80 - 30, line
+
+
+def test_perturbed_training_help_explains_itself_without_outside_files() -> None:
+    text = " ".join(_help("train").split())
+    assert "DESIGN" not in text and "piles up" in text and "318" in text
+
+
+def test_bare_mddpg_prints_the_help_and_exits_cleanly() -> None:
+    result = runner.invoke(app, [])
+    assert result.exit_code == 0, result.output
+    assert "Commands" in result.stdout and "error" not in result.output
+
+
+def test_version_prints_the_package_version() -> None:
+    from mddpg_cli import __version__
+
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.stdout.strip() == f"mddpg {__version__}"
+
+
+def test_shell_completion_completes_command_names() -> None:
+    result = runner.invoke(
+        app,
+        [],
+        prog_name="mddpg",
+        env={"_MDDPG_COMPLETE": "complete_bash", "COMP_WORDS": "mddpg gro", "COMP_CWORD": "1"},
+    )
+    assert result.exit_code == 0, result.output
+    assert "groups" in result.stdout and "train" not in result.stdout
+
+
+# ----------------------------------------------------------------- train small things
+def test_the_progress_bar_ends_on_the_stored_episode_count(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    result = runner.invoke(
+        app, ["train", "--db", str(db), *TINY_ARGS, "--algo", "ddpg", "--steps", "1200"]
+    )
+    assert result.exit_code == 0, result.output
+    ((episodes,),) = rows(db, "select episodes from runs")
+    assert episodes == 6 and f"ep {episodes} " in result.stderr, result.stderr
+
+
+def test_a_switch_turned_on_by_an_experiment_file_can_be_turned_off(tmp_path: Path) -> None:
+    exp = tmp_path / "exp.toml"
+    exp.write_text("critic_layer_norm = true\n")
+    db = tmp_path / "runs.db"
+    code, run_id = train(
+        db, "--config", str(exp), "--algo", "ddpg", "--steps", "200", "--no-critic-layer-norm"
+    )
+    assert code == 0
+    assert Store(str(db)).get_run(run_id).config["critic_layer_norm"] is False
+    code, run_id = train(db, "--config", str(exp), "--algo", "ddpg", "--steps", "200")
+    assert Store(str(db)).get_run(run_id).config["critic_layer_norm"] is True
+
+
+def test_a_switch_and_its_opposite_together_are_refused(tmp_path: Path) -> None:
+    result = runner.invoke(
+        app,
+        ["train", "--db", str(tmp_path / "r.db"), "--critic-layer-norm", "--no-critic-layer-norm"],
+    )
+    assert result.exit_code == 1 and "not both" in result.stderr
+
+
+def test_replay_of_a_missing_policy_suggests_the_other_kind(tmp_path: Path) -> None:
+    import dataclasses
+
+    from tests.conftest import tiny_config
+
+    db = tmp_path / "runs.db"
+    store = Store(str(db))
+    run_id = store.create_run(dataclasses.asdict(tiny_config(algo="ddpg")), device="cpu")
+    store.finish_run(run_id, "interrupted")
+    for kind, other in (("best", "final"), ("final", "best")):
+        result = runner.invoke(app, ["replay", str(run_id), "--checkpoint", kind, "--db", str(db)])
+        assert result.exit_code == 1, result.output
+        assert f"try --checkpoint {other}" in result.stderr, result.stderr
+
+
+def test_runs_refuses_an_unknown_algo(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["runs", "--db", str(tmp_path / "r.db"), "--algo", "sac"])
+    assert result.exit_code == 1 and "--algo 'sac'" in result.stderr

@@ -105,23 +105,23 @@ def runs(
         Column("env", [r.env_id for r in rows]),
         Column("seed", [str(r.seed) for r in rows], justify="right"),
         Column("status", [r.status for r in rows]),
-        Column("env steps", [_steps(r) for r in rows], 1, "right"),
-        Column("final eval", [number(r.final_return) for r in rows], 2, "right"),
+        Column("final eval", [number(r.final_return) for r in rows], 1, "right"),
+        Column("env steps", [_steps(r) for r in rows], 3, "right"),
     ]
     if len(groups) == 1 and None not in groups:  # one group for all: say it once, above
         title = f"{len(rows)} run(s) of group {groups.pop()} in {db}"
     elif groups - {None}:
-        columns.append(Column("group", [r.group_name or "" for r in rows], 3, wraps=True))
+        columns.insert(5, Column("group", [r.group_name or "" for r in rows], 2))
     if any(r.name for r in rows):
-        columns.append(Column("name", [r.name or "" for r in rows], 4, wraps=True))
+        columns.append(Column("name", [r.name or "" for r in rows], 4))
     columns += [
         Column("best eval", [number(r.best_return) for r in rows], 5, "right"),
         Column("episodes", [str(r.episodes) for r in rows], 6, "right"),
-        Column("wall s", [number(r.wall_s, 0) for r in rows], 7, "right"),
+        Column("seconds", [number(r.wall_s, 0) for r in rows], 7, "right"),
     ]
     default_agents = {"multi": 3}
     if any(r.agents != default_agents.get(r.algo, 1) for r in rows):
-        columns.insert(2, Column("agents", [str(r.agents) for r in rows], 2, "right"))
+        columns.insert(2, Column("agents", [str(r.agents) for r in rows], 8, "right"))
     out.print(fitted_table(out, title, columns))
 
 
@@ -155,8 +155,8 @@ def groups(
         Column("runs", [str(g["runs"]) for g in records], justify="right"),
         Column("finished", [str(g["finished"]) for g in records], justify="right"),
         Column("seeds", [str(g["seeds"]) for g in records], 1, "right"),
-        Column("methods", [", ".join(g["algos"]) for g in records], 2, wraps=True),
-        Column("envs", [", ".join(g["envs"]) for g in records], 3, wraps=True),
+        Column("methods", [", ".join(g["algos"]) for g in records], 2),
+        Column("envs", [", ".join(g["envs"]) for g in records], 3),
     ]
     out.print(fitted_table(out, f"{len(records)} group(s) in {db}", columns))
 

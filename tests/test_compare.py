@@ -215,3 +215,126 @@ def test_a_tiny_grid_runs_into_postgresql(postgres_url: str, tmp_path: Path) -> 
         ["compare", "--report", "--group", "pg", "--db", url, "--out", str(tmp_path / "pg2.png")],
     )
     assert report.exit_code == 0 and "Pendulum-v1" in report.stdout
+
+
+# ------------------------------------------------------------- report formats
+def _final_scores(db: Path, group: str) -> dict[tuple[str, str], list[float]]:
+    """Each finished run's last evaluation, straight from SQL, by (env, algo)."""
+    with sqlite3.connect(db) as con:
+        found = con.execute(
+            "select r.env_id, r.algo, e.mean_return from runs r join evaluations e"
+            " on e.run_id = r.id where r.group_name = ? and r.status = 'finished' and"
+            " e.idx = (select max(idx) from evaluations where run_id = r.id)",
+            (group,),
+        ).fetchall()
+    scores: dict[tuple[str, str], list[float]] = {}
+    for env, algo, value in found:
+        scores.setdefault((env, algo), []).append(value)
+    return scores
+
+
+def _report(db: Path, group: str, *args: str) -> Any:
+    return runner.invoke(
+        app,
+        [
+            *("compare", "--report", "--group", group, "--db", str(db)),
+            *("--out", str(db.parent / f"{group}-again.png"), *args),
+        ],
+    )
+
+
+def test_report_json_matches_the_database(grid_db: tuple[Path, str, Any]) -> None:
+    import json
+
+    db, group, _ = grid_db
+    result = _report(db, group, "--format", "json")
+    assert result.exit_code == 0, result.output
+    records = json.loads(result.stdout)  # nothing else on stdout: the figure line is on stderr
+    assert "figure" in result.stderr
+    scores = _final_scores(db, group)
+    assert {(r["env_id"], r["algo"]) for r in records} == set(scores)
+    for r in records:
+        values = scores[(r["env_id"], r["algo"])]
+        assert r["seeds"] == len(values) == 2
+        assert r["final_mean"] == pytest.approx(sum(values) / len(values))
+        # two seeds: no interval, for the mean or for P(multi > method)
+        assert (r["ci_low"], r["ci_high"], r["ci_quality"]) == (None, None, "none")
+        if r["algo"] != "multi":
+            assert r["p_improvement"] == pytest.approx(
+                probability_of_improvement(scores[(r["env_id"], "multi")], values)
+            )
+            assert (r["p_ci_low"], r["p_ci_quality"]) == (None, "none")
+
+
+def test_report_csv_has_one_row_per_env_and_method(grid_db: tuple[Path, str, Any]) -> None:
+    import csv
+    import io
+
+    db, group, _ = grid_db
+    result = _report(db, group, "--format", "csv")
+    assert result.exit_code == 0, result.output
+    read = list(csv.DictReader(io.StringIO(result.stdout)))
+    assert len(read) == 6 and {r["algo"] for r in read} == {"ddpg", "ddpg-param", "multi"}
+    assert all(r["ci_low"] == "" for r in read)
+
+
+def test_report_below_3_seeds_prints_no_interval_and_says_why(
+    grid_db: tuple[Path, str, Any],
+) -> None:
+    db, group, _ = grid_db
+    result = _report(db, group)
+    assert result.exit_code == 0, result.output
+    ci_lines = [line for line in result.stdout.splitlines() if line.startswith("95% CI")]
+    assert len(ci_lines) == 2 and all("[" not in line for line in ci_lines)
+    assert "no CI: fewer than 3 seeds" in " ".join(result.stdout.split())
+    assert "*" not in result.stdout
+
+
+def test_report_with_3_seeds_marks_its_intervals_rough(tmp_path: Path) -> None:
+    import json
+
+    db = tmp_path / "runs.db"
+    three = [*SMALL, "--seeds", "3", "--steps", "300", "--group", "three", "--db", str(db)]
+    result = runner.invoke(app, ["compare", *three, "--out", str(tmp_path / "three.png")])
+    assert result.exit_code == 0, result.output
+    (ci_line,) = [line for line in result.stdout.splitlines() if line.startswith("95% CI")]
+    assert ci_line.count("]*") == 2, ci_line  # ddpg and multi, each marked
+    legend = " ".join(result.stdout.split())
+    assert "* 3 or 4 seeds: a rough interval" in legend and "no CI:" not in legend
+    records = json.loads(_report(db, "three", "--format", "json").stdout)
+    for r in records:
+        assert r["seeds"] == 3 and r["ci_quality"] == "rough"
+        assert r["ci_low"] <= r["final_mean"] <= r["ci_high"]
+    (ddpg,) = [r for r in records if r["algo"] == "ddpg"]
+    assert ddpg["p_ci_quality"] == "rough" and ddpg["p_ci_low"] <= ddpg["p_improvement"]
+
+
+def test_intervals_are_marked_below_5_seeds_and_plain_from_5() -> None:
+    from mddpg_cli.report import interval_cell
+    from mddpg_cli.stats import interval_quality
+
+    assert [interval_quality(n) for n in (1, 2, 3, 4, 5, 20)] == [
+        "none",
+        "none",
+        "rough",
+        "rough",
+        "ok",
+        "ok",
+    ]
+    assert interval_cell(1.0, 2.0, interval_quality(2)) == "no CI"
+    assert interval_cell(1.0, 2.0, interval_quality(4)) == "[1.0, 2.0]*"
+    assert interval_cell(1.0, 2.0, interval_quality(5)) == "[1.0, 2.0]"
+
+
+def test_report_table_fits_80_columns_of_a_real_terminal(grid_db: tuple[Path, str, Any]) -> None:
+    from tests.terminal import in_terminal
+
+    db, group, _ = grid_db
+    out = str(db.parent / "pty.png")
+    code, lines = in_terminal(
+        ["compare", "--report", "--group", group, "--db", str(db), "--out", out]
+    )
+    screen = "\n".join(lines)
+    assert code == 0, screen
+    assert max(len(line) for line in lines) <= 80, screen
+    assert "…" not in screen and "P(multi > method)" in screen

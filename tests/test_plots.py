@@ -149,3 +149,39 @@ def test_export_refuses_an_unknown_suffix(grid_db: tuple[Path, str, Any]) -> Non
     db, group, _ = grid_db
     result = runner.invoke(app, ["export", "--group", group, "--out", "x.xlsx", "--db", str(db)])
     assert result.exit_code == 1 and "unknown suffix" in result.stderr
+
+
+@pytest.mark.parametrize("table", ["episodes", "agents", "evals"])
+def test_export_rows_name_their_run(
+    grid_db: tuple[Path, str, Any], tmp_path: Path, table: str
+) -> None:
+    db, group, _ = grid_db
+    out = tmp_path / f"{table}.csv"
+    result = runner.invoke(
+        app, ["export", "--group", group, "--table", table, "--out", str(out), "--db", str(db)]
+    )
+    assert result.exit_code == 0, result.output
+    frame = pd.read_csv(out, keep_default_na=False)
+    with sqlite3.connect(db) as con:
+        runs = pd.read_sql("select id, env_id, algo, seed, group_name, name from runs", con)
+    identity = frame[["run_id", "env_id", "algo", "seed", "group_name", "name"]].drop_duplicates()
+    expected = runs.rename(columns={"id": "run_id"}).fillna("")
+    merged = identity.merge(expected, on="run_id", suffixes=("", "_db"))
+    assert len(merged) == len(identity) == 12
+    for column in ("env_id", "algo", "seed", "group_name", "name"):
+        assert (merged[column].astype(str) == merged[f"{column}_db"].astype(str)).all(), column
+
+
+def test_export_to_stdout_writes_the_same_csv_as_a_file(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    import io
+
+    db, group, _ = grid_db
+    out = tmp_path / "evals.csv"
+    args = ["export", "--group", group, "--table", "evals", "--db", str(db)]
+    to_file = runner.invoke(app, [*args, "--out", str(out)])
+    to_stdout = runner.invoke(app, [*args, "--out", "-"])
+    assert to_file.exit_code == 0 and to_stdout.exit_code == 0, to_stdout.output
+    pd.testing.assert_frame_equal(pd.read_csv(io.StringIO(to_stdout.stdout)), pd.read_csv(out))
+    assert "rows" in to_stdout.stderr and not Path("-").exists()

@@ -1,6 +1,6 @@
 """Learning check (issue 2): every method, 2 seeds, Pendulum-v1 20k and InvertedPendulum-v5 30k.
 
-Each run takes its env's experiment file (`experiments/*.toml`, the settings `compare`
+Each run takes its env's settings file (`mddpg_cli/settings/*.toml`, the ones `compare`
 uses too) and runs through the same code path as `mddpg train` (two worker processes,
 one torch thread each, one SQLite file); it prints the final deterministic eval
 returns against the targets. Usage: `python experiments/check_learning.py [--db FILE]`.

@@ -33,11 +33,25 @@ class OneLineErrors(TyperGroup):
                 raise
             context = getattr(exc, "ctx", None)
             where = f" (see {context.command_path} --help)" if context is not None else ""
-            typer.secho(f"error: {exc.format_message()}{where}", err=True, fg=typer.colors.RED)
+            message = exc.format_message()
+            if context is not None and hasattr(exc, "option_name"):  # Click's NoSuchOption
+                message = _no_such_option(exc.option_name, context.command)
+            typer.secho(f"error: {message}{where}", err=True, fg=typer.colors.RED)
             sys.exit(getattr(exc, "exit_code", 2))
         if standalone:
             sys.exit(code if isinstance(code, int) else 0)
         return code
+
+
+def _no_such_option(typed: str, command: Any) -> str:
+    """Click's "did you mean" ranks by shared letters (`--lr` -> `--algo`); name the
+    command's options closest in words and spelling instead (`--lr` -> `--actor-lr`)."""
+    from mddpg_cli.suggest import close_names
+
+    options = [o for p in command.params for o in (*p.opts, *p.secondary_opts)]
+    close = close_names(typed, [o for o in options if o.startswith("--")])
+    hint = f"; did you mean {', '.join(close)}?" if close else ""
+    return f"no such option: {typed}{hint}"
 
 
 app = typer.Typer(

@@ -239,7 +239,8 @@ def validate(config: TrainConfig) -> None:
 
 
 def load_experiment(path: Path, algo: str | None = None) -> dict[str, Any]:
-    """Read an experiment file: top-level settings, then `[per_algo.NAME]` overrides."""
+    """Read an experiment file: top-level settings, then the `[per_algo.NAME]` overrides
+    of `algo` (else of the file's own `algo`, else of the default method)."""
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
@@ -260,12 +261,18 @@ def load_experiment(path: Path, algo: str | None = None) -> dict[str, Any]:
             )
         if not isinstance(overrides, dict):
             raise MddpgError(f"{path}: [per_algo.{name}] must be a table of settings.")
-    chosen = algo or values.get("algo")
+    # The run's method picks its table; with none given anywhere, the default method's.
+    chosen = algo or values.get("algo") or FIELDS["algo"].default
     if isinstance(chosen, str) and chosen in per_algo:
         values.update(per_algo[chosen])
     unknown = sorted(set(values) - set(FIELDS))
     if unknown:
+        from mddpg_cli.suggest import close_names
+
+        close = close_names(unknown[0], FIELDS)
+        hint = f"did you mean {', '.join(close)}? " if close else ""
         raise MddpgError(
-            f"{path}: unknown setting {unknown[0]!r}; valid settings are: {', '.join(FIELDS)}."
+            f"{path}: unknown setting {unknown[0]!r}; {hint}valid settings are: "
+            f"{', '.join(FIELDS)}."
         )
     return values

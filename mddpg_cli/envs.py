@@ -3,7 +3,9 @@
 Inside the algorithm actions live in [-1, 1]; `to_env` rescales them to the
 env's Box bounds. Any Gymnasium id with a Box action space works, `module:EnvId`
 included. N agents get N env copies in a plain list, each with its own seed
-stream (DESIGN.md section 6: a vector env buys nothing here and brings autoreset).
+stream (a vector env buys nothing here and brings autoreset). An id without a
+version (`HalfCheetah`) makes the latest registered one, and `EnvInfo.env_id` is
+that versioned id, the one stored with a run.
 """
 
 from __future__ import annotations
@@ -101,7 +103,7 @@ def make_env(
             "wrap it with gymnasium.wrappers.FlattenObservation"
         )
     info = EnvInfo(
-        env_id=env_id,
+        env_id=_made_id(env_id, env),
         obs_dim=int(obs_space.shape[0]),
         act_dim=int(np.prod(act_space.shape)),
         low=act_space.low.astype(np.float64).reshape(-1),
@@ -109,3 +111,19 @@ def make_env(
         max_episode_steps=env.spec.max_episode_steps if env.spec else None,
     )
     return env, info
+
+
+def _made_id(asked: str, env: gym.Env) -> str:
+    """The registered id `gym.make(asked)` made: the latest version where `asked` has
+    none; a `module:` prefix is kept, so the id still imports its module elsewhere."""
+    if env.spec is None:
+        return asked
+    module, sep, _ = asked.rpartition(":")
+    return f"{module}:{env.spec.id}" if sep else env.spec.id
+
+
+def resolve_env_id(env_id: str) -> str:
+    """The versioned id of `env_id` (`HalfCheetah` -> `HalfCheetah-v5`), checked drivable."""
+    env, info = make_env(env_id)
+    env.close()
+    return info.env_id

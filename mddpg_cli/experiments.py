@@ -1,14 +1,22 @@
-"""The experiment files under `experiments/`: one per paper env, with its budget,
-settings and the return threshold that `compare` reports "env steps to reach".
+"""The env settings files shipped in the package (`mddpg_cli/settings/*.toml`).
+
+One file per paper env, with its budget, settings and the return threshold that
+`compare` reports "env steps to reach". As in rl-baselines3-zoo, `train` applies the
+env's file by default and `compare` applies it to every run of the env. Precedence:
+field defaults < the env's settings file < `--config FILE` < CLI options.
 """
 
 from __future__ import annotations
 
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mddpg_cli.config import PAPER_ENVS, load_experiment
+from mddpg_cli.config import FIELDS, PAPER_ENVS, load_experiment
+from mddpg_cli.errors import MddpgError
+
+SETTINGS_DIR = Path(__file__).with_name("settings")
 
 FILES = {
     "Pendulum-v1": "pendulum.toml",
@@ -19,18 +27,30 @@ FILES = {
 assert set(FILES) == set(PAPER_ENVS)
 
 
-def experiments_dir() -> Path:
-    """`./experiments` when it has the files, else the one beside the package's source."""
-    here = Path("experiments")
-    if (here / FILES["Pendulum-v1"]).exists():
-        return here
-    return Path(__file__).resolve().parents[1] / "experiments"
-
-
 def experiment_file(env_id: str) -> Path | None:
+    """The shipped settings file of `env_id` (a versioned id), or None if it has none."""
     name = FILES.get(env_id)
-    path = experiments_dir() / name if name else None
+    path = SETTINGS_DIR / name if name else None
     return path if path is not None and path.exists() else None
+
+
+def short_names() -> list[str]:
+    """The names `--config` takes for the shipped files (half_cheetah, pendulum, ...)."""
+    return sorted(Path(name).stem for name in FILES.values())
+
+
+def config_path(given: Path) -> Path:
+    """`--config`'s file: a bare name (no folder, no suffix) names a shipped settings
+    file, so `--config half_cheetah` works wherever mddpg runs; anything else is a path."""
+    if given.suffix or len(given.parts) != 1:
+        return given
+    path = SETTINGS_DIR / f"{given.name}.toml"
+    if not path.exists():
+        raise MddpgError(
+            f"--config {given}: no shipped settings file of that name; use one of "
+            f"{', '.join(short_names())}, or a path to a TOML file such as ./{given}.toml."
+        )
+    return path
 
 
 def settings_for(env_id: str, algo: str) -> dict[str, Any]:
@@ -46,3 +66,56 @@ def threshold(env_id: str) -> float | None:
         return None
     value = tomllib.loads(path.read_text()).get("compare", {}).get("threshold")
     return float(value) if value is not None else None
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """The settings of one `train` run and the files they came from."""
+
+    values: dict[str, Any]  # by field name, the env's id resolved and versioned
+    env_file: Path | None  # the env's settings file, if applied
+    config_file: Path | None  # --config FILE, if given
+
+    def sources(self) -> str:
+        """For the start line: which files set the run's settings, lowest first."""
+        files = []
+        if self.env_file is not None:
+            files.append(f"{self.env_file.name} (the env's)")
+        if self.config_file is not None:
+            files.append(str(self.config_file))
+        return ", ".join(files) if files else "defaults"
+
+
+def train_settings(
+    settings: dict[str, Any], config_file: Path | None = None, *, env_settings: bool = True
+) -> TrainSettings:
+    """Defaults < the env's settings file < `config_file` < `settings` (the CLI's).
+
+    The env id (from the CLI, else the file, else the default) is resolved to the
+    registered, versioned id first (`HalfCheetah` -> `HalfCheetah-v5`): it picks the
+    env's settings file and is the id stored with the run, so filters by it find it.
+    """
+    from_file: dict[str, Any] = {}
+    if config_file is not None:
+        config_file = config_path(config_file)
+        from_file = load_experiment(config_file, settings.get("algo"))
+    algo = settings.get("algo", from_file.get("algo", FIELDS["algo"].default))
+    env = settings.get("env", from_file.get("env", FIELDS["env"].default))
+    if isinstance(env, str) and env.strip():  # other values fail the config's own checks
+        from mddpg_cli.envs import resolve_env_id  # gymnasium loads only here
+
+        env = resolve_env_id(env)
+    env_file = experiment_file(env) if env_settings and isinstance(env, str) else None
+    if (
+        env_file is not None
+        and config_file is not None
+        and env_file.resolve() == config_file.resolve()
+    ):
+        env_file = None  # --config is the env's own file: name it once
+    values: dict[str, Any] = {}
+    if env_file is not None:
+        values.update(load_experiment(env_file, algo if isinstance(algo, str) else None))
+    values.update(from_file)
+    values.update(settings)
+    values["env"] = env
+    return TrainSettings(values, env_file, config_file)

@@ -182,16 +182,22 @@ def _parse_sets(items: list[str]) -> dict[str, Any]:
     import tomllib
 
     from mddpg_cli.config import FIELDS
+    from mddpg_cli.suggest import close_names
 
     values: dict[str, Any] = {}
     for item in items:
         key, sep, text = item.partition("=")
         key = key.strip().replace("-", "_")
-        if not sep or key not in FIELDS:
-            raise MddpgError(
-                f"--set {item!r} must be KEY=VALUE with a setting name such as "
-                "hidden=64 (settings: see `mddpg train --help`)."
+        if not sep:
+            raise MddpgError(f"--set {item!r} must be KEY=VALUE, such as hidden=64.")
+        if key not in FIELDS:
+            close = close_names(key, FIELDS)
+            hint = (
+                f"did you mean {', '.join(close)}?"
+                if close
+                else "the settings are the options of `mddpg train --help`."
             )
+            raise MddpgError(f"--set {item!r}: unknown setting {key!r}; {hint}")
         if key in ("algo", "env", "seed"):
             raise MddpgError(
                 f"--set {key}=... is chosen by the grid; use --algos, --envs or --seeds."

@@ -62,7 +62,24 @@ def _fixed_parameters() -> list[inspect.Parameter]:
                 Path | None,
                 typer.Option(
                     "--config",
-                    help="Experiment file (TOML) with settings; CLI options override it.",
+                    help="Settings file (TOML) over the env's; CLI options override it. A "
+                    "bare name such as half_cheetah is one of the shipped env files.",
+                    rich_help_panel="Run",
+                ),
+            ],
+        ),
+        inspect.Parameter(
+            "env_settings",
+            kw,
+            default=None,
+            annotation=Annotated[
+                bool | None,
+                typer.Option(
+                    "--env-settings/--no-env-settings",
+                    help="Apply the env's shipped settings file (the one compare uses, e.g. "
+                    "inverted_pendulum.toml) under --config and the CLI options "
+                    "(default: on).",
+                    show_default=False,
                     rich_help_panel="Run",
                 ),
             ],
@@ -99,16 +116,27 @@ def command() -> Any:
 
     def train(**kwargs: Any) -> None:
         config_file = kwargs.pop("config_file")
+        env_settings = kwargs.pop("env_settings")
         db = kwargs.pop("db")
         name = kwargs.pop("name")
         resume = kwargs.pop("resume")
         settings = {k: v for k, v in kwargs.items() if v is not None}
-        if resume is not None and (settings or config_file or name):
-            given = ", ".join("--" + k.replace("_", "-") for k in settings) or "--config/--name"
+        if resume is not None and (settings or config_file or name or env_settings is not None):
+            given = (
+                ", ".join("--" + k.replace("_", "-") for k in settings)
+                or "--config/--name/--env-settings"
+            )
             raise MddpgError(
                 f"--resume continues run {resume} with its stored settings; drop {given}."
             )
-        run_train(settings, config_file=config_file, db=db, name=name, resume=resume)
+        run_train(
+            settings,
+            config_file=config_file,
+            env_settings=env_settings is not False,
+            db=db,
+            name=name,
+            resume=resume,
+        )
 
     params = _fixed_parameters() + [_setting_parameter(n) for n in FIELDS]
     train.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
@@ -120,19 +148,28 @@ def run_train(
     settings: dict[str, Any],
     *,
     config_file: Path | None = None,
+    env_settings: bool = True,
     db: str = DEFAULT_DB,
     name: str | None = None,
     resume: int | None = None,
 ) -> int:
-    """Resolve the config (or resume a run), train with a progress bar, print the summary."""
+    """Resolve the config (or resume a run), train with a progress bar, print the summary.
+
+    Settings: defaults < the env's settings file (unless `env_settings` is off) <
+    `config_file` < `settings`.
+    """
     from mddpg_cli import runner  # torch and gymnasium load only here
     from mddpg_cli.config import build_config
+    from mddpg_cli.experiments import train_settings
     from mddpg_cli.store import Store
 
+    sources = ""
     if resume is not None:
         config = build_config(Store(db).get_run(resume).config).resolved()
     else:
-        config = runner.resolve(settings, config_file)
+        chosen = train_settings(settings, config_file, env_settings=env_settings)
+        config = runner.resolve(chosen.values)
+        sources = f", settings: {chosen.sources()}"
     err = Console(stderr=True)
     columns = (
         TextColumn("[bold]{task.description}"),
@@ -160,7 +197,8 @@ def run_train(
             if not native_bf16(trainer.device):
                 device += " (this CPU has no bf16 units: expect them slower than fp32)"
         err.print(
-            f"run {run_id}: {verb}, {config.algo} on {config.env}, {config.agents} agent(s), "
+            f"run {run_id}: {verb}, {config.algo} on {config.env}{sources}, "
+            f"{config.agents} agent(s), "
             f"{config.steps} env steps, seed {config.seed}, {device} -> {db} "
             "(Ctrl-C stops at the episode's end and saves a checkpoint)"
         )

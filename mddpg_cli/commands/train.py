@@ -25,7 +25,9 @@ if TYPE_CHECKING:
 
 HELP = (
     "Train one run: --algo ddpg | ddpg-param | multi on --env ENV_ID for --steps total "
-    "env steps. Prints the run id and a summary; everything goes to the database."
+    "env steps. Prints the run id and a summary; everything goes to the database. "
+    "The defaults below are mddpg's: the env's settings file goes over them, --config "
+    "over that, and the options given over all."
 )
 
 # Options shown first in --help; the rest are grouped as hyper-parameters.

@@ -94,7 +94,7 @@ def guarded(fn: F) -> F:
 
 
 def _register() -> None:
-    from mddpg_cli.commands import compare, export, plot, replay, runs, train
+    from mddpg_cli.commands import compare, export, export_policy, plot, replay, runs, train
 
     app.command("train", help=train.HELP)(guarded(train.command()))
     app.command("runs")(guarded(runs.runs))
@@ -102,6 +102,7 @@ def _register() -> None:
     app.command("plot")(guarded(plot.plot))
     app.command("export")(guarded(export.export))
     app.command("replay")(guarded(replay.replay))
+    app.command("export-policy")(guarded(export_policy.export_policy))
     app.command("compare")(guarded(compare.compare))
 
 

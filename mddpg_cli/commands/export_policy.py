@@ -1,0 +1,48 @@
+"""`mddpg export-policy`: a stored actor as a TorchScript or ONNX file that runs without mddpg."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
+from mddpg_cli.commands.replay import Checkpoint
+from mddpg_cli.store import Store
+
+
+def export_policy(
+    run_id: Annotated[
+        int, typer.Argument(help="The run whose policy to export (see `mddpg runs`).")
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            help="Policy file: .pt (TorchScript, loads with torch.jit.load) or .onnx "
+            "(needs the onnx extra).",
+        ),
+    ] = Path("actor.pt"),
+    checkpoint: Annotated[
+        Checkpoint,
+        typer.Option(
+            "--checkpoint", help="final: the policy at the end; best: the best evaluation's."
+        ),
+    ] = Checkpoint.final,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Write a stored policy as a file that maps an env observation to an env action
+    (inside the env's action bounds) with plain PyTorch or an ONNX runtime."""
+    from mddpg_cli import policy_file  # torch loads only here
+
+    policy_file.check_policy_path(out)
+    store = Store(db)
+    run = store.get_run(run_id)
+    policy = store.policy(run_id, checkpoint.value)
+    policy_file.write_policy(policy, out)
+    stdout_console().print(
+        f"{out}: run {run_id} ({run.algo} on {run.env_id}), {checkpoint.value} policy from "
+        f"env step {policy.env_steps}, obs [{policy.layout['obs_dim']}] -> action "
+        f"[{policy.layout['act_dim']}]"
+    )

@@ -1,4 +1,4 @@
-"""Stacked MLPs: E networks of one shape as one batch (DESIGN.md section 2).
+"""Stacked MLPs: E networks of one shape as one batch.
 
 A network here is a pure function of one flat parameter buffer holding every
 weight, bias and LayerNorm gain of all E members, laid out layer by layer: the

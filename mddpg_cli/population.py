@@ -1,4 +1,4 @@
-"""N DDPG agents trained as one batch (DESIGN.md section 2; the paper's eqs. (2)-(4)).
+"""N DDPG agents trained as one batch (the paper's eqs. (2)-(4)).
 
 Every per-agent tensor has a leading agent dimension E (E = 1 for ddpg and
 ddpg-param): the actor, the critic, their targets, and Adam's moments and step

@@ -13,8 +13,11 @@ once (the last periodic checkpoints are then the resume points).
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
+import socket
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -72,8 +75,13 @@ def execute_pack(
     pack = Pack(configs)  # checks the env before anything is written
     try:
         store = Store(db)
+        pack_id = (
+            None if len(configs) == 1 else f"{socket.gethostname()}-{os.getpid()}-{time.time_ns()}"
+        )
         run_ids = [
-            store.create_run(c.to_dict(), device=str(pack.device), name=n, group=group)
+            store.create_run(
+                c.to_dict(), device=str(pack.device), name=n, group=group, pack=pack_id
+            )
             for c, n in zip(pack.configs, names, strict=True)
         ]
         return list(zip(run_ids, _train(store, run_ids, pack, progress, on_start), strict=True))

@@ -482,10 +482,12 @@ class Store:
         device: str,
         name: str | None = None,
         group: str | None = None,
+        pack: str | None = None,
     ) -> int:
         run = Run(
             name=name,
             group_name=group,
+            pack=pack,
             algo=config["algo"],
             env_id=config["env"],
             seed=config["seed"],
@@ -746,6 +748,7 @@ class RunSink:
                     distance=record.distance,
                     critic_loss=record.critic_loss,
                     actor_loss=record.actor_loss,
+                    complete=record.complete,
                 )
             )
             session.flush()

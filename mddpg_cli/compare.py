@@ -1,9 +1,11 @@
 """The comparison grid: methods x envs x seeds as one named group, run in parallel.
 
-Backends: `local` (J worker processes, one torch thread each, all writing to the
-same database) and `ray` (the same jobs as Ray tasks, on a local Ray instance or a
-cluster). Workers report through the database only; the parent polls it for the
-live view, so both backends look the same from here.
+The grid's cells are grouped into packs: runs of one env with the same network shapes
+and update settings, trained in one process as one batched population (see
+`trainer.Pack`). Backends: `local` (J worker processes, one pack each at a time, one
+torch thread each, all writing to the same database) and `ray` (one Ray task per
+pack, on a local Ray instance or a cluster). Workers report through the database
+only; the parent polls it for the live view, so both backends look the same from here.
 """
 
 from __future__ import annotations
@@ -32,9 +34,42 @@ class Job:
     settings: dict[str, Any]
     resume_id: int | None = None  # an interrupted run of the group to continue instead
 
+    pack: str | None = None  # the stored pack id of an interrupted run (resumed together)
+
     @property
     def label(self) -> str:
         return f"{self.env} {self.algo} seed {self.seed}"
+
+
+PackJobs = list[Job]  # the cells one worker trains together as one pack
+
+
+def pack_label(jobs: PackJobs) -> str:
+    return jobs[0].label if len(jobs) == 1 else f"{jobs[0].env} pack of {len(jobs)} runs"
+
+
+def into_packs(jobs: list[Job], size: int | None, workers: int) -> list[PackJobs]:
+    """Group cells into packs of at most `size` runs (None: one pack per worker and
+    pack key, as even as can be; 1: every run alone).
+
+    Only runs that share every pack key (env, network shapes, update settings, device,
+    threads) go together; interrupted runs are resumed with the runs of their own pack.
+    """
+    from mddpg_cli.runner import resolve
+    from mddpg_cli.trainer import pack_key
+
+    groups: dict[Any, list[Job]] = {}
+    for job in jobs:
+        key = ("resume", job.pack or job.resume_id) if job.resume_id is not None else None
+        groups.setdefault(key or pack_key(resolve(job.settings)), []).append(job)
+    packs: list[PackJobs] = []
+    for members in groups.values():
+        if size is None:
+            count = min(workers, len(members))
+            packs += [members[k::count] for k in range(count)]
+        else:
+            packs += [members[k : k + size] for k in range(0, len(members), size)]
+    return packs
 
 
 def parse_list(text: str, every: tuple[str, ...], what: str) -> list[str]:
@@ -80,16 +115,23 @@ def build_grid(
     return jobs
 
 
-def run_job(job: Job, db: str, group: str) -> int:
-    """One grid cell, in a worker: SIGTERM is an interruption like Ctrl-C."""
+def run_pack(jobs: PackJobs, db: str, group: str) -> list[str]:
+    """One pack of grid cells, in a worker: SIGTERM is an interruption like Ctrl-C.
+    Returns one line per run that diverged (the others went on)."""
     signal.signal(signal.SIGTERM, _raise_interrupt)
-    from mddpg_cli.runner import execute, resolve, resume
+    from mddpg_cli.runner import execute_pack, resolve, resume_pack
 
-    if job.resume_id is not None:
-        run_id, _ = resume(job.resume_id, db)
+    if jobs[0].resume_id is not None:
+        results = resume_pack([job.resume_id for job in jobs if job.resume_id is not None], db)
     else:
-        run_id, _ = execute(resolve(job.settings), db, group=group, name=job.label)
-    return run_id
+        configs = [resolve(job.settings) for job in jobs]
+        names: list[str | None] = [job.label for job in jobs]
+        results = execute_pack(configs, db, names=names, group=group)
+    return [
+        f"{job.label}: run {run_id} diverged: {result.message}"
+        for job, (run_id, result) in zip(jobs, results, strict=True)
+        if result.status == "diverged"
+    ]
 
 
 def plan_resume(store: Store, group: str, jobs: list[Job]) -> tuple[list[Job], int]:
@@ -102,7 +144,9 @@ def plan_resume(store: Store, group: str, jobs: list[Job]) -> tuple[list[Job], i
         if run is None:
             todo.append(job)
         elif run.status == "interrupted":
-            todo.append(Job(job.env, job.algo, job.seed, job.settings, resume_id=run.id))
+            todo.append(
+                Job(job.env, job.algo, job.seed, job.settings, resume_id=run.id, pack=run.pack)
+            )
         elif run.status == "running":
             raise MddpgError(
                 f"run {run.id} of group {group!r} is still running (pid "
@@ -128,43 +172,49 @@ def mark_unfinished_interrupted(store: Store, group: str) -> int:
     return sum(run.status == "interrupted" for run in group_runs(store, group))
 
 
-def _run_in_child(job: Job, db: str, group: str) -> None:
+def _run_in_child(jobs: PackJobs, db: str, group: str) -> None:
     try:
-        run_job(job, db, group)
+        diverged = run_pack(jobs, db, group)
     except KeyboardInterrupt:
         raise SystemExit(130) from None
     except MddpgError as exc:
-        print(f"error: {job.label}: {exc}", file=sys.stderr)
+        print(f"error: {pack_label(jobs)}: {exc}", file=sys.stderr)
         raise SystemExit(1) from None
+    for line in diverged:
+        print(f"error: {line}", file=sys.stderr)
+    if diverged:
+        raise SystemExit(1)
 
 
 def run_local(
-    jobs: list[Job], db: str, group: str, workers: int, poll: Callable[[], None]
+    packs: list[PackJobs], db: str, group: str, workers: int, poll: Callable[[], None]
 ) -> list[str]:
-    """Run the jobs, at most `workers` at once, each in a fresh process of its own.
+    """Run the packs, at most `workers` at once, each in a fresh process of its own.
 
-    Returns one line per job that failed. On Ctrl-C no new job starts; the running ones
-    finish their episode, save a checkpoint and are marked interrupted.
+    Returns one line per pack that failed. On Ctrl-C no new pack starts; the running
+    ones finish their episodes, save checkpoints and are marked interrupted.
     """
     context = mp.get_context("spawn")
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # `kill` stops the grid too
-    waiting = list(jobs)
-    running: dict[Any, Job] = {}
+    waiting = list(packs)
+    running: dict[Any, PackJobs] = {}
     errors: list[str] = []
     try:
         while waiting or running:
             while waiting and len(running) < workers:
-                job = waiting.pop(0)
+                jobs = waiting.pop(0)
                 process = context.Process(
-                    target=_run_in_child, args=(job, db, group), name=job.label
+                    target=_run_in_child, args=(jobs, db, group), name=pack_label(jobs)
                 )
                 process.start()
-                running[process] = job
+                running[process] = jobs
             time.sleep(POLL_S / 4)
             for process in [p for p in running if not p.is_alive()]:
-                job = running.pop(process)
+                jobs = running.pop(process)
                 if process.exitcode != 0:
-                    errors.append(f"{job.label}: the worker exited with code {process.exitcode}")
+                    errors.append(
+                        f"{pack_label(jobs)}: the worker exited with code {process.exitcode}"
+                    )
             poll()
     except KeyboardInterrupt:
         for process in running:
@@ -179,14 +229,14 @@ def run_local(
 
 
 def run_ray(
-    jobs: list[Job],
+    packs: list[PackJobs],
     db: str,
     group: str,
     workers: int,
     address: str | None,
     poll: Callable[[], None],
 ) -> list[str]:
-    """The same jobs as Ray tasks (one CPU each) on a local instance or at `address`."""
+    """One Ray task per pack (one CPU each) on a local instance or at `address`."""
     try:
         import ray
     except ImportError:
@@ -200,15 +250,15 @@ def run_ray(
     else:
         ray.init(address=address, log_to_driver=False, configure_logging=False)
     errors: list[str] = []
-    task = ray.remote(num_cpus=1, max_retries=0)(run_job)
-    pending = [task.remote(job, db, group) for job in jobs]
+    task = ray.remote(num_cpus=1, max_retries=0)(run_pack)
+    pending = [task.remote(jobs, db, group) for jobs in packs]
     try:
         while pending:
             done, pending = ray.wait(pending, num_returns=1, timeout=POLL_S)
             for ref in done:
                 try:
-                    ray.get(ref)
-                except Exception as exc:  # a failed run: recorded in the store, reported here
+                    errors += ray.get(ref)  # the runs that diverged
+                except Exception as exc:  # a failed pack: recorded in the store, reported here
                     errors.append(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
             poll()
     except KeyboardInterrupt:

@@ -290,20 +290,21 @@ class Tape:
 def linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     """`x @ weight + bias` for every member: `[E, B, in] @ [E, in, out] + [E, 1, out]`.
 
-    A skinny output (the critic's Q, the actor's action) of a large batch is computed
-    as its transpose `weight^T x^T`, which the GEMM kernels run several times faster;
-    the result is a transposed view. A few rows (acting) go through plain products, and
-    a single output as dot products, whose results do not depend on the number of
-    members E: an agent acts alike alone and in a pack of any size. Members that would
+    A single output (the critic's Q) is a dot product per row. Another skinny output
+    (the actor's action) of a large batch is computed as its transpose `weight^T x^T`,
+    which the GEMM kernels run several times faster; the result is a transposed view;
+    a few rows (acting) go through plain products. Both choices keep the results
+    independent of the number of members E (GEMM kernels for one output column, or one
+    row, vary with E): an agent computes alike alone and in a pack of any size. Members that would
     split unevenly over the threads (E = 3 on 2) go one `addmm` each, every one using
     all threads.
     """
+    if weight.shape[-1] == 1:  # a dot product per row; GEMM kernels for it vary with E
+        return (x * weight.transpose(1, 2)).sum(-1, keepdim=True) + bias
     if weight.shape[-1] <= SKINNY and x.shape[1] >= SKINNY_ROWS:
         return torch.baddbmm(
             bias.transpose(1, 2), weight.transpose(1, 2), x.transpose(1, 2)
         ).transpose(1, 2)
-    if weight.shape[-1] == 1:  # a dot product per row; GEMM kernels for it vary with E
-        return (x * weight.transpose(1, 2)).sum(-1, keepdim=True) + bias
     if _per_member(x, weight):
         out = x.new_empty(x.shape[0], x.shape[1], weight.shape[-1])
         for e in range(x.shape[0]):

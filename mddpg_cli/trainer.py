@@ -691,7 +691,10 @@ class Pack:
             subset = None
             if updated.size < self.agents:
                 subset = torch.as_tensor(updated, device=self.device)
-                if 2 * updated.size >= self.agents:  # compute all, step the live: cheaper
+                # Compute every agent and step only the live ones where that is cheaper,
+                # and for a single live agent: torch runs a batch of one matrix through
+                # other kernels, so a lone agent would compute unlike in a batch.
+                if updated.size < 2 or 2 * updated.size >= self.agents:
                     idx_all = self.no_batch.index_copy(0, subset, idx_all)
             batch = self.buffers.gather(idx_all)
             clock.lap("sample")

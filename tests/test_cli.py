@@ -83,9 +83,10 @@ def test_train_stores_every_episode_agent_and_evaluation(tmp_path: Path, algo: s
     ):
         assert selected_return == best, episode
     evals = rows(db, "select env_steps, mean_return, episodes from evaluations order by idx")
-    # Every 500 env steps (crossed in steps of `agents`), then once at the end.
-    assert [e[0] - e[0] % 500 for e in evals[:-1]] == [500, 1000]
-    assert all(e[0] % 500 < agents for e in evals[:-1]) and evals[-1][0] == 1200
+    # At the first episode end at or after each 500 env steps, then once at the end.
+    ends = [e[0] for e in episodes]
+    due = [min(x for x in ends if x >= mark) for mark in (500, 1000)]
+    assert [e[0] for e in evals] == sorted({*due[:-1], *(d for d in due if d < 1200), 1200})
     assert all(e[2] == 1 for e in evals)
     assert evals[-1][1] == pytest.approx(run[8])
     assert max(e[1] for e in evals) == pytest.approx(run[9])

@@ -92,6 +92,15 @@ def compare(
         ),
     ] = None,
     fmt: FormatOption = OutputFormat.table,
+    pack: Annotated[
+        str,
+        typer.Option(
+            "--pack",
+            help="Runs trained together as one batched population per process: auto "
+            "(each env's runs split evenly over the --jobs workers), none (every run "
+            "in a process of its own), or at most N runs per pack.",
+        ),
+    ] = "auto",
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Train every method x env x seed as one group in parallel, then print the comparison
@@ -111,6 +120,7 @@ def compare(
             raise MddpgError("--report needs --group NAME; `mddpg groups` lists them.")
         _report(Store(db, create=False), group, out, fmt)
         return
+    pack_size = _pack_size(pack)
     if seeds < 1:
         raise MddpgError(f"--seeds must be at least 1, got {seeds}.")
     if jobs is not None and jobs < 1:
@@ -149,13 +159,14 @@ def compare(
             "or --report it."
         )
     workers = jobs or _cores()
+    packs = grid.into_packs(job_list, pack_size, workers)
     err = Console(stderr=True)
     resumed = sum(job.resume_id is not None for job in job_list)
     err.print(
         f"group {group}: {len(job_list)} runs to do ({len(env_ids)} env(s) x "
         f"{len(algo_names)} method(s) x {seeds} seed(s)"
         + (f"; {kept} kept, {resumed} resumed" if resume else "")
-        + f"), {workers} at once, {backend.value} backend -> {db}"
+        + f") in {len(packs)} pack(s), {workers} at once, {backend.value} backend -> {db}"
     )
     total = len(job_list) + kept
     started = time.perf_counter()
@@ -166,9 +177,9 @@ def compare(
 
         try:
             if backend is Backend.local:
-                errors = grid.run_local(job_list, url, group, workers, poll)
+                errors = grid.run_local(packs, url, group, workers, poll)
             else:
-                errors = grid.run_ray(job_list, url, group, workers, address, poll)
+                errors = grid.run_ray(packs, url, group, workers, address, poll)
         except KeyboardInterrupt:
             marked = grid.mark_unfinished_interrupted(store, group)
             live.update(_progress_table(store, group, total))
@@ -218,6 +229,18 @@ def _parse_sets(items: list[str]) -> dict[str, Any]:
         except tomllib.TOMLDecodeError:
             values[key] = text.strip()  # a bare word, e.g. device=cpu
     return values
+
+
+def _pack_size(text: str) -> int | None:
+    """`--pack`: None for auto, 1 for none, else the number of runs per pack."""
+    choice = text.strip().lower()
+    if choice == "auto":
+        return None
+    if choice == "none":
+        return 1
+    if choice.isdigit() and int(choice) >= 1:
+        return int(choice)
+    raise MddpgError(f"--pack must be auto, none or a number of runs (1 or more), got {text!r}.")
 
 
 def _cores() -> int:

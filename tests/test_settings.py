@@ -205,3 +205,12 @@ def test_resume_refuses_the_env_settings_switch(tmp_path: Path) -> None:
     result = runner.invoke(app, ["train", "--db", str(db), "--resume", "1", "--no-env-settings"])
     assert result.exit_code == 1, result.output
     assert "drop --config/--name/--env-settings" in result.stderr
+
+
+def test_env_settings_and_no_env_settings_together_are_refused(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    args = ["train", "--db", str(db), "--env-settings", "--no-env-settings"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 1, result.output
+    assert "give --env-settings or --no-env-settings, not both" in result.stderr
+    assert not db.exists()

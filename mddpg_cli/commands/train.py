@@ -91,20 +91,26 @@ def _fixed_parameters() -> list[inspect.Parameter]:
             ],
         ),
         inspect.Parameter(
-            "env_settings",
+            "no_env_settings",
             kw,
-            default=None,
+            default=False,
             annotation=Annotated[
-                bool | None,
+                bool,
                 typer.Option(
-                    "--env-settings/--no-env-settings",
-                    help="Apply the env's shipped settings file (the one compare uses, e.g. "
-                    "inverted_pendulum.toml) under --config and the CLI options "
-                    "(default: on).",
-                    show_default=False,
+                    "--no-env-settings",
+                    help="Leave out the env's shipped settings file (the one compare uses, "
+                    "e.g. inverted_pendulum.toml), which otherwise applies under --config "
+                    "and the CLI options.",
                     rich_help_panel="Run",
                 ),
             ],
+        ),
+        # Hidden like every --no-SWITCH: a second flag column would squeeze the help text.
+        inspect.Parameter(
+            "env_settings",
+            kw,
+            default=False,
+            annotation=Annotated[bool, typer.Option("--env-settings", hidden=True)],
         ),
         inspect.Parameter("db", kw, default=DEFAULT_DB, annotation=DbOption),
         inspect.Parameter(
@@ -138,7 +144,10 @@ def command() -> Any:
 
     def train(ctx: typer.Context, **kwargs: Any) -> None:
         config_file = kwargs.pop("config_file")
-        env_settings = kwargs.pop("env_settings")
+        env_settings, no_env_settings = kwargs.pop("env_settings"), kwargs.pop("no_env_settings")
+        if env_settings and no_env_settings:
+            raise MddpgError("give --env-settings or --no-env-settings, not both.")
+        env_given = _given(ctx, "env_settings") or _given(ctx, "no_env_settings")
         db = kwargs.pop("db")
         name = kwargs.pop("name")
         resume = kwargs.pop("resume")
@@ -149,7 +158,7 @@ def command() -> Any:
                 flag = switch.replace("_", "-")
                 raise MddpgError(f"give --{flag} or --no-{flag}, not both.")
             settings[switch] = False
-        if resume is not None and (settings or config_file or name or env_settings is not None):
+        if resume is not None and (settings or config_file or name or env_given):
             given = (
                 ", ".join("--" + k.replace("_", "-") for k in settings)
                 or "--config/--name/--env-settings"
@@ -160,7 +169,7 @@ def command() -> Any:
         run_train(
             settings,
             config_file=config_file,
-            env_settings=env_settings is not False,
+            env_settings=not no_env_settings,
             db=db,
             name=name,
             resume=resume,

@@ -70,7 +70,8 @@ def replay(
         typer.Option(
             "--every",
             help="Record every K-th step; the video plays at the env's fps / K, so still "
-            "in real time (default: 1 for .mp4, 2 for .gif).",
+            "in real time.",
+            show_default="1 for .mp4, 2 for .gif",
         ),
     ] = None,
     quality: Annotated[

@@ -523,10 +523,11 @@ def test_groups_lists_each_group_with_its_run_counts(tmp_path: Path) -> None:
 
 
 def test_a_missing_group_points_to_mddpg_groups(tmp_path: Path) -> None:
-    result = runner.invoke(
-        app, ["compare", "--report", "--group", "nope", "--db", str(tmp_path / "runs.db")]
-    )
+    db = tmp_path / "runs.db"
+    Store(str(db))  # an existing database: a missing one is refused as such first
+    result = runner.invoke(app, ["compare", "--report", "--group", "nope", "--db", str(db)])
     assert result.exit_code == 1
+    assert "no runs in group 'nope'" in result.stderr
     assert "`mddpg groups` lists the groups" in result.stderr
 
 

@@ -4,6 +4,8 @@ runtime) runs where mddpg cannot be imported, giving the stored policy's env act
 from __future__ import annotations
 
 import json
+import shutil
+import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -133,10 +135,19 @@ def test_torchscript_file_gives_the_stored_policys_actions_without_mddpg(
 def test_exported_actions_lie_in_the_envs_bounds_not_in_tanh_units(
     trained: Path, tmp_path: Path
 ) -> None:
-    export(trained, tmp_path / "actor.pt")
-    obs = observations() * 50.0  # far outside the training data: the tanh saturates
+    # A tiny run's actor is far from saturated (and LayerNorm undoes any scaling of the
+    # observations): scaled by 100, the stored weights drive the tanh to +-1 for sure.
+    db = tmp_path / "saturated.db"
+    shutil.copy(trained, db)
+    with sqlite3.connect(db) as con:
+        (row,) = con.execute("select params from policies where kind = 'final'").fetchone()
+        params = np.frombuffer(row, dtype=np.float32) * np.float32(100.0)
+        con.execute("update policies set params = ? where kind = 'final'", (params.tobytes(),))
+    export(db, tmp_path / "actor.pt")
+    obs = observations()
     actions, _ = run_without_mddpg(tmp_path, RUN_TORCHSCRIPT, obs)
-    assert np.all(np.abs(actions) <= 3.0) and np.abs(actions).max() > 1.5
+    np.testing.assert_allclose(actions, stored_actions(db, "final", obs), atol=1e-5)
+    assert np.all(np.abs(actions) <= 3.0) and np.abs(actions).max() > 2.9  # bounds [-3, 3]
 
 
 def test_onnx_file_gives_the_stored_policys_actions_without_mddpg(

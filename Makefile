@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 # server the tests start on a loopback port.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install system-deps run test lint check-learning check-bf16 sample bench clean
+.PHONY: install system-deps run test lint check-learning check-bf16 sample bench bench-grid bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -48,10 +48,17 @@ check-bf16: install
 sample: install
 	$(BIN)/python experiments/make_sample.py
 
-# BENCH_ARGS, e.g. "--repeats 1 --envs HalfCheetah-v5", goes to the script (--help lists all).
-bench: install
-	$(BIN)/python -m pip install --quiet -e '.[dev,ray,bench]'
+# BENCH_ARGS, e.g. "--repeats 1 --envs HalfCheetah-v5", goes to the single-run script and
+# GRID_ARGS, e.g. "--timed 500 --envs Pendulum-v1", to the grid script (--help lists all).
+bench: bench-install
 	$(BIN)/python experiments/bench_throughput.py $(BENCH_ARGS)
+	$(BIN)/python experiments/bench_grid.py $(GRID_ARGS)
+
+bench-grid: bench-install
+	$(BIN)/python experiments/bench_grid.py $(GRID_ARGS)
+
+bench-install: install
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray,bench]'
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -94,11 +94,11 @@ def measure_mddpg(
     marks: list[tuple[float, int, dict[str, float]]] = []
     holder: dict[str, Any] = {}
 
-    def on_start(_run_id: int, trainer: Any) -> None:
-        holder["trainer"] = trainer
+    def on_start(_run_id: int, run: Any) -> None:
+        holder["run"] = run
 
     def progress(p: Any) -> None:
-        clock = holder["trainer"].clock.totals
+        clock = holder["run"].pack.clock.totals
         marks.append((time.perf_counter(), p.env_steps, dict(clock)))
 
     with tempfile.TemporaryDirectory() as folder:
@@ -187,30 +187,32 @@ def measure_in_child(job: list[Any]) -> dict[str, Any]:
 # --------------------------------------------------------------------- memory
 MEMORY_PROBE = """
 import resource, sys, time, torch
-from mddpg_cli.buffer import ReplayBuffer
+from mddpg_cli.buffer import ReplayBuffers
 from mddpg_cli.runner import resolve
-from mddpg_cli.trainer import Trainer
-buffer = ReplayBuffer(1_000_000, 17, 6, torch.device("cpu"))
+from mddpg_cli.trainer import Pack
+buffer = ReplayBuffers([1_000_000], 17, 6, torch.device("cpu"))
 size = sum(t.numel() * t.element_size() for t in (buffer.obs, buffer.act, buffer.rew,
            buffer.next_obs, buffer.terminated))
 del buffer
 config = resolve({"algo": "multi", "env": "HalfCheetah-v5", "steps": 1_000_000,
                   "buffer_size": 1_000_000, "threads": 1, "eval_every": 0})
-trainer = Trainer(config)
-for t in (trainer.buffer.obs, trainer.buffer.act, trainer.buffer.rew, trainer.buffer.next_obs,
-          trainer.buffer.terminated):
+pack = Pack([config])
+b = pack.buffers
+for t in (b.obs, b.act, b.rew, b.next_obs, b.terminated):
     t.fill_(0.5)  # touch every page: the buffer full, as after 1M steps
 class Stop(Exception):
     pass
-def stop(p):
+def stop(_k, p):
     if p.env_steps >= 3000:
         raise Stop
 class Sink:
     def episode(self, r): pass
     def evaluation(self, r): pass
     def policy(self, s): pass
+    def checkpoint(self, s): pass
+    def end(self, status, message): pass
 try:
-    trainer.run(Sink(), progress=stop)
+    pack.run([Sink()], progress=stop)
 except Stop:
     pass
 print(size, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)

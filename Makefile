@@ -53,9 +53,11 @@ sample: install
 bench: bench-install
 	$(BIN)/python experiments/bench_throughput.py $(BENCH_ARGS)
 	$(BIN)/python experiments/bench_grid.py $(GRID_ARGS)
+	$(BIN)/python experiments/bench_threads.py
 
 bench-grid: bench-install
 	$(BIN)/python experiments/bench_grid.py $(GRID_ARGS)
+	$(BIN)/python experiments/bench_threads.py
 
 bench-install: install
 	$(BIN)/python -m pip install --quiet -e '.[dev,ray,bench]'

@@ -68,7 +68,12 @@ class TrainConfig:
         0, "Running agents N for multi (0: 3 for multi, 1 otherwise).", minimum=0, maximum=256
     )
     device: str = _f("auto", "Torch device: auto, cpu or cuda.", choices=("auto", "cpu", "cuda"))
-    threads: int = _f(0, "Torch CPU threads (0: torch's default).", minimum=0)
+    threads: int = _f(
+        1,
+        "Torch CPU threads (0: torch's default, every core). More than one speeds up a "
+        "single run on an idle machine, but collapses beside another CPU-heavy process.",
+        minimum=0,
+    )
     precision: str = _f(
         "fp32",
         "Matrix products of the updates: fp32, or bf16 for the hidden layers (weights, "
@@ -140,6 +145,12 @@ class TrainConfig:
         "Save a resumable checkpoint every this many env steps "
         "(at the next episode end; 0: only when stopped).",
         minimum=0,
+    )
+    keep_checkpoint: bool = _f(
+        False,
+        "Keep the final checkpoint (buffer, networks, Adam and generator state: about "
+        "42 floats per stored transition), so `train --resume RUN_ID --steps N` can "
+        "continue the finished run to a larger budget.",
     )
 
     def resolved(self) -> TrainConfig:

@@ -93,13 +93,16 @@ def resume(
     run_id: int,
     db: str,
     *,
+    steps: int | None = None,
     progress: Callable[[Progress], None] | None = None,
     on_start: OnStart | None = None,
 ) -> tuple[int, TrainResult]:
-    """Continue an interrupted run to its budget from its last checkpoint, same run id."""
+    """Continue an interrupted run to its budget from its last checkpoint, same run id;
+    with `steps`, continue it (finished or not) to that larger budget."""
     ((run_id, result),) = resume_pack(
         [run_id],
         db,
+        steps=steps,
         progress=None if progress is None else lambda _k, p: progress(p),
         on_start=on_start,
     )
@@ -110,27 +113,49 @@ def resume_pack(
     run_ids: list[int],
     db: str,
     *,
+    steps: int | None = None,
     progress: Callable[[int, Progress], None] | None = None,
     on_start: OnStart | None = None,
 ) -> list[tuple[int, TrainResult]]:
-    """Continue interrupted runs, trained as one pack, each from its last checkpoint."""
-    store = Store(db)  # marks runs whose process is gone as interrupted
+    """Continue interrupted runs, trained as one pack, each from its last checkpoint
+    (with `steps`: to that budget, finished runs too, from their kept final checkpoint)."""
+    store = Store(db, create=False)  # marks runs whose process is gone as interrupted
     runs = [store.get_run(run_id) for run_id in run_ids]
+    configs = []
     for run in runs:
-        if run.status == "finished":
-            raise MddpgError(f"run {run.id} already finished; nothing to resume.")
         if run.status == "running":
             raise MddpgError(
                 f"run {run.id} is still running (pid {run.pid} on {run.host}); stop it "
                 "first, or wait."
             )
-    pack = Pack([build_config(run.config).resolved() for run in runs])
+        config = build_config(run.config).resolved()
+        if steps is not None:
+            if steps <= run.env_steps:
+                raise MddpgError(
+                    f"--steps {steps} is not beyond run {run.id}'s {run.env_steps} env "
+                    "steps; give a larger budget."
+                )
+            config = build_config({"steps": steps}, base=config)
+        elif run.status == "finished":
+            raise MddpgError(
+                f"run {run.id} already finished; continue it to a larger budget with "
+                f"--steps N (above {run.env_steps})."
+            )
+        if run.status == "finished" and run.checkpoint_path is None:
+            raise MddpgError(
+                f"run {run.id} finished without keeping its final checkpoint, so it cannot "
+                "be continued; train runs you may continue with --keep-checkpoint."
+            )
+        configs.append(config)
+    pack = Pack(configs)
     try:
-        for run, trainee in zip(runs, pack.runs, strict=True):
+        for run, trainee, config in zip(runs, pack.runs, configs, strict=True):
             state = store.load_checkpoint(run)
             if state is not None:
                 trainee.load_state_dict(state)
             store.rewind(run.id, state["counters"] if state else None, trainee.best_snapshot)
+            if config.steps != run.budget:
+                store.set_budget(run.id, config.to_dict())
         return list(zip(run_ids, _train(store, run_ids, pack, progress, on_start), strict=True))
     finally:
         pack.close()

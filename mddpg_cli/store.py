@@ -594,6 +594,12 @@ class Store:
         with self.sessions.begin() as session:
             session.get_one(Run, run_id).checkpoint_path = None
 
+    def set_budget(self, run_id: int, config: dict[str, Any]) -> None:
+        """A run continued to a larger budget: its stored config and budget say so."""
+        with self.sessions.begin() as session:
+            run = session.get_one(Run, run_id)
+            run.config, run.budget = config, config["steps"]
+
     def rewind(
         self, run_id: int, counters: dict[str, Any] | None, best: PolicySnapshot | None
     ) -> None:
@@ -795,7 +801,8 @@ class RunSink:
 
     def end(self, status: str, message: str | None) -> None:
         self.store.finish_run(self.run_id, status, message)
-        if status == "finished":
+        run = self.store.get_run(self.run_id)
+        if status == "finished" and not run.config.get("keep_checkpoint", False):
             self.store.remove_checkpoint(self.run_id)
 
     def policy(self, snapshot: PolicySnapshot) -> None:

@@ -311,6 +311,8 @@ class Run:
         if self.env_steps >= c.steps:
             final = self.evaluate()
             sink.policy(self.snapshot("final", final.mean))
+            if c.keep_checkpoint:
+                sink.checkpoint(self.state_dict())
             self.end("finished")
             return
         if self.env_steps >= self.next_eval:
@@ -502,6 +504,11 @@ class Run:
             env.unwrapped.np_random.bit_generator.state = env_state
         for name, value in state["counters"].items():
             setattr(self, name, value)
+        c = self.config  # a run continued to a larger budget keeps its schedule
+        if not c.eval_every:
+            self.next_eval = c.steps + 1
+        if not c.checkpoint_every:
+            self.next_checkpoint = c.steps + 1
         self.wall_before = state["wall_s"]
         best = state["best_snapshot"]
         self.best_snapshot = (

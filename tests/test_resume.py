@@ -275,6 +275,8 @@ def _group_returns(db: Path) -> list[tuple[str, int, int, int, float]]:
 
 
 def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path) -> None:
+    # --jobs 1: the grid is one pack of its 4 runs. multi's 3 agents spend the budget in a
+    # third of ddpg's agent steps, so the multi runs finish while the ddpg runs train on.
     reference = tmp_path / "reference.db"
     subprocess.run(
         [*GRID, "--db", str(reference), "--out", str(tmp_path / "r.png")],
@@ -291,28 +293,35 @@ def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path
         preexec_fn=_default_sigint,
     )
     deadline = time.time() + 120
-    while time.time() < deadline:  # the first run done, the second under way
+    while time.time() < deadline:  # some runs of the pack done, the others under way
         time.sleep(0.1)
         try:
             with sqlite3.connect(db) as con:
-                rows = con.execute("select status from runs order by id").fetchall()
+                statuses = {s for (s,) in con.execute("select status from runs")}
         except sqlite3.OperationalError:
             continue
-        if len(rows) >= 2 and rows[0][0] == "finished":
+        if statuses == {"finished", "running"}:
             break
     os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the parent and its workers
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     with sqlite3.connect(db) as con:
-        statuses = [s for (s,) in con.execute("select status from runs order by id")]
-    assert statuses[0] == "finished" and "interrupted" in statuses and len(statuses) < 4
+        ended = con.execute("select algo, status, pack from runs order by id").fetchall()
+    assert [(algo, status) for algo, status, _ in ended] == [
+        ("ddpg", "interrupted"),
+        ("ddpg", "interrupted"),
+        ("multi", "finished"),
+        ("multi", "finished"),
+    ], err
+    assert len({pack for _, _, pack in ended}) == 1 and ended[0][2] is not None
     again = subprocess.run(
         [*GRID, "--resume", "--db", str(db), "--out", str(tmp_path / "b.png")],
         capture_output=True,
         text=True,
     )
     assert again.returncode == 0, again.stderr
-    assert "kept" in again.stderr and "resumed" in again.stderr
+    said = " ".join(again.stderr.split())  # rich wraps the line
+    assert "2 kept, 2 resumed) in 1 pack(s)" in said  # the interrupted runs resume together
     with sqlite3.connect(db) as con:
         assert [s for (s,) in con.execute("select status from runs")] == ["finished"] * 4
     assert _group_returns(db) == _group_returns(reference)

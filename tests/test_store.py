@@ -126,11 +126,33 @@ def test_a_database_of_a_newer_revision_is_refused(tmp_path: Path) -> None:
         Store(str(tmp_path / "runs.db"))
 
 
-def test_new_columns_start_empty(db_url: str) -> None:
-    store, run_id = _store(db_url)
-    store.sink(run_id).episode(_episode(0, [-300.0, -100.0, -200.0]))
-    assert store.get_run(run_id).pack is None
-    assert store.episodes(run_id)[0].complete is None
+def test_episodes_record_whether_the_budget_cut_them_off(db_url: str) -> None:
+    from mddpg_cli import runner
+
+    # Pendulum's episodes are 200 steps: a budget of 500 ends inside the third.
+    run_id, _ = runner.execute(tiny_config(algo="ddpg", steps=500), db_url)
+    episodes = Store(db_url).episodes(run_id)
+    assert [(e.length, e.complete) for e in episodes] == [(200, True), (200, True), (100, False)]
+
+
+def test_runs_trained_alone_have_no_pack_and_the_runs_of_a_pack_share_one(db_url: str) -> None:
+    from mddpg_cli import runner
+
+    alone, _ = runner.execute(tiny_config(algo="ddpg", steps=200), db_url)  # as `mddpg train`
+    packs = [  # as the workers of `mddpg compare` train their cells
+        runner.execute_pack(
+            [tiny_config(algo=algo, seed=seed, steps=200) for algo in ("ddpg", "multi")],
+            db_url,
+            names=[None, None],
+            group="g",
+        )
+        for seed in (0, 1)
+    ]
+    store = Store(db_url)
+    assert store.get_run(alone).pack is None
+    first, second = [{store.get_run(run_id).pack for run_id, _ in pack} for pack in packs]
+    assert len(first) == len(second) == 1 and None not in first | second
+    assert first != second
 
 
 def test_paths_become_sqlite_urls_and_urls_pass_through(tmp_path: Path) -> None:

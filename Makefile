@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 # server the tests start on a loopback port.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install system-deps run test lint check-learning check-bf16 sample bench bench-grid bench-install clean
+.PHONY: install system-deps run test lint check-learning check-bf16 sample paper bench bench-grid bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -47,6 +47,11 @@ check-bf16: install
 
 sample: install
 	$(BIN)/python experiments/make_sample.py
+
+# The paper's study (experiments/paper/paper.toml): runs or resumes each env's group
+# through `mddpg compare`; PAPER_ARGS, e.g. "--envs Pendulum-v1", picks envs.
+paper: install
+	$(BIN)/python experiments/paper/run.py $(PAPER_ARGS)
 
 # BENCH_ARGS, e.g. "--repeats 1 --envs HalfCheetah-v5", goes to the single-run script and
 # GRID_ARGS, e.g. "--timed 500 --envs Pendulum-v1", to the grid script (--help lists all).

@@ -4,7 +4,6 @@ runtime) runs where mddpg cannot be imported, giving the stored policy's env act
 from __future__ import annotations
 
 import json
-import shutil
 import sqlite3
 import subprocess
 import sys
@@ -138,7 +137,8 @@ def test_exported_actions_lie_in_the_envs_bounds_not_in_tanh_units(
     # A tiny run's actor is far from saturated (and LayerNorm undoes any scaling of the
     # observations): scaled by 100, the stored weights drive the tanh to +-1 for sure.
     db = tmp_path / "saturated.db"
-    shutil.copy(trained, db)
+    with sqlite3.connect(trained) as source, sqlite3.connect(db) as copy:
+        source.backup(copy)  # with the rows still in the WAL file, unlike a file copy
     with sqlite3.connect(db) as con:
         (row,) = con.execute("select params from policies where kind = 'final'").fetchone()
         params = np.frombuffer(row, dtype=np.float32) * np.float32(100.0)

@@ -653,6 +653,8 @@ class Pack:
                 runs.append(run)
                 live.append(idx)
                 chosen.append(noisy[idx])
+        if not runs:  # every run that was to act has just diverged
+            return
         acting = list(zip(runs, live, strict=True))
         members = np.concatenate([run.members.start + idx for run, idx in acting])
         rings = np.concatenate([np.full(idx.size, run.ring) for run, idx in acting])

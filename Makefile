@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 # server the tests start on a loopback port.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install system-deps run test lint check-learning check-bf16 sample paper bench bench-grid bench-install clean
+.PHONY: install system-deps run test lint check-learning check-bf16 sample paper tune bench bench-grid bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -52,6 +52,10 @@ sample: install
 # through `mddpg compare`; PAPER_ARGS, e.g. "--envs Pendulum-v1", picks envs.
 paper: install
 	$(BIN)/python experiments/paper/run.py $(PAPER_ARGS)
+
+# Tuning for the study on seeds 100 and up (experiments/paper/tune.toml).
+tune: install
+	$(BIN)/python experiments/paper/tune.py $(PAPER_ARGS)
 
 # BENCH_ARGS, e.g. "--repeats 1 --envs HalfCheetah-v5", goes to the single-run script and
 # GRID_ARGS, e.g. "--timed 500 --envs Pendulum-v1", to the grid script (--help lists all).

@@ -1,16 +1,19 @@
 """Grid throughput benchmark (run by `make bench-grid`): a comparison grid trained as packs
 against the same grid one process per run, and against Stable-Baselines3 DDPG.
 
-The grid: {ddpg, ddpg-param, multi} x 5 seeds = 15 runs of one env, each with a budget of
-`learning_starts + timed` env steps (one update per collected transition per agent after
-learning starts, batch 256, no evaluations, CPU, fp32). Measured on one machine in one
-run, each variant as a whole grid from the first process start to the last run's end
-(start-up and warm-up included, for every variant alike):
+The grid: {ddpg, ddpg-param, multi} x 5 seeds = 15 runs of one env (one update per
+collected transition per agent after 1,000 learning-start steps, batch 256, no
+evaluations, CPU, fp32). Each variant trains the whole grid twice, with a short and a
+long budget per run, timed from the first process start to the last run's end; its
+rate is the difference in env steps over the difference in seconds, so process
+start-up, env creation and the warm-up before learning starts cancel out and what is
+left is the steady rate of training (`--timed` env steps per run). All in one run on
+one machine:
 
 - `compare`: today's grid without packs, `mddpg compare --pack none --jobs 2` (one
   process per run, 2 at a time, 1 torch thread each);
-- `packed`: `mddpg compare --jobs 2` (the default: each env's runs split into 2 packs,
-  one process each, 1 thread each);
+- `packed`: the 15 runs dealt out into 2 packs (one process each, 1 thread each), as
+  `mddpg compare --jobs 2` does with `--pack auto` for networks up to 128 wide;
 - `one-pack`: one pack of all 15 runs in one process on 2 threads;
 - `sb3`: Stable-Baselines3 DDPG at the same settings, the 15 runs as 2 parallel 1-thread
   processes (ddpg-param and multi have no SB3 counterpart, so all 15 are SB3 DDPG).
@@ -86,7 +89,13 @@ def time_compare(
     from mddpg_cli import compare as grid
 
     cells = grid_jobs(env, hidden, steps, threads)
-    packs = grid.into_packs(cells, pack, jobs)
+    # pack None: the runs dealt out to the workers as compare's --pack auto deals out
+    # narrow networks (each pack a mix of all three methods), at any width.
+    packs = (
+        [cells[k::jobs] for k in range(jobs)]
+        if pack is None
+        else grid.into_packs(cells, pack, jobs)
+    )
     with tempfile.TemporaryDirectory() as folder:
         db = f"sqlite:///{Path(folder) / 'bench.db'}"
         from mddpg_cli.store import Store
@@ -142,6 +151,58 @@ def time_sb3(env: str, hidden: int, steps: int, jobs: int) -> float:
     return time.perf_counter() - start
 
 
+def grid_seconds(variant: str, env: str, hidden: int, budget: int) -> float:
+    """Wall seconds of the whole grid of one variant at `budget` env steps per run."""
+    if variant == "compare":
+        return time_compare(env, hidden, budget, pack=1, jobs=2, threads=1)
+    if variant == "packed":
+        return time_compare(env, hidden, budget, pack=None, jobs=2, threads=1)
+    if variant == "one-pack":
+        return time_compare(env, hidden, budget, pack=len(ALGOS) * SEEDS, jobs=1, threads=2)
+    return time_sb3(env, hidden, budget, jobs=2)
+
+
+MEMORY_PROBE = """
+import resource, sys
+from mddpg_cli.runner import resolve
+from mddpg_cli.trainer import Pack
+configs = [resolve({"algo": a, "env": "HalfCheetah-v5", "seed": s, "steps": 210_000,
+                    "eval_every": 0, "eval_episodes": 10, "threads": 1})
+           for a in ("ddpg", "ddpg-param", "multi") for s in range(5)]
+pack = Pack(configs)
+b = pack.buffers
+for t in (b.obs, b.act, b.rew, b.next_obs, b.terminated):
+    t.fill_(0.5)  # touch every page: every ring full, as at the end of the runs
+b.size[:] = b.capacity
+class Stop(Exception):
+    pass
+def stop(_k, p):
+    if p.env_steps >= 600:
+        raise Stop
+class Sink:
+    def episode(self, r): pass
+    def evaluation(self, r): pass
+    def policy(self, s): pass
+    def checkpoint(self, s): pass
+    def end(self, status, message): pass
+try:
+    pack.run([Sink() for _ in configs], progress=stop)
+except Stop:
+    pass
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+"""
+
+
+def pack_memory() -> float:
+    """Peak resident MB of a 15-run HalfCheetah-v5 pack (256-256) with every ring full."""
+    import subprocess
+
+    out = subprocess.run(
+        [sys.executable, "-c", MEMORY_PROBE], capture_output=True, text=True, check=True
+    ).stdout.split()
+    return int(out[-1]) / 1e6
+
+
 def cpu_name() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -155,17 +216,23 @@ def cpu_name() -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--envs", default=",".join(ENVS))
-    parser.add_argument("--timed", type=int, default=1500, help="env steps after warm-up")
+    parser.add_argument("--timed", type=int, default=2000, help="timed env steps per run")
+    parser.add_argument("--warmup", type=int, default=500, help="env steps after learning starts")
     parser.add_argument("--variants", default="compare,packed,one-pack,sb3")
     parser.add_argument("--out", default="experiments/bench_grid_results.json")
+    parser.add_argument("--memory-only", action="store_true", help="only the pack's memory")
     args = parser.parse_args()
-    steps = LEARNING_STARTS + args.timed
+    if args.memory_only:
+        print(f"15-run HalfCheetah-v5 pack, 210,000 steps each: {pack_memory():.0f} MB peak")
+        return 0
+    short = LEARNING_STARTS + args.warmup
+    steps = short + args.timed
     runs = len(ALGOS) * SEEDS
     peak = matmul_peak(2, "fp32")
     results: dict[str, Any] = {
         "cpu": cpu_name(),
         "cores": mp.cpu_count(),
-        "steps_per_run": steps,
+        "steps_per_run": [short, steps],
         "runs": runs,
         "fp32_matmul_peak_2_threads_gflops": peak,
         "envs": {},
@@ -175,23 +242,22 @@ def main() -> int:
         hidden, obs, act = ENVS[env]
         row: dict[str, Any] = {"hidden": hidden}
         for variant in args.variants.split(","):
-            if variant == "compare":
-                seconds = time_compare(env, hidden, steps, pack=1, jobs=2, threads=1)
-            elif variant == "packed":
-                seconds = time_compare(env, hidden, steps, pack=None, jobs=2, threads=1)
-            elif variant == "one-pack":
-                seconds = time_compare(env, hidden, steps, pack=runs, jobs=1, threads=2)
-            else:
-                seconds = time_sb3(env, hidden, steps, jobs=2)
-            rate = runs * steps / seconds
+            short_s = grid_seconds(variant, env, hidden, short)
+            long_s = grid_seconds(variant, env, hidden, steps)
+            seconds = long_s - short_s
+            rate = runs * args.timed / seconds
             # Agent updates: every env step after learning starts is one agent update.
-            gflops = runs * (steps - LEARNING_STARTS) * update_flops(obs, act, hidden, BATCH)
+            gflops = runs * args.timed * update_flops(obs, act, hidden, BATCH)
             row[variant] = {
-                "seconds": seconds,
+                "short_grid_s": short_s,
+                "long_grid_s": long_s,
                 "env_steps_per_s": rate,
                 "gflop_per_s": gflops / seconds / 1e9,
             }
-            print(f"{env} {hidden}-{hidden} {variant}: {seconds:.0f} s, {rate:.0f} env steps/s")
+            print(
+                f"{env} {hidden}-{hidden} {variant}: grids of {short} and {steps} steps per "
+                f"run in {short_s:.0f} and {long_s:.0f} s: {rate:.0f} env steps/s"
+            )
             sys.stdout.flush()
         base = row.get("compare", {}).get("env_steps_per_s")
         sb3 = row.get("sb3", {}).get("env_steps_per_s")
@@ -204,6 +270,8 @@ def main() -> int:
                 value["vs_sb3"] = value["env_steps_per_s"] / sb3
             value["fraction_of_peak"] = value["gflop_per_s"] / peak
         results["envs"][env] = row
+    results["pack_15_halfcheetah_210k_peak_rss_mb"] = memory = pack_memory()
+    print(f"15-run HalfCheetah-v5 pack (256-256), 210,000 steps each: {memory:.0f} MB peak")
     print()
     print("| env | nets | variant | env steps/s | vs compare | vs SB3 | GFLOP/s | of peak |")
     print("|---|---|---|---|---|---|---|---|")

@@ -48,23 +48,36 @@ def pack_label(jobs: PackJobs) -> str:
     return jobs[0].label if len(jobs) == 1 else f"{jobs[0].env} pack of {len(jobs)} runs"
 
 
+PACK_UP_TO_HIDDEN = 128  # auto packs networks up to this wide (measured: 64 wins, 256 loses)
+
+
 def into_packs(jobs: list[Job], size: int | None, workers: int) -> list[PackJobs]:
-    """Group cells into packs of at most `size` runs (None: one pack per worker and
-    pack key, as even as can be; 1: every run alone).
+    """Group cells into packs of at most `size` runs (None, auto: one pack per worker and
+    pack key, as even as can be, for networks up to PACK_UP_TO_HIDDEN wide, and every
+    run alone above; 1: every run alone).
 
     Only runs that share every pack key (env, network shapes, update settings, device,
     threads) go together; interrupted runs are resumed with the runs of their own pack.
+    On 2 cores the grid benchmark measured 64-wide packs well ahead of one process per
+    run, and 256-wide ones behind it: there a batched update is no cheaper per agent
+    and the pack adds its own bookkeeping.
     """
     from mddpg_cli.runner import resolve
     from mddpg_cli.trainer import pack_key
 
     groups: dict[Any, list[Job]] = {}
+    wide: dict[Any, bool] = {}
     for job in jobs:
+        config = resolve(job.settings)
         key = ("resume", job.pack or job.resume_id) if job.resume_id is not None else None
-        groups.setdefault(key or pack_key(resolve(job.settings)), []).append(job)
+        key = key or pack_key(config)
+        groups.setdefault(key, []).append(job)
+        wide[key] = config.hidden > PACK_UP_TO_HIDDEN
     packs: list[PackJobs] = []
-    for members in groups.values():
-        if size is None:
+    for key, members in groups.items():
+        if size is None and wide[key] and key[0] != "resume":
+            packs += [[job] for job in members]
+        elif size is None:
             count = min(workers, len(members))
             packs += [members[k::count] for k in range(count)]
         else:
@@ -88,8 +101,10 @@ def build_grid(
     seeds: int,
     steps: int | None,
     overrides: dict[str, Any] | None = None,
+    first_seed: int = 0,
 ) -> list[Job]:
-    """Every env x algo x seed, each with its env's experiment-file settings."""
+    """Every env x algo x seed: its env's settings file, one torch thread, then the
+    overrides (`per_algo`: {algo: {key: value}} for one method's runs)."""
     valid = {a.value for a in Algo}
     for algo in algos:
         if algo not in valid:
@@ -97,17 +112,20 @@ def build_grid(
                 f"unknown algo {algo!r} in --algos; use all or a list of "
                 f"{', '.join(sorted(valid))}."
             )
+    common = dict(overrides or {})
+    per_algo = common.pop("per_algo", {})
     jobs = []
     for env in envs:
         for algo in algos:
-            for seed in range(seeds):
+            for seed in range(first_seed, first_seed + seeds):
                 settings = {
                     **settings_for(env, algo),
-                    **(overrides or {}),
+                    "threads": 1,
+                    **common,
+                    **per_algo.get(algo, {}),
                     "algo": algo,
                     "env": env,
                     "seed": seed,
-                    "threads": 1,
                 }
                 if steps is not None:
                     settings["steps"] = steps

@@ -182,6 +182,7 @@ def _train(
         with _graceful_stop(pack):
             return pack.run([store.sink(run_id) for run_id in run_ids], progress)
     except KeyboardInterrupt:  # a stop on request has already checkpointed and marked
+        store.flush_episodes()
         for run_id, run in zip(run_ids, pack.runs, strict=True):
             if run.training:
                 store.finish_run(
@@ -191,6 +192,8 @@ def _train(
                 )
         raise
     except BaseException as exc:
+        with contextlib.suppress(Exception):  # e.g. the disk that failed the run is full
+            store.flush_episodes()
         for run_id, run in zip(run_ids, pack.runs, strict=True):
             if run.training:
                 store.finish_run(run_id, "failed", f"{type(exc).__name__}: {exc}")

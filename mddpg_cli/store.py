@@ -450,6 +450,8 @@ class Store:
         if self.engine.dialect.name == "sqlite":
             event.listen(self.engine, "connect", _on_sqlite_connect)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._episodes: list[tuple[int, EpisodeRecord]] = []  # queued by the run sinks
+        self._flushed = time.monotonic()
         with contextlib.suppress(OperationalError):  # a read-only file can still be read
             self.mark_gone_runs()
 
@@ -509,6 +511,52 @@ class Store:
         with self.sessions.begin() as session:
             session.add(run)
         return run.id
+
+    def queue_episode(self, run_id: int, record: EpisodeRecord) -> None:
+        self._episodes.append((run_id, record))
+        if time.monotonic() - self._flushed >= EPISODE_FLUSH_S:
+            self.flush_episodes()
+
+    def flush_episodes(self) -> None:
+        """Write every queued episode (with its per-agent rows) in one transaction."""
+        self._flushed = time.monotonic()
+        if not self._episodes:
+            return
+        queued, self._episodes = self._episodes, []
+        with self.sessions.begin() as session:
+            session.add_all(
+                Episode(
+                    run_id=run_id,
+                    index=r.index,
+                    env_steps=r.env_steps,
+                    agent_steps=r.agent_steps,
+                    wall_s=r.wall_s,
+                    selected_agent=r.selected_agent,
+                    episode_return=r.returns[r.selected_agent],
+                    length=r.lengths[r.selected_agent],
+                    sigma=r.sigma,
+                    distance=r.distance,
+                    critic_loss=r.critic_loss,
+                    actor_loss=r.actor_loss,
+                    complete=r.complete,
+                )
+                for run_id, r in queued
+            )
+            session.flush()
+            session.add_all(
+                AgentEpisode(
+                    run_id=run_id, episode=r.index, agent=i, episode_return=ret, length=length
+                )
+                for run_id, r in queued
+                for i, (ret, length) in enumerate(zip(r.returns, r.lengths, strict=True))
+            )
+            last = {run_id: r for run_id, r in queued}  # each run's newest episode
+            for run_id, r in last.items():
+                run = session.get_one(Run, run_id)
+                run.env_steps = r.env_steps
+                run.agent_steps = r.agent_steps
+                run.episodes = r.index + 1
+                run.wall_s = r.wall_s
 
     def finish_run(self, run_id: int, status: str, message: str | None = None) -> None:
         with self.sessions.begin() as session:
@@ -730,51 +778,28 @@ def _short(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
+EPISODE_FLUSH_S = 1.0  # episode rows wait at most this long before they are written
+
+
 class RunSink:
-    """The trainer's metrics sink for one run: one short transaction per record."""
+    """The trainer's metrics sink for one run.
+
+    Episode rows are queued on the store and written together, the queue of every run
+    of a pack in one transaction, once a second and before anything else is written
+    (an evaluation, a policy, a checkpoint, the run's end): a pack of short episodes
+    would otherwise queue on the database lock. What a kill -9 loses is at most the
+    last second's episodes, all after the last checkpoint, which a resume redoes.
+    """
 
     def __init__(self, store: Store, run_id: int) -> None:
         self.store = store
         self.run_id = run_id
 
     def episode(self, record: EpisodeRecord) -> None:
-        best = record.selected_agent
-        with self.store.sessions.begin() as session:
-            session.add(
-                Episode(
-                    run_id=self.run_id,
-                    index=record.index,
-                    env_steps=record.env_steps,
-                    agent_steps=record.agent_steps,
-                    wall_s=record.wall_s,
-                    selected_agent=best,
-                    episode_return=record.returns[best],
-                    length=record.lengths[best],
-                    sigma=record.sigma,
-                    distance=record.distance,
-                    critic_loss=record.critic_loss,
-                    actor_loss=record.actor_loss,
-                    complete=record.complete,
-                )
-            )
-            session.flush()
-            session.add_all(
-                AgentEpisode(
-                    run_id=self.run_id,
-                    episode=record.index,
-                    agent=i,
-                    episode_return=ret,
-                    length=length,
-                )
-                for i, (ret, length) in enumerate(zip(record.returns, record.lengths, strict=True))
-            )
-            run = session.get_one(Run, self.run_id)
-            run.env_steps = record.env_steps
-            run.agent_steps = record.agent_steps
-            run.episodes = record.index + 1
-            run.wall_s = record.wall_s
+        self.store.queue_episode(self.run_id, record)
 
     def evaluation(self, record: EvalRecord) -> None:
+        self.store.flush_episodes()
         r = np.asarray(record.returns)
         with self.store.sessions.begin() as session:
             session.add(
@@ -797,15 +822,18 @@ class RunSink:
                 run.best_return = float(r.mean())
 
     def checkpoint(self, state: dict[str, Any]) -> None:
+        self.store.flush_episodes()
         self.store.save_checkpoint(self.run_id, state)
 
     def end(self, status: str, message: str | None) -> None:
+        self.store.flush_episodes()
         self.store.finish_run(self.run_id, status, message)
         run = self.store.get_run(self.run_id)
         if status == "finished" and not run.config.get("keep_checkpoint", False):
             self.store.remove_checkpoint(self.run_id)
 
     def policy(self, snapshot: PolicySnapshot) -> None:
+        self.store.flush_episodes()
         with self.store.sessions.begin() as session:
             row = session.get(Policy, (self.run_id, snapshot.kind))
             if row is None:

@@ -189,7 +189,7 @@ BAD_TRAIN = [
     (["--sigma-min", "0.5", "--sigma-max", "0.1"], "--sigma-min is above --sigma-max"),
     (["--distance-states", "both"], "--distance-states must be one of"),
     (["--precision", "fp16"], "--precision must be one of"),
-    (["--resume", "1", "--steps", "10"], "drop --steps"),
+    (["--resume", "1", "--seed", "10"], "drop --seed"),
     (["--resume", "99999999999999999999"], "no run with id"),
     (["--resume", "1"], "already finished"),
 ]

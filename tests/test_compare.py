@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sqlite3
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,57 @@ def test_the_report_has_every_env_and_method_with_statistics(
     assert out.split("figure")[0] in first.stdout  # the same table as at the end of the grid
 
 
+def test_the_grid_trains_as_packs_of_runs_that_share_their_update_settings(
+    grid_db: tuple[Path, str, Any],
+) -> None:
+    db, _, result = grid_db
+    with sqlite3.connect(db) as con:
+        packs = con.execute(
+            "select env_id, pack, count(*) from runs group by env_id, pack order by env_id"
+        ).fetchall()
+    # --jobs 2 and --pack auto: each env's 6 runs split into 2 packs of 3, one per worker.
+    assert [(env, n) for env, _, n in packs] == [("InvertedPendulum-v5", 3)] * 2 + [
+        ("Pendulum-v1", 3)
+    ] * 2
+    assert all(pack is not None for _, pack, _ in packs)
+    assert len({pack for _, pack, _ in packs}) == 4
+    assert "in 4 pack(s)" in result.stderr
+
+
+def test_dry_run_prints_the_packs_and_an_estimate_and_creates_nothing(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db, _, _ = grid_db
+    args = ["compare", "--envs", "Pendulum-v1", "--seeds", "3", "--steps", "900", "--dry-run"]
+    unknown = runner.invoke(app, [*args, "--db", str(tmp_path / "new.db"), "--set", "hidden=32"])
+    assert unknown.exit_code == 0, unknown.output
+    assert unknown.stdout.count("pack ") == 2 and "no estimate" in unknown.stdout
+    assert not (tmp_path / "new.db").exists()
+    known = runner.invoke(app, [*args, "--db", str(db), *GRID_ARGS[8:]])  # the grid's --set
+    assert known.exit_code == 0, known.output
+    assert "900 env steps each" in known.stdout and "min, from the rates" in known.stdout
+    with sqlite3.connect(db) as con:
+        assert con.execute("select count(*) from runs").fetchone()[0] == 12  # nothing new
+
+
+def test_per_method_settings_and_first_seed_reach_only_their_runs(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    result = runner.invoke(
+        app,
+        [
+            "compare", "--envs", "Pendulum-v1", "--algos", "ddpg,multi", "--seeds", "1",
+            "--first-seed", "100", "--steps", "600", "--db", str(db), "--group", "t",
+            "--out", str(tmp_path / "t.png"), *GRID_ARGS[8:], "--set", "ddpg.ou_dt=1.0",
+        ],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    with sqlite3.connect(db) as con:
+        rows = con.execute("select algo, seed, config from runs order by algo").fetchall()
+    assert [(algo, seed) for algo, seed, _ in rows] == [("ddpg", 100), ("multi", 100)]
+    dts = {algo: json.loads(config)["ou_dt"] for algo, _, config in rows}
+    assert dts == {"ddpg": 1.0, "multi": 0.01}
+
+
 def test_a_used_group_name_is_refused(grid_db: tuple[Path, str, Any]) -> None:
     db, group, _ = grid_db
     result = runner.invoke(app, ["compare", *GRID_ARGS, "--group", group, "--db", str(db)])
@@ -90,6 +142,10 @@ BAD = [
     (["--report"], "--report needs --group"),
     (["--report", "--group", "missing"], "no database at --db"),
     (["--out", "fig.jpeg"], "unknown suffix"),
+    (["--pack", "some"], "--pack must be auto, none or a number"),
+    (["--pack", "0"], "--pack must be auto, none or a number"),
+    (["--set", "sac.ou_dt=1"], "'sac' is not a method"),
+    (["--first-seed", "-1"], "--first-seed must be at least 0"),
 ]
 
 

@@ -209,29 +209,54 @@ def test_a_live_run_is_never_marked_interrupted(tmp_path: Path) -> None:
         proc.communicate()
 
 
+def _train_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "mddpg_cli.cli", "train", *args], capture_output=True, text=True
+    )
+
+
 def test_resume_refuses_finished_runs_and_extra_settings(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
     subprocess.run([*CLI, "--steps", "300", "--db", str(db)], check=True, capture_output=True)
     done = _resume(db)
-    assert done.returncode == 1 and "already finished" in done.stderr
-    extra = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "mddpg_cli.cli",
-            "train",
-            "--resume",
-            "1",
-            "--steps",
-            "10",
-            "--db",
-            str(db),
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert extra.returncode == 1 and "drop --steps" in extra.stderr
+    assert done.returncode == 1 and "already finished" in done.stderr and "--steps N" in done.stderr
+    extra = _train_cli("--resume", "1", "--seed", "3", "--db", str(db))
+    assert extra.returncode == 1 and "drop --seed" in extra.stderr
+    smaller = _train_cli("--resume", "1", "--steps", "10", "--db", str(db))
+    assert smaller.returncode == 1 and "not beyond run 1's 300 env steps" in smaller.stderr
+    longer = _train_cli("--resume", "1", "--steps", "900", "--db", str(db))
+    assert longer.returncode == 1 and "--keep-checkpoint" in longer.stderr
+    assert len(longer.stderr.strip().splitlines()) == 1
     assert not list((tmp_path / "runs.db.checkpoints").glob("run-1/*"))  # removed on finish
+
+
+def test_a_finished_run_with_its_kept_checkpoint_trains_on_to_a_larger_budget(
+    tmp_path: Path,
+) -> None:
+    db = tmp_path / "runs.db"
+    args = ["--algo", "ddpg", "--env", "Pendulum-v1", *TINY_CLI, "--eval-every", "200"]
+    first = _train_cli(*args, "--steps", "600", "--keep-checkpoint", "--db", str(db))
+    assert first.returncode == 0, first.stderr
+    assert list((tmp_path / "runs.db.checkpoints").glob("run-1/checkpoint.pt"))
+    longer = _train_cli("--resume", "1", "--steps", "1000", "--db", str(db))
+    assert longer.returncode == 0, longer.stderr
+    with sqlite3.connect(db) as con:
+        status, budget, steps = con.execute(
+            "select status, budget, env_steps from runs where id = 1"
+        ).fetchone()
+        ends = [e for (e,) in con.execute("select env_steps from episodes order by idx")]
+        evals = [e for (e,) in con.execute("select env_steps from evaluations order by idx")]
+        kinds = {k for (k,) in con.execute("select kind from policies")}
+    assert (status, budget, steps) == ("finished", 1000, 1000)
+    assert ends == [200, 400, 600, 800, 1000]  # one run, its episodes in order
+    assert evals == [200, 400, 600, 800, 1000]  # the first budget's final one stays
+    assert kinds == {"final", "best"}
+    # Trained on in one go, the same run gives the same episodes.
+    again = _train_cli(*args, "--steps", "1000", "--db", str(tmp_path / "again.db"))
+    assert again.returncode == 0, again.stderr
+    with sqlite3.connect(db) as a, sqlite3.connect(tmp_path / "again.db") as b:
+        query = "select episode_return from episodes order by idx"
+        assert a.execute(query).fetchall() == b.execute(query).fetchall()
 
 
 GRID = [

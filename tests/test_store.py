@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sqlite3
+import time
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,7 @@ def test_episode_rows_and_run_totals_are_written_together(db_url: str) -> None:
     sink = store.sink(run_id)
     sink.episode(_episode(0, [-300.0, -100.0, -200.0]))
     sink.episode(_episode(1, [-50.0, -60.0, -70.0]))
+    store.flush_episodes()
     episodes = store.episodes(run_id)
     assert [(e.selected_agent, e.episode_return) for e in episodes] == [(1, -100.0), (0, -50.0)]
     agents = store.agent_episodes(run_id)
@@ -59,6 +61,21 @@ def test_episode_rows_and_run_totals_are_written_together(db_url: str) -> None:
     ]
     run = store.get_run(run_id)
     assert (run.episodes, run.env_steps, run.agent_steps) == (2, 1200, 400)
+
+
+def test_episode_rows_wait_at_most_a_second_and_go_before_any_other_write(
+    db_url: str,
+) -> None:
+    store, run_id = _store(db_url)
+    sink = store.sink(run_id)
+    sink.episode(_episode(0, [-300.0, -100.0, -200.0]))
+    assert store.episodes(run_id) == []  # queued: a pack of short episodes writes in bulk
+    sink.evaluation(EvalRecord(0, 600, 200, 1.0, [-500.0]))
+    assert len(store.episodes(run_id)) == 1  # written before the evaluation
+    sink.episode(_episode(1, [-50.0, -60.0, -70.0]))
+    time.sleep(1.05)
+    sink.episode(_episode(2, [-40.0, -60.0, -70.0]))
+    assert len(store.episodes(run_id)) == 3  # a second on, the queue went out
 
 
 def test_evaluations_keep_final_and_best_returns(db_url: str) -> None:

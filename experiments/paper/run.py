@@ -62,6 +62,12 @@ def command(study: dict[str, Any], env_id: str) -> list[str]:
     ]
     for key, value in settings.items():
         args += ["--set", f"{key}={value}"]
+    # The tuned settings (experiments/paper/tune.py): shared ones, then each method's own.
+    tuned_file = HERE / "tuned.toml"
+    tuned = tomllib.loads(tuned_file.read_text()).get(env_id, {}) if tuned_file.exists() else {}
+    for part, values in tuned.items():
+        prefix = "" if part == "shared" else f"{part}."
+        args += [a for k, v in values.items() for a in ("--set", f"{prefix}{k}={v}")]
     if has_group(db, group):
         args.append("--resume")
     return args

@@ -36,6 +36,14 @@ def compare(
         typer.Option("--algos", help="all or a comma-separated list of ddpg, ddpg-param, multi."),
     ] = "all",
     seeds: Annotated[int, typer.Option("--seeds", help="Seeds per env x method.")] = 3,
+    first_seed: Annotated[
+        int,
+        typer.Option(
+            "--first-seed",
+            help="The seeds are FIRST_SEED, FIRST_SEED + 1, ... (e.g. 100 for tuning runs "
+            "kept apart from the seeds results are reported on).",
+        ),
+    ] = 0,
     steps: Annotated[
         int | None,
         typer.Option(
@@ -88,10 +96,19 @@ def compare(
         typer.Option(
             "--set",
             help="Override a setting of every run, KEY=VALUE (repeatable), e.g. "
-            "--set hidden=64 --set eval_every=1000.",
+            "--set hidden=64 --set eval_every=1000; ALGO.KEY=VALUE sets it for that "
+            "method's runs only, e.g. --set ddpg.ou_dt=1.",
         ),
     ] = None,
     fmt: FormatOption = OutputFormat.table,
+    dry_run: Annotated[
+        bool,
+        typer.Option(
+            "--dry-run",
+            help="Print the packs, their runs and budgets, and an estimated time from "
+            "the rates of finished runs in --db; train nothing, create nothing.",
+        ),
+    ] = False,
     pack: Annotated[
         str,
         typer.Option(
@@ -123,6 +140,8 @@ def compare(
     pack_size = _pack_size(pack)
     if seeds < 1:
         raise MddpgError(f"--seeds must be at least 1, got {seeds}.")
+    if first_seed < 0:
+        raise MddpgError(f"--first-seed must be at least 0, got {first_seed}.")
     if jobs is not None and jobs < 1:
         raise MddpgError(f"--jobs must be at least 1, got {jobs}.")
     if steps is not None and steps < 1:
@@ -142,8 +161,17 @@ def compare(
             raise MddpgError("--backend ray needs Ray: pip install 'mddpg[ray]'.") from None
     env_ids = grid.parse_list(envs, PAPER_ENVS, "envs")
     algo_names = grid.parse_list(algos, tuple(a.value for a in Algo), "algos")
-    job_list = grid.build_grid(env_ids, algo_names, seeds, steps, _parse_sets(overrides or []))
+    job_list = grid.build_grid(
+        env_ids, algo_names, seeds, steps, _parse_sets(overrides or []), first_seed=first_seed
+    )
     _check_envs(env_ids, job_list)
+    if dry_run:
+        existing = Path(db).exists() if "://" not in db else True
+        plan_store = Store(db, create=False) if existing else None
+        if resume and plan_store is not None and group is not None:
+            job_list, _ = grid.plan_resume(plan_store, group, job_list)
+        _print_plan(grid.into_packs(job_list, pack_size, jobs or _cores()), plan_store, jobs)
+        return
     store = Store(db, create=not resume)  # only now: a refused grid leaves no new file
     kept = 0
     if resume:
@@ -212,6 +240,17 @@ def _parse_sets(items: list[str]) -> dict[str, Any]:
         key = key.strip().replace("-", "_")
         if not sep:
             raise MddpgError(f"--set {item!r} must be KEY=VALUE, such as hidden=64.")
+        algo, dot, name = key.partition(".")
+        target = values
+        if dot:  # ALGO.KEY: that method's runs only
+            algo = algo.replace("_", "-")
+            if algo not in {a.value for a in Algo}:
+                raise MddpgError(
+                    f"--set {item!r}: {algo!r} is not a method; use ddpg.KEY, "
+                    "ddpg-param.KEY or multi.KEY."
+                )
+            target = values.setdefault("per_algo", {}).setdefault(algo, {})
+            key = name
         if key not in FIELDS:
             close = close_names(key, FIELDS)
             hint = (
@@ -225,10 +264,61 @@ def _parse_sets(items: list[str]) -> dict[str, Any]:
                 f"--set {key}=... is chosen by the grid; use --algos, --envs or --seeds."
             )
         try:
-            values[key] = tomllib.loads(f"v = {text.strip()}")["v"]
+            target[key] = tomllib.loads(f"v = {text.strip()}")["v"]
         except tomllib.TOMLDecodeError:
-            values[key] = text.strip()  # a bare word, e.g. device=cpu
+            target[key] = text.strip()  # a bare word, e.g. device=cpu
     return values
+
+
+def _print_plan(packs: list[Any], store: Store | None, jobs: int | None) -> None:
+    """`--dry-run`: every pack with its runs and budgets, and the time it should take.
+
+    A run's rate is the median env steps/s of the finished runs in the database with its
+    env, method and network width; a pack takes as long as its slowest run, and the
+    packs go to the workers longest first."""
+    import statistics
+
+    from mddpg_cli.runner import resolve
+
+    rates: dict[tuple[str, str, int], list[float]] = {}
+    for run in store.runs() if store is not None else []:
+        if run.status == "finished" and run.wall_s > 0:
+            key = (run.env_id, run.algo, int(run.config.get("hidden", 0)))
+            rates.setdefault(key, []).append(run.env_steps / run.wall_s)
+    out = stdout_console()
+    seconds: list[float] = []
+    unknown = set()
+    for k, pack in enumerate(packs):
+        configs = [resolve(job.settings) for job in pack]
+        times = []
+        for config in configs:
+            measured = rates.get((config.env, config.algo, config.hidden))
+            if measured:
+                times.append(config.steps / statistics.median(measured))
+            else:
+                unknown.add(f"{config.env} {config.algo} at hidden {config.hidden}")
+        cells = ", ".join(f"{job.algo} seed {job.seed}" for job in pack)
+        steps = sorted({c.steps for c in configs})
+        out.print(
+            f"pack {k + 1}: {pack[0].env}, {len(pack)} run(s) ({cells}), "
+            f"{'/'.join(map(str, steps))} env steps each"
+            + (f", about {max(times) / 60:.0f} min" if len(times) == len(configs) else "")
+        )
+        seconds.append(max(times) if len(times) == len(configs) else float("nan"))
+    workers = [0.0] * (jobs or _cores())
+    for t in sorted(seconds, reverse=True):
+        workers[workers.index(min(workers))] += t
+    total = sum(len(p) for p in packs)
+    if unknown:
+        out.print(
+            f"{total} run(s) in {len(packs)} pack(s); no estimate: no finished run of "
+            f"{', '.join(sorted(unknown))} in the database to take the rate from"
+        )
+    else:
+        out.print(
+            f"{total} run(s) in {len(packs)} pack(s), {len(workers)} at once: about "
+            f"{max(workers) / 60:.0f} min, from the rates of finished runs in the database"
+        )
 
 
 def _pack_size(text: str) -> int | None:

@@ -130,8 +130,9 @@ def _fixed_parameters() -> list[inspect.Parameter]:
                 int | None,
                 typer.Option(
                     "--resume",
-                    help="Continue interrupted run RUN_ID to its budget "
-                    "from its last checkpoint (takes no other setting).",
+                    help="Continue interrupted run RUN_ID to its budget from its last "
+                    "checkpoint; with --steps N, continue it (finished too, if trained with "
+                    "--keep-checkpoint) to that larger budget. Takes no other setting.",
                     rich_help_panel="Run",
                 ),
             ],
@@ -158,14 +159,18 @@ def command() -> Any:
                 flag = switch.replace("_", "-")
                 raise MddpgError(f"give --{flag} or --no-{flag}, not both.")
             settings[switch] = False
+        more_steps = settings.pop("steps", None) if resume is not None else None
         if resume is not None and (settings or config_file or name or env_given):
             given = (
                 ", ".join("--" + k.replace("_", "-") for k in settings)
                 or "--config/--name/--env-settings"
             )
             raise MddpgError(
-                f"--resume continues run {resume} with its stored settings; drop {given}."
+                f"--resume continues run {resume} with its stored settings (and --steps "
+                f"for a larger budget); drop {given}."
             )
+        if more_steps is not None:
+            settings["steps"] = more_steps
         run_train(
             settings,
             config_file=config_file,
@@ -211,7 +216,8 @@ def run_train(
 
     sources = ""
     if resume is not None:
-        config = build_config(Store(db, create=False).get_run(resume).config).resolved()
+        stored = Store(db, create=False).get_run(resume).config
+        config = build_config({**stored, **settings}).resolved()  # settings: only --steps
     else:
         chosen = train_settings(settings, config_file, env_settings=env_settings)
         config = runner.resolve(chosen.values)
@@ -263,7 +269,9 @@ def run_train(
 
     try:
         if resume is not None:
-            run_id, result = runner.resume(resume, db, progress=show, on_start=started)
+            run_id, result = runner.resume(
+                resume, db, steps=settings.get("steps"), progress=show, on_start=started
+            )
         else:
             run_id, result = runner.execute(config, db, name=name, progress=show, on_start=started)
         # The last progress report comes before the last episode is counted: end the bar

@@ -107,9 +107,16 @@ class ReplayBuffers:
         }
 
     def load_state_dict(self, ring: int, state: dict[str, Any]) -> None:
-        lo, size = int(self.base[ring]), state["size"]
+        lo, size, pos = int(self.base[ring]), state["size"], state["pos"]
         if size > self.capacity[ring]:
             raise ValueError("a checkpoint's buffer is larger than this run's ring")
+        # A full ring continued in a larger one (a run trained on to a larger budget):
+        # its transitions go in oldest first, and the next one after them.
+        rotate = size < self.capacity[ring] and pos != size
         for name in FIELDS:
-            getattr(self, name)[lo : lo + size] = state[name].to(self.device)
-        self.pos[ring], self.size[ring], self.added[ring] = state["pos"], size, state["added"]
+            values = state[name]
+            if rotate:
+                values = torch.cat([values[pos:size], values[:pos]])
+            getattr(self, name)[lo : lo + size] = values.to(self.device)
+        self.pos[ring] = size if rotate else pos
+        self.size[ring], self.added[ring] = size, state["added"]

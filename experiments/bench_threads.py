@@ -78,7 +78,7 @@ def rate(threads: str | None, steps: int, warmup: int, competitor: bool) -> floa
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--steps", type=int, default=9000, help="budget of each measured run")
+    parser.add_argument("--steps", type=int, default=6000, help="budget of each measured run")
     parser.add_argument("--warmup", type=int, default=2000)
     parser.add_argument("--out", default="experiments/bench_threads_results.json")
     args = parser.parse_args()

@@ -36,7 +36,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_throughput import matmul_peak, update_flops
+from bench_throughput import matmul_peak, sb3_ddpg, update_flops
 
 ENVS = {  # env -> (hidden, obs, act)
     "Pendulum-v1": (64, 3, 1),
@@ -111,35 +111,14 @@ def time_compare(
 
 def sb3_run(job: tuple[str, int, int, int]) -> None:
     import gymnasium as gym
-    import numpy as np
     import torch
-    from stable_baselines3 import DDPG
-    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 
     import mddpg_cli.envs  # noqa: F401  (quiets MuJoCo's deprecation notice)
 
     env_id, hidden, steps, seed = job
     torch.set_num_threads(1)
     env = gym.make(env_id)
-    act = env.action_space.shape[0]
-    model = DDPG(
-        "MlpPolicy",
-        env,
-        learning_rate=1e-3,
-        buffer_size=steps,
-        learning_starts=LEARNING_STARTS,
-        batch_size=BATCH,
-        tau=0.005,
-        gamma=0.99,
-        train_freq=1,
-        gradient_steps=1,
-        action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(act), 0.2 * np.ones(act)),
-        policy_kwargs={"net_arch": [hidden, hidden]},
-        device="cpu",
-        seed=seed,
-        verbose=0,
-    )
-    model.learn(total_timesteps=steps)
+    sb3_ddpg(env, hidden, steps, seed).learn(total_timesteps=steps)
     env.close()
 
 

@@ -116,15 +116,12 @@ def measure_mddpg(
 # --------------------------------------------------------------------- SB3
 def measure_sb3(env_id: str, threads: int, warmup: int, timed: int) -> dict[str, Any]:
     import gymnasium as gym
-    from stable_baselines3 import DDPG
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 
     import mddpg_cli.envs  # noqa: F401  (quiets MuJoCo's deprecation notice)
 
     torch.set_num_threads(threads)
     env = gym.make(env_id)
-    act = env.action_space.shape[0]
     total = LEARNING_STARTS + warmup + timed
 
     class Clock(BaseCallback):
@@ -137,11 +134,25 @@ def measure_sb3(env_id: str, threads: int, warmup: int, timed: int) -> dict[str,
                 self.marks.append((time.perf_counter(), self.num_timesteps))
             return True
 
-    model = DDPG(
+    model = sb3_ddpg(env, HIDDEN, total, seed=0)
+    clock = Clock()
+    model.learn(total_timesteps=total, callback=clock)
+    (t0, s0), (t1, s1) = clock.marks[0], clock.marks[-1]
+    env.close()
+    return {"steps_per_s": (s1 - s0) / (t1 - t0)}
+
+
+def sb3_ddpg(env: Any, hidden: int, buffer_size: int, seed: int) -> Any:
+    """SB3 DDPG at this benchmark's settings (OU noise 0.2, one update per env step)."""
+    from stable_baselines3 import DDPG
+    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+    act = env.action_space.shape[0]
+    return DDPG(
         "MlpPolicy",
         env,
         learning_rate=1e-3,
-        buffer_size=total,
+        buffer_size=buffer_size,
         learning_starts=LEARNING_STARTS,
         batch_size=BATCH,
         tau=0.005,
@@ -149,16 +160,11 @@ def measure_sb3(env_id: str, threads: int, warmup: int, timed: int) -> dict[str,
         train_freq=1,
         gradient_steps=1,
         action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(act), 0.2 * np.ones(act)),
-        policy_kwargs={"net_arch": [HIDDEN, HIDDEN]},
+        policy_kwargs={"net_arch": [hidden, hidden]},
         device="cpu",
-        seed=0,
+        seed=seed,
         verbose=0,
     )
-    clock = Clock()
-    model.learn(total_timesteps=total, callback=clock)
-    (t0, s0), (t1, s1) = clock.marks[0], clock.marks[-1]
-    env.close()
-    return {"steps_per_s": (s1 - s0) / (t1 - t0)}
 
 
 # --------------------------------------------------------------------- one measurement

@@ -22,7 +22,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from run import HERE, short  # experiments/paper/run.py
+from run import HERE, has_group, short  # experiments/paper/run.py
 
 DB = HERE / "tuning.db"
 
@@ -39,15 +39,6 @@ def trials(tune: dict[str, Any], env_id: str) -> list[tuple[str, dict[str, Any],
             tag = "-".join(f"{k}{v}" for k, v in settings.items())
             out.append((algo, settings, f"tune-{short(env_id)}-{algo}-{tag}"))
     return out
-
-
-def has_group(group: str) -> bool:
-    if not DB.exists():
-        return False
-    with sqlite3.connect(DB) as con:
-        return (
-            con.execute("select 1 from runs where group_name = ?", (group,)).fetchone() is not None
-        )
 
 
 def score(group: str) -> float:
@@ -109,7 +100,7 @@ def main() -> int:
             ]
             for key, value in {**base, **settings}.items():
                 cmd += ["--set", f"{key}={value}"]
-            if has_group(group):
+            if has_group(DB, group):
                 cmd.append("--resume")
             print(" ".join(cmd), flush=True)
             subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)

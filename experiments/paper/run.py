@@ -35,42 +35,50 @@ def has_group(db: Path, group: str) -> bool:
         )
 
 
+def compare_command(
+    env_id: str,
+    algos: list[str],
+    *,
+    seeds: int,
+    steps: int,
+    group: str,
+    db: Path,
+    out: Path,
+    settings: dict[str, Any],
+    first_seed: int = 0,
+) -> list[str]:
+    """`mddpg compare` for one group, with `--resume` once the group has runs in `db`."""
+    args = [
+        sys.executable, "-m", "mddpg_cli.cli", "compare",
+        "--envs", env_id, "--algos", ",".join(algos),
+        "--seeds", str(seeds), "--first-seed", str(first_seed), "--steps", str(steps),
+        "--group", group, "--db", str(db), "--out", str(out),
+    ]  # fmt: skip
+    args += [a for key, value in settings.items() for a in ("--set", f"{key}={value}")]
+    if has_group(db, group):
+        args.append("--resume")
+    return args
+
+
 def command(study: dict[str, Any], env_id: str) -> list[str]:
     table = study["env"][env_id]
     settings = {**study.get("settings", {}), **{k: v for k, v in table.items() if k != "steps"}}
-    db = HERE / f"{short(env_id)}.db"
-    group = f"paper-{short(env_id)}"
-    args = [
-        sys.executable,
-        "-m",
-        "mddpg_cli.cli",
-        "compare",
-        "--envs",
-        env_id,
-        "--algos",
-        ",".join(study["algos"]),
-        "--seeds",
-        str(study["seeds"]),
-        "--steps",
-        str(table["steps"]),
-        "--group",
-        group,
-        "--db",
-        str(db),
-        "--out",
-        str(HERE / f"{short(env_id)}.png"),
-    ]
-    for key, value in settings.items():
-        args += ["--set", f"{key}={value}"]
     # The tuned settings (experiments/paper/tune.py): shared ones, then each method's own.
     tuned_file = HERE / "tuned.toml"
     tuned = tomllib.loads(tuned_file.read_text()).get(env_id, {}) if tuned_file.exists() else {}
     for part, values in tuned.items():
         prefix = "" if part == "shared" else f"{part}."
-        args += [a for k, v in values.items() for a in ("--set", f"{prefix}{k}={v}")]
-    if has_group(db, group):
-        args.append("--resume")
-    return args
+        settings.update({f"{prefix}{k}": v for k, v in values.items()})
+    return compare_command(
+        env_id,
+        study["algos"],
+        seeds=study["seeds"],
+        steps=table["steps"],
+        group=f"paper-{short(env_id)}",
+        db=HERE / f"{short(env_id)}.db",
+        out=HERE / f"{short(env_id)}.png",
+        settings=settings,
+    )
 
 
 def main() -> int:

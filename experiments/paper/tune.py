@@ -17,12 +17,11 @@ import itertools
 import json
 import sqlite3
 import subprocess
-import sys
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from run import HERE, has_group, short  # experiments/paper/run.py
+from run import HERE, compare_command, short  # experiments/paper/run.py
 
 DB = HERE / "tuning.db"
 
@@ -76,32 +75,17 @@ def main() -> int:
         base["eval_every"] = max(1, steps // 30)
         results = []
         for algo, settings, group in trials(tune, env_id):
-            cmd = [
-                sys.executable,
-                "-m",
-                "mddpg_cli.cli",
-                "compare",
-                "--envs",
+            cmd = compare_command(
                 env_id,
-                "--algos",
-                algo,
-                "--seeds",
-                str(tune["seeds"]),
-                "--first-seed",
-                str(tune["first_seed"]),
-                "--steps",
-                str(steps),
-                "--group",
-                group,
-                "--db",
-                str(DB),
-                "--out",
-                str(HERE / "tuning.png"),
-            ]
-            for key, value in {**base, **settings}.items():
-                cmd += ["--set", f"{key}={value}"]
-            if has_group(DB, group):
-                cmd.append("--resume")
+                [algo],
+                seeds=tune["seeds"],
+                first_seed=tune["first_seed"],
+                steps=steps,
+                group=group,
+                db=DB,
+                out=HERE / "tuning.png",
+                settings={**base, **settings},
+            )
             print(" ".join(cmd), flush=True)
             subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
             results.append((algo, settings, score(group)))

@@ -59,13 +59,24 @@ def settings_for(env_id: str, algo: str) -> dict[str, Any]:
     return load_experiment(path, algo) if path else {"env": env_id}
 
 
+def _compare_table(env_id: str) -> dict[str, Any]:
+    path = experiment_file(env_id)
+    return tomllib.loads(path.read_text()).get("compare", {}) if path else {}
+
+
 def threshold(env_id: str) -> float | None:
     """The `[compare] threshold` of the env's experiment file, if it has one."""
-    path = experiment_file(env_id)
-    if path is None:
-        return None
-    value = tomllib.loads(path.read_text()).get("compare", {}).get("threshold")
+    value = _compare_table(env_id).get("threshold")
     return float(value) if value is not None else None
+
+
+def score_range(env_id: str) -> tuple[float, float] | None:
+    """(random policy's return, best return) of the env's experiment file, if it has them:
+    the ends of the normalized score, 0 and 1, that aggregates over envs use."""
+    table = _compare_table(env_id)
+    if "random_return" not in table or "best_return" not in table:
+        return None
+    return float(table["random_return"]), float(table["best_return"])
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ from mddpg_cli.config import FIELDS, PAPER_ENVS
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.experiments import threshold
 from mddpg_cli.outputs import check_output_file
+from mddpg_cli.stats import MIN_SEEDS
 from mddpg_cli.store import Store, read_frame
 
 SUFFIXES = (".png", ".svg", ".pdf")
@@ -60,7 +61,8 @@ RETURN_AXES = ("eval", "train")  # the y axes a return threshold applies to
 THRESHOLD_COLOUR = "#d62728"
 NOTE = (
     "line: mean over its runs (seeds) where they have data, never extrapolated;\n"
-    "faint and marked n=k where only k of its runs have data; band: 95% bootstrap CI"
+    "faint and marked n=k where only k of its runs have data; band: 95% bootstrap CI\n"
+    "(where 3 or more runs have data)"
 )
 
 
@@ -168,8 +170,9 @@ def _grid(xs: list[np.ndarray]) -> np.ndarray:
 
 
 def _band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """95% percentile-bootstrap interval of the mean over seeds at every grid point."""
-    if curves.shape[0] < 2:
+    """95% percentile-bootstrap interval of the mean over seeds at every grid point; none
+    below MIN_SEEDS seeds (two seeds' bootstrap only spans their min and max)."""
+    if curves.shape[0] < MIN_SEEDS:
         return None
     res = sps.bootstrap(
         (curves,),
@@ -203,7 +206,7 @@ def _mean_over_runs(
     mean = np.divide(total, runs, out=np.full(grid.size, np.nan), where=runs > 0)
     low, high = np.full(grid.size, np.nan), np.full(grid.size, np.nan)
     # The band of each stretch comes from the runs that have data there.
-    for pattern in {tuple(column) for column in has.T if column.sum() >= 2}:
+    for pattern in {tuple(column) for column in has.T if column.sum() >= MIN_SEEDS}:
         rows = np.array(pattern)
         columns = np.all(has == rows[:, None], axis=0)
         band = _band(values[np.ix_(rows, columns)])

@@ -11,13 +11,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import pandas as pd
+import numpy as np
 from rich.console import Console, Group, RenderableType
 from rich.text import Text
 
 from mddpg_cli import stats
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.experiments import threshold
+from mddpg_cli.experiments import score_range, threshold
 from mddpg_cli.store import RunFilter, Store, read_frame
 from mddpg_cli.tables import Column, fitted_table
 
@@ -27,6 +27,8 @@ FIELDS = [
     "env_id",
     "algo",
     "seeds",
+    "x",
+    "at",
     "final_mean",
     "ci_low",
     "ci_high",
@@ -52,15 +54,37 @@ ROUGH_WHY = (
 
 
 @dataclass
+class Aggregate:
+    """One method over every env of the report that has a score range (random, best)."""
+
+    algo: str
+    envs: int
+    runs: int
+    iqm: float  # of the normalized scores of all its runs
+    iqm_low: float
+    iqm_high: float
+    p_improvement: float | None  # P(multi > algo) averaged over the envs
+    p_low: float | None
+    p_high: float | None
+
+
+@dataclass
 class Report:
     group: str
     finished: int
     total: int
+    x: str  # the clock the runs are compared on
     records: list[dict[str, Any]]  # one per env x method, keys FIELDS
     run_ids: list[int]
+    rows: list[stats.Row]
+    aggregate: list[Aggregate]
 
 
-def group_report(store: Store, group: str) -> Report:
+def group_report(
+    store: Store, group: str, x: str = "env_steps", at: dict[str, float] | None = None
+) -> Report:
+    """The group's finished runs compared per env at one point of the clock `x`: `at[env]`,
+    by default where every run's evaluations reach (with equal budgets, the budget)."""
     runs = store.runs(RunFilter(group=group))
     if not runs:
         raise MddpgError(
@@ -71,17 +95,20 @@ def group_report(store: Store, group: str) -> Report:
     evals = read_frame(store, "evals", ids)
     finished = run_frame[run_frame["status"] == "finished"]
     thresholds = {env: threshold(env) for env in run_frame["env_id"].unique()}
-    rows = stats.summarize(finished, evals, thresholds)
+    _check_at(finished, evals, x, at or {})
+    rows = stats.summarize(finished, evals, thresholds, x, at)
     if not rows:
         raise MddpgError(f"group {group!r} has no finished run with an evaluation yet.")
     records = []
     for row in rows:
-        p, p_low, p_high, p_seeds = _improvement(finished, evals, row.env, row.algo)
+        p, p_low, p_high, p_seeds = _improvement(rows, row)
         records.append(
             {
                 "env_id": row.env,
                 "algo": row.algo,
                 "seeds": row.seeds,
+                "x": x,
+                "at": row.at,
                 "final_mean": row.final_mean,
                 "ci_low": row.ci_low,
                 "ci_high": row.ci_high,
@@ -97,25 +124,79 @@ def group_report(store: Store, group: str) -> Report:
                 "p_ci_quality": None if p is None else stats.interval_quality(p_seeds),
             }
         )
-    return Report(group, len(finished), len(runs), records, ids)
+    return Report(group, len(finished), len(runs), x, records, ids, rows, aggregate(rows))
+
+
+def _check_at(finished: Any, evals: Any, x: str, at: dict[str, float]) -> None:
+    """Refuse a point of the clock outside some run's evaluations (no extrapolation)."""
+    reach = stats.common_range(finished, evals, x)
+    column = stats.X_COLUMNS[x]
+    first = finished.assign(first=finished["run_id"].map(evals.groupby("run_id")[column].min()))
+    start = first.dropna(subset=["first"]).groupby("env_id")["first"].max()
+    for env, value in at.items():
+        if env in reach and value > reach[env]:
+            raise MddpgError(
+                f"--at {value:g} is past the last evaluation of some {env} run "
+                f"({reach[env]:g} {CLOCKS[x]}); give at most {reach[env]:g}, or leave --at out."
+            )
+        if env in start and value < start[env]:
+            raise MddpgError(
+                f"--at {value:g} is before the first evaluation of some {env} run "
+                f"({start[env]:g} {CLOCKS[x]}); give at least {start[env]:g}."
+            )
 
 
 def _improvement(
-    runs: pd.DataFrame, evals: pd.DataFrame, env: str, algo: str
+    rows: list[stats.Row], row: stats.Row
 ) -> tuple[float | None, float | None, float | None, int]:
-    """P(multi > algo), its interval (None below MIN_SEEDS on either side), the fewer seeds."""
-    if algo == CHALLENGER:
+    """P(multi > row's method) on row's env, its interval (None below MIN_SEEDS on either
+    side), and the fewer seeds of the two."""
+    mine = _row(rows, row.env, CHALLENGER)
+    if row.algo == CHALLENGER or mine is None:
         return None, None, None, 0
-    mine = stats.final_scores(runs, evals, env, CHALLENGER)
-    theirs = stats.final_scores(runs, evals, env, algo)
-    if not len(mine) or not len(theirs):
-        return None, None, None, 0
-    seeds = min(len(mine), len(theirs))
-    p = stats.probability_of_improvement(mine, theirs)
+    seeds = min(mine.seeds, row.seeds)
+    p = stats.probability_of_improvement(mine.scores, row.scores)
     if seeds < stats.MIN_SEEDS:
         return p, None, None, seeds
-    low, high = stats.probability_of_improvement_ci(mine, theirs)
+    low, high = stats.probability_of_improvement_ci(mine.scores, row.scores)
     return p, low, high, seeds
+
+
+def _row(rows: list[stats.Row], env: str, algo: str) -> stats.Row | None:
+    return next((r for r in rows if r.env == env and r.algo == algo), None)
+
+
+def aggregate(rows: list[stats.Row]) -> list[Aggregate]:
+    """Per method, over the envs whose settings file gives a score range: the IQM of the
+    normalized scores and P(multi > method), both with stratified bootstrap intervals
+    (Agarwal et al., 2021). Empty unless at least 2 such envs have the method, every one
+    with at least MIN_SEEDS seeds."""
+    ranges = {r.env: score_range(r.env) for r in rows}
+    result = []
+    for algo in dict.fromkeys(r.algo for r in rows):
+        mine = [r for r in rows if r.algo == algo and ranges[r.env] is not None]
+        if len(mine) < 2 or min(r.seeds for r in mine) < stats.MIN_SEEDS:
+            continue
+        scores = [stats.normalized(np.array(r.scores), *ranges[r.env]) for r in mine]  # type: ignore[misc]
+        value, low, high = stats.aggregate_iqm(scores)
+        pairs = [
+            (np.array(c.scores), np.array(r.scores))
+            for r in mine
+            if (c := _row(rows, r.env, CHALLENGER)) is not None and c.seeds >= stats.MIN_SEEDS
+        ]
+        p = stats.aggregate_improvement(pairs) if algo != CHALLENGER and pairs else None
+        result.append(
+            Aggregate(
+                algo,
+                len(mine),
+                sum(r.seeds for r in mine),
+                value,
+                low,
+                high,
+                *(p if p is not None else (None, None, None)),
+            )
+        )
+    return result
 
 
 def _fmt(value: float | None, digits: int = 1) -> str:
@@ -130,11 +211,16 @@ def interval_cell(low: float | None, high: float | None, quality: str, digits: i
     return f"[{low:.{digits}f}, {high:.{digits}f}]{mark}"
 
 
+CLOCKS = {"env_steps": "env steps", "agent_steps": "agent steps", "wall": "s of wall time"}
+
+
 def render(report: Report, console: Console) -> RenderableType:
-    """One table per env (statistics down, methods across) and the legend it needs."""
+    """One table per env (statistics down, methods across), the aggregate over envs when
+    there is one, and the legend they need."""
+    clock = CLOCKS[report.x]
     parts: list[RenderableType] = [
         Text(
-            f"group {report.group}: final deterministic eval return over seeds "
+            f"group {report.group}: deterministic eval return over seeds at equal {clock} "
             f"({report.finished}/{report.total} runs finished)"
         )
     ]
@@ -142,7 +228,8 @@ def render(report: Report, console: Console) -> RenderableType:
     for env in dict.fromkeys(r["env_id"] for r in report.records):
         rows = [r for r in report.records if r["env_id"] == env]
         limit = rows[0]["threshold"]
-        reach_label = "steps to threshold" if limit is None else f"steps to {limit:.0f}"
+        unit = "s" if report.x == "wall" else "steps"
+        reach_label = f"{unit} to threshold" if limit is None else f"{unit} to {limit:g}"
         labels = ["seeds", "final mean", "95% CI", "IQM", "AUC", reach_label]
         labels.append(f"P({CHALLENGER} > method)")
         columns = [Column("", labels)]
@@ -164,11 +251,27 @@ def render(report: Report, console: Console) -> RenderableType:
                     justify="right",
                 )
             )
-        parts += [Text(""), fitted_table(console, env, columns)]
+        title = f"{env} at {rows[0]['at']:,.0f} {clock}"
+        parts += [Text(""), fitted_table(console, title, columns)]
+    if report.aggregate:
+        parts += [Text(""), aggregate_table(report.aggregate, console)]
     legend = [why for kind, why in (("none", NO_CI_WHY), ("rough", ROUGH_WHY)) if kind in used]
     if legend:
         parts += [Text(""), *(Text(line) for line in legend)]
     return Group(*parts)
+
+
+def aggregate_table(rows: list[Aggregate], console: Console) -> RenderableType:
+    labels = ["envs", "runs", "IQM", "95% CI", f"P({CHALLENGER} > method)", "95% CI"]
+    columns = [Column("", labels)]
+    for a in rows:
+        p = "-" if a.p_improvement is None else f"{a.p_improvement:.2f}"
+        p_ci = "-" if a.p_low is None else f"[{a.p_low:.2f}, {a.p_high:.2f}]"
+        iqm_ci = f"[{a.iqm_low:.2f}, {a.iqm_high:.2f}]"
+        values = [str(a.envs), str(a.runs), f"{a.iqm:.2f}", iqm_ci, p, p_ci]
+        columns.append(Column(a.algo, values, justify="right"))
+    title = "all envs: normalized score (0 = random policy, 1 = best return), stratified bootstrap"
+    return fitted_table(console, title, columns)
 
 
 def _reach(r: dict[str, Any]) -> str:

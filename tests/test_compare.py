@@ -173,6 +173,65 @@ def test_statistics_follow_their_definitions() -> None:
     assert mean_ci([7.0]) == (7.0, 7.0)
 
 
+def test_a_curve_is_cut_at_a_point_of_its_clock_and_never_extrapolated() -> None:
+    import numpy as np
+
+    from mddpg_cli.stats import until
+
+    x, y = np.array([0.0, 10.0, 20.0]), np.array([0.0, 10.0, 30.0])
+    cut_x, cut_y = until(x, y, 15.0)
+    assert cut_x.tolist() == [0.0, 10.0, 15.0] and cut_y.tolist() == [0.0, 10.0, 20.0]
+    assert [a.tolist() for a in until(x, y, 20.0)] == [x.tolist(), y.tolist()]
+    with pytest.raises(ValueError):
+        until(x, y, 25.0)
+
+
+def test_aggregates_over_envs_normalize_and_use_a_stratified_bootstrap() -> None:
+    import numpy as np
+
+    from mddpg_cli.stats import aggregate_improvement, aggregate_iqm, normalized
+
+    assert normalized(np.array([-1000.0, -600.0, -200.0]), -1000.0, -200.0).tolist() == [
+        0.0,
+        0.5,
+        1.0,
+    ]
+    one, two = np.array([0.0, 1.0, 2.0, 3.0]), np.array([5.0, 6.0, 7.0, 8.0])
+    # better on every run of every env: certain, whatever the resample
+    assert aggregate_improvement([(one + 10, one), (two + 10, two)]) == (1.0, 1.0, 1.0)
+    # the same runs: even odds, inside an interval that is not a point
+    p, low, high = aggregate_improvement([(one, one), (two, two)])
+    assert p == 0.5 and low < 0.5 < high
+    # the IQM of the pooled runs; resampling inside each env keeps both envs in every sample
+    value, low, high = aggregate_iqm([one, two])
+    assert value == pytest.approx(iqm(np.concatenate([one, two])))
+    assert 2.0 <= low < value < high <= 6.0
+
+
+def test_the_report_aggregates_envs_with_a_score_range_at_3_seeds_or_more() -> None:
+    from mddpg_cli.report import aggregate
+    from mddpg_cli.stats import Row
+
+    def row(env: str, algo: str, scores: list[float]) -> Row:
+        return Row(env, algo, len(scores), 1.0, tuple(scores), 0, None, None, 0, 0, None, 0, None)
+
+    rows = [
+        row("Pendulum-v1", "ddpg", [-1207.6, -1207.6, -1207.6]),  # the random policy: 0
+        row("Pendulum-v1", "multi", [-140.0, -140.0, -140.0]),  # the stated best: 1
+        row("InvertedPendulum-v5", "ddpg", [5.2, 5.2, 5.2]),
+        row("InvertedPendulum-v5", "multi", [1000.0, 1000.0, 1000.0]),
+        row("MountainCarContinuous-v0", "ddpg", [0.0, 0.0, 0.0]),  # no score range: left out
+    ]
+    ddpg, multi = aggregate(rows)
+    assert (ddpg.algo, ddpg.envs, ddpg.runs) == ("ddpg", 2, 6)
+    assert (ddpg.iqm, ddpg.iqm_low, ddpg.iqm_high) == pytest.approx((0.0, 0.0, 0.0))
+    assert multi.iqm == pytest.approx(1.0) and multi.p_improvement is None
+    assert (ddpg.p_improvement, ddpg.p_low, ddpg.p_high) == (1.0, 1.0, 1.0)
+    assert aggregate([r for r in rows if r.env == "Pendulum-v1"]) == []  # one env: none
+    two_seeds = [row(r.env, r.algo, list(r.scores[:2])) for r in rows]
+    assert aggregate(two_seeds) == []  # below 3 seeds: no interval, so no aggregate
+
+
 SMALL = [
     "--envs",
     "Pendulum-v1",
@@ -319,6 +378,56 @@ def test_report_json_matches_the_database(grid_db: tuple[Path, str, Any]) -> Non
                 probability_of_improvement(scores[(r["env_id"], "multi")], values)
             )
             assert (r["p_ci_low"], r["p_ci_quality"]) == (None, "none")
+
+
+def test_the_agent_steps_view_compares_every_run_where_multi_s_agents_end(
+    grid_db: tuple[Path, str, Any],
+) -> None:
+    import json
+
+    import numpy as np
+
+    db, group, _ = grid_db
+    result = _report(db, group, "--format", "json", "--x", "agent_steps")
+    assert result.exit_code == 0, result.output
+    records = json.loads(result.stdout)
+    with sqlite3.connect(db) as con:
+        curves = con.execute(
+            "select r.env_id, r.algo, r.id, e.agent_steps, e.mean_return from runs r join "
+            "evaluations e on e.run_id = r.id where r.group_name = ? order by r.id, e.idx",
+            (group,),
+        ).fetchall()
+    ends: dict[str, dict[int, float]] = {}
+    for env, _, run_id, x, _ in curves:
+        ends.setdefault(env, {})[run_id] = x
+    # multi's 3 agents step together and share the 600 env steps: at least 200 ticks
+    # each (agents whose episodes end early wait); every run is compared at the end of
+    # the shortest run on this clock: multi's
+    assert ends["Pendulum-v1"] and min(ends["Pendulum-v1"].values()) == 200
+    assert 200 < min(ends["InvertedPendulum-v5"].values()) < 600
+    assert {r["x"] for r in records} == {"agent_steps"}
+    for r in records:
+        at = min(ends[r["env_id"]].values())
+        runs: dict[int, list[tuple[float, float]]] = {}
+        for env, algo, run_id, x, y in curves:
+            if (env, algo) == (r["env_id"], r["algo"]):
+                runs.setdefault(run_id, []).append((x, y))
+        there = [np.interp(at, *zip(*points, strict=True)) for points in runs.values()]
+        assert r["at"] == at and r["final_mean"] == pytest.approx(np.mean(there)), r
+
+
+def test_a_point_outside_some_run_s_evaluations_is_refused(
+    grid_db: tuple[Path, str, Any],
+) -> None:
+    db, group, _ = grid_db
+    late = _report(db, group, "--x", "agent_steps", "--at", "600")
+    assert late.exit_code == 1
+    assert "--at 600 is past the last evaluation of some" in late.stderr, late.stderr
+    assert "give at most" in late.stderr and late.stderr.count("\n") == 1
+    early = _report(db, group, "--at", "100")  # multi's first Pendulum evaluation is at 600
+    assert early.exit_code == 1
+    assert "--at 100 is before the first evaluation of some Pendulum-v1" in early.stderr
+    assert early.stderr.count("\n") == 1
 
 
 def test_report_csv_has_one_row_per_env_and_method(grid_db: tuple[Path, str, Any]) -> None:

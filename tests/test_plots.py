@@ -319,7 +319,9 @@ def test_a_short_run_never_extends_its_line(settings_db: tuple[Path, dict[str, i
     np.testing.assert_array_equal(line.runs, np.where(at_short, 3, 2))
     expected = np.where(at_short, (ya + yc + short_y) / 3, (ya + yc) / 2)
     np.testing.assert_allclose(line.mean, expected)
-    assert line.low is not None and line.high is not None and not np.isnan(line.low).any()
+    # a band only where 3 runs have data: two seeds' bootstrap is no 95% interval
+    assert line.low is not None and line.high is not None
+    assert not np.isnan(line.low[at_short]).any() and np.isnan(line.low[~at_short]).all()
 
 
 def test_a_run_stops_counting_after_its_last_evaluation_on_any_clock(

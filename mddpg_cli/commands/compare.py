@@ -13,10 +13,16 @@ from rich.live import Live
 from rich.table import Table
 
 from mddpg_cli.commands.formats import FormatOption, OutputFormat, print_records
-from mddpg_cli.commands.options import DEFAULT_DB, DbOption, announce_figure, stdout_console
+from mddpg_cli.commands.options import (
+    DEFAULT_DB,
+    DbOption,
+    XAxis,
+    announce_figure,
+    stdout_console,
+)
 from mddpg_cli.config import PAPER_ENVS, Algo
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.store import Store, database_url
+from mddpg_cli.store import RunFilter, Store, database_url
 
 
 class Backend(StrEnum):
@@ -91,6 +97,24 @@ def compare(
         Path | None,
         typer.Option("--out", help="Figure file: .png, .svg or .pdf; without it, GROUP.png."),
     ] = None,
+    x: Annotated[
+        XAxis,  # type: ignore[valid-type]
+        typer.Option(
+            "--x",
+            help="The clock the methods are compared on (and the figure's x-axis): "
+            "env_steps (all agents' steps together), agent_steps (one agent's steps: "
+            "multi's N agents share its env steps) or wall.",
+        ),
+    ] = XAxis.env_steps,  # type: ignore[attr-defined]
+    at: Annotated[
+        float | None,
+        typer.Option(
+            "--at",
+            help="Compare every run at this point of the --x clock; without it, at the "
+            "furthest point every run of the env reaches (with equal budgets in env "
+            "steps, the budget).",
+        ),
+    ] = None,
     overrides: Annotated[
         list[str] | None,
         typer.Option(
@@ -123,9 +147,10 @@ def compare(
     """Train every method x env x seed as one group in parallel, then print the comparison
     and write the group's figure.
 
-    Per env and method over seeds: the final mean with its 95% CI, IQM, AUC, env steps
-    to the env's threshold and P(multi > method). An interval needs 3 seeds; below 5 it
-    is marked rough.
+    Per env and method over seeds, at one point of the --x clock: the mean eval return
+    with its 95% CI, IQM, AUC, steps to the env's threshold and P(multi > method); over
+    envs with a score range, the normalized IQM and P(multi > method) with stratified
+    bootstrap intervals. An interval needs 3 seeds; below 5 it is marked rough.
     """
     from mddpg_cli import compare as grid
     from mddpg_cli import plots
@@ -135,7 +160,7 @@ def compare(
     if report:
         if group is None:
             raise MddpgError("--report needs --group NAME; `mddpg groups` lists them.")
-        _report(Store(db, create=False), group, out, fmt)
+        _report(Store(db, create=False), group, out, fmt, x, at)
         return
     pack_size = _pack_size(pack)
     if seeds < 1:
@@ -376,18 +401,29 @@ def _progress_table(store: Store, group: str, total: int) -> Table:
     return table
 
 
-def _report(store: Store, group: str, out: Path | None, fmt: OutputFormat) -> None:
+def _report(
+    store: Store,
+    group: str,
+    out: Path | None,
+    fmt: OutputFormat,
+    x: str = "env_steps",
+    at: float | None = None,
+) -> None:
     from mddpg_cli import plots
     from mddpg_cli.report import FIELDS, group_report, render
 
-    report = group_report(store, group)
+    envs = {r.env_id for r in store.runs(RunFilter(group=group))}
+    report = group_report(store, group, str(x), None if at is None else dict.fromkeys(envs, at))
     if fmt is OutputFormat.table:
         console = stdout_console()
         console.print(render(report, console))
     else:
         print_records(report.records, fmt, FIELDS)
     fig = plots.figure(
-        store, report.run_ids, title=f"group {group}: evaluation return (mean over seeds, 95% CI)"
+        store,
+        report.run_ids,
+        x=str(x),
+        title=f"group {group}: evaluation return (mean over seeds, 95% CI)",
     )
     path = out or Path(f"{group}.png")
     announce_figure(path)

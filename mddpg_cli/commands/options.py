@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import sys
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
 
+from mddpg_cli.axes import X_AXES
 from mddpg_cli.config import Algo
 
 DEFAULT_DB = "runs.db"
@@ -50,3 +52,6 @@ AlgoOption = Annotated[
     str | None,
     typer.Option("--algo", metavar=ALGO_METAVAR, help="With --env: only this method."),
 ]
+
+
+XAxis = StrEnum("XAxis", {k: k for k in X_AXES})  # type: ignore[misc]

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from mddpg_cli.axes import X_AXES, Y_AXES
+from mddpg_cli.axes import Y_AXES
 from mddpg_cli.commands.options import (
     DEFAULT_DB,
     AlgoOption,
@@ -16,13 +16,13 @@ from mddpg_cli.commands.options import (
     EnvOption,
     GroupOption,
     RunIdsArgument,
+    XAxis,
     announce_figure,
 )
 from mddpg_cli.commands.select import select_runs
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import Store
 
-XAxis = StrEnum("XAxis", {k: k for k in X_AXES})  # type: ignore[misc]
 YAxis = StrEnum("YAxis", {k: k for k in Y_AXES})  # type: ignore[misc]
 
 

@@ -38,7 +38,8 @@ FAST_SHADOW_SIZE = 1024  # pixels; MuJoCo's default 4096 costs 4x the time for a
 class ReplayResult:
     returns: list[float]
     lengths: list[int]
-    frames: int
+    frames: int  # written to the video
+    stills: list[tuple[int, np.ndarray]]  # (step, frame) of the first episode, as asked
 
 
 @dataclass(frozen=True)
@@ -100,10 +101,14 @@ def replay(
     max_episode_steps: int = 0,
     options: VideoOptions | None = None,
     progress: Callable[[ReplayProgress], None] | None = None,
+    stills: tuple[int, ...] = (),
 ) -> ReplayResult:
+    """Play `episodes` deterministic episodes (reset seeds seed, seed + 1, ...); `stills`
+    keeps the first episode's frames at those steps (0: the state after reset)."""
     net, params = actor_from_policy(policy)
     look = options or VideoOptions()
-    env, info = _make(env_id, max_episode_steps, render, video is not None, look)
+    record = video is not None or bool(stills)
+    env, info = _make(env_id, max_episode_steps, render, record, look)
     if info.obs_dim != policy.layout["obs_dim"] or info.act_dim != policy.layout["act_dim"]:
         env.close()
         raise MddpgError(f"env {env_id} does not match the stored policy's sizes.")
@@ -111,6 +116,7 @@ def replay(
     writer = open_video(video, fps=fps) if video is not None else None
     frames = 0  # written
     returns, lengths = [], []
+    kept: list[tuple[int, np.ndarray]] = []
     try:
         for k in range(episodes):
             obs, _ = env.reset(seed=seed + k)
@@ -119,6 +125,8 @@ def replay(
                 if writer is not None and steps % look.every == 0:
                     writer.append_data(_render(env))
                     frames += 1
+                if k == 0 and steps in stills:
+                    kept.append((steps, _render(env)))
                 with torch.no_grad():
                     x = torch.as_tensor(np.asarray(obs, dtype=np.float32)).view(1, 1, -1)
                     action = net(params, x)[0, 0].numpy()
@@ -134,7 +142,46 @@ def replay(
         env.close()
         if writer is not None:
             writer.close()
-    return ReplayResult(returns, lengths, frames)
+    return ReplayResult(returns, lengths, frames, kept)
+
+
+def still_steps(length: int, count: int) -> tuple[int, ...]:
+    """`count` steps spread evenly over an episode of `length` steps, first and last included."""
+    return tuple(sorted({round(v) for v in np.linspace(0, max(length - 1, 0), count)}))
+
+
+def strip_figure(rows: list[tuple[str, list[tuple[int, np.ndarray]]]], title: str) -> Any:
+    """One image of frames: a row per label (a method, a run), its frames left to right,
+    each titled with its step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = max(len(frames) for _, frames in rows)
+    height, width = rows[0][1][0][1].shape[:2]
+    fig, axes = plt.subplots(
+        len(rows),
+        cols,
+        figsize=(2.2 * cols, 2.2 * height / width * len(rows) + 0.6),
+        squeeze=False,
+        layout="constrained",
+    )
+    for r, (label, frames) in enumerate(rows):
+        for c in range(cols):
+            ax = axes[r, c]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if c >= len(frames):
+                ax.set_visible(False)
+                continue
+            step, frame = frames[c]
+            ax.imshow(frame)
+            ax.set_title(f"step {step}", fontsize=8)
+            if c == 0:
+                ax.set_ylabel(label, fontsize=9)
+    fig.suptitle(title, fontsize=10)
+    return fig
 
 
 def _make(

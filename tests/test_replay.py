@@ -205,3 +205,44 @@ def test_a_run_without_a_stored_policy_is_refused(tmp_path: Path) -> None:
     run_id = store.create_run(tiny_config().to_dict(), device="cpu")
     result = runner.invoke(app, ["replay", str(run_id), "--db", str(tmp_path / "runs.db")])
     assert result.exit_code == 1 and "no stored final policy" in result.stderr
+
+
+def test_still_steps_spread_over_the_episode_first_and_last_included() -> None:
+    from mddpg_cli.replay import still_steps
+
+    assert still_steps(1000, 6) == (0, 200, 400, 599, 799, 999)
+    assert still_steps(3, 6) == (0, 1, 2)  # a short episode has fewer frames to show
+
+
+def test_strip_is_one_image_of_frames_from_the_first_episode(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db, _, _ = grid_db
+    strip = tmp_path / "strip.png"
+    run_id = _run(db, "InvertedPendulum-v5")
+    result = runner.invoke(
+        app,
+        [
+            *("replay", str(run_id), "--episodes", "1"),
+            *("--strip", str(strip), "--frames", "4", "--db", str(db)),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert f"frames {strip}" in result.stdout
+    image = iio.imread(strip)
+    assert image.shape[1] > 2.5 * image.shape[0]  # four frames side by side
+    assert image[..., :3].std() > 5  # pictures, not a blank page
+
+
+def test_stills_are_the_rendered_frames_at_their_steps(grid_db: tuple[Path, str, Any]) -> None:
+    from mddpg_cli.replay import replay
+    from mddpg_cli.store import Store
+
+    db, _, _ = grid_db
+    policy = Store(str(db), create=False).policy(_run(db, "Pendulum-v1"), "final")
+    first = replay(policy, "Pendulum-v1", episodes=1, seed=0, stills=(0, 50))
+    again = replay(policy, "Pendulum-v1", episodes=1, seed=0, stills=(50,))
+    assert [step for step, _ in first.stills] == [0, 50]  # Pendulum's episodes last 200 steps
+    assert first.stills[0][1].ndim == 3 and first.stills[0][1].shape[2] == 3
+    np.testing.assert_array_equal(first.stills[1][1], again.stills[0][1])  # deterministic
+    assert np.abs(first.stills[0][1].astype(int) - first.stills[1][1]).sum() > 0  # it moved

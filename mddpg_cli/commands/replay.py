@@ -19,10 +19,13 @@ from rich.progress import (
 
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.store import Store
+from mddpg_cli.outputs import check_output_file
+from mddpg_cli.store import Policy, Run, Store
 
 if TYPE_CHECKING:
-    from mddpg_cli.replay import ReplayProgress
+    from mddpg_cli.replay import ReplayProgress, VideoOptions
+
+STRIP_SUFFIXES = (".png", ".svg", ".pdf")
 
 
 class Checkpoint(StrEnum):
@@ -74,6 +77,15 @@ def replay(
             show_default="1 for .mp4, 2 for .gif",
         ),
     ] = None,
+    strip: Annotated[
+        Path | None,
+        typer.Option(
+            "--strip",
+            help="Write one image (.png, .svg or .pdf) of the first episode's frames at "
+            "--frames steps spread over it, rendered off-screen.",
+        ),
+    ] = None,
+    frames: Annotated[int, typer.Option("--frames", help="Frames in the --strip image.")] = 6,
     quality: Annotated[
         Quality,
         typer.Option(
@@ -96,6 +108,10 @@ def replay(
     width, height = _parse_size(size)
     if video is not None:
         playback.check_video_path(video)
+    if strip is not None:
+        check_output_file(strip, "--strip", STRIP_SUFFIXES)
+        if not 1 <= frames <= 24:
+            raise MddpgError(f"--frames must be 1 to 24, got {frames}.")
     if render:
         playback.check_display()
     store = Store(db, create=False)
@@ -138,6 +154,8 @@ def replay(
             options=options,
             progress=show,
         )
+    if strip is not None:
+        _write_strip(policy, run, strip, frames, seed, options)
     out = stdout_console()
     out.print(
         f"run {run_id} ({run.algo} on {run.env_id}), {checkpoint.value} policy from env "
@@ -149,6 +167,35 @@ def replay(
     out.print(f"mean return {mean:.1f} over {episodes} episode(s)")
     if video is not None:
         out.print(f"video {video} ({result.frames} frames)")
+    if strip is not None:
+        out.print(f"frames {strip}")
+
+
+def _write_strip(
+    policy: Policy, run: Run, path: Path, count: int, seed: int, options: VideoOptions
+) -> None:
+    """The first episode again (deterministic, so the same), keeping `count` frames."""
+    from mddpg_cli import replay as playback
+
+    limit = int(run.config.get("max_episode_steps", 0))
+    length = playback.replay(
+        policy, run.env_id, episodes=1, seed=seed, max_episode_steps=limit
+    ).lengths[0]
+    result = playback.replay(
+        policy,
+        run.env_id,
+        episodes=1,
+        seed=seed,
+        max_episode_steps=limit,
+        options=options,
+        stills=playback.still_steps(length, count),
+    )
+    label = f"run {run.id}: {run.algo}"
+    title = (
+        f"{run.env_id}, {policy.kind} policy from env step {policy.env_steps}, reset seed {seed}"
+    )
+    fig = playback.strip_figure([(label, result.stills)], title)
+    fig.savefig(path, dpi=120)
 
 
 def _parse_size(text: str) -> tuple[int, int]:

@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 # server the tests start on a loopback port.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install system-deps run test lint check-learning check-bf16 sample paper tune bench bench-grid bench-install clean
+.PHONY: install system-deps run test lint check-learning check-bf16 sample paper paper-report tune bench bench-grid bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -49,9 +49,14 @@ sample: install
 	$(BIN)/python experiments/make_sample.py
 
 # The paper's study (experiments/paper/paper.toml): runs or resumes each env's group
-# through `mddpg compare`; PAPER_ARGS, e.g. "--envs Pendulum-v1", picks envs.
+# through `mddpg compare`, then writes its report and figures (paper-report alone);
+# PAPER_ARGS, e.g. "--envs Pendulum-v1", picks envs.
 paper: install
 	$(BIN)/python experiments/paper/run.py $(PAPER_ARGS)
+	$(BIN)/python experiments/paper/report.py
+
+paper-report: install
+	$(BIN)/python experiments/paper/report.py
 
 # Tuning for the study on seeds 100 and up (experiments/paper/tune.toml).
 tune: install

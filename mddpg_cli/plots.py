@@ -338,6 +338,23 @@ def figure(
     by: list[str] | None = None,
 ) -> Figure:
     all_lines = lines(store, run_ids, y=y, x=x, window=window, by=by)
+    return draw(all_lines, y=y, x=x, window=window, title=title, store=store)
+
+
+def draw(
+    all_lines: list[Line],
+    *,
+    y: str = "eval",
+    x: str = "env_steps",
+    window: int = 1,
+    title: str | None = None,
+    store: Store | None = None,
+    marks: dict[str, tuple[float, float]] | None = None,
+    mark_label: str = "reference point",
+) -> Figure:
+    """The figure of `all_lines` (from one store or several): a panel per env, 2 across.
+    With `store`, a lone run's training curve also shows each of its agents; `marks`
+    puts a reference point (x, y) on an env's panel, e.g. a published result."""
     envs = list(dict.fromkeys(line.env_id for line in all_lines))
     cols = min(len(envs), 2)
     rows = math.ceil(len(envs) / cols)
@@ -375,8 +392,16 @@ def figure(
                 Line2D([], [], color=THRESHOLD_COLOUR, ls="--", lw=1.2),
             )
         alone = len(panel) == 1 and len(panel[0].run_ids) == 1
-        if y == "train" and alone and _agent_lines(store, ax, panel[0].run_ids[0], x, window):
+        if (
+            store is not None
+            and y == "train"
+            and alone
+            and _agent_lines(store, ax, panel[0].run_ids[0], x, window)
+        ):
             legend.setdefault("each agent", Line2D([], [], color="#444444", lw=0.6))
+        if marks and env in marks:
+            star = ax.plot(*marks[env], marker="*", ms=13, color="black", ls="none", zorder=5)
+            legend.setdefault(mark_label, star[0])
         ax.set_title(env)
         ax.set_xlabel(X_AXES[x][1])
         ax.set_ylabel(Y_AXES[y][2])

@@ -13,11 +13,13 @@ best own candidate at that value. Prints the table, and writes the choice to
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import sqlite3
 import subprocess
 import tomllib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -57,11 +59,41 @@ def score(group: str) -> float:
     return sum(values) / len(values)
 
 
+def run_trial(
+    tune: dict[str, Any],
+    env_id: str,
+    steps: int,
+    base: dict[str, Any],
+    trial: tuple[str, dict[str, Any], str],
+) -> tuple[str, dict[str, Any], float]:
+    """Train (or resume) one trial's group; its algo, settings and score."""
+    algo, settings, group = trial
+    cmd = compare_command(
+        env_id,
+        [algo],
+        seeds=tune["seeds"],
+        first_seed=tune["first_seed"],
+        steps=steps,
+        group=group,
+        db=DB,
+        out=HERE / "tuning.png",
+        settings={**base, **settings},
+    )
+    # One pack per trial (its seeds batched together), `--parallel` trials at once.
+    cmd += ["--jobs", "1"]
+    print(" ".join(cmd), flush=True)
+    done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"trial {group} failed:\n{done.stderr[-2000:]}")
+    return algo, settings, score(group)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--tune", default=str(HERE / "tune.toml"))
     parser.add_argument("--study", default=str(HERE / "paper.toml"))
     parser.add_argument("--envs", help="comma-separated env ids (default: every env of the study)")
+    parser.add_argument("--parallel", type=int, default=2, help="trials at once (one core each)")
     args = parser.parse_args()
     tune = tomllib.loads(Path(args.tune).read_text())
     study = tomllib.loads(Path(args.study).read_text())
@@ -73,22 +105,10 @@ def main() -> int:
         base = {**study.get("settings", {}), **{k: v for k, v in table.items() if k != "steps"}}
         steps = tune["steps"][env_id]
         base["eval_every"] = max(1, steps // 30)
-        results = []
-        for algo, settings, group in trials(tune, env_id):
-            cmd = compare_command(
-                env_id,
-                [algo],
-                seeds=tune["seeds"],
-                first_seed=tune["first_seed"],
-                steps=steps,
-                group=group,
-                db=DB,
-                out=HERE / "tuning.png",
-                settings={**base, **settings},
-            )
-            print(" ".join(cmd), flush=True)
-            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-            results.append((algo, settings, score(group)))
+
+        with ThreadPoolExecutor(max_workers=args.parallel) as pool:
+            trial = functools.partial(run_trial, tune, env_id, steps, base)
+            results = list(pool.map(trial, trials(tune, env_id)))
         shared_keys = list(tune.get("shared", {}).get(env_id, {}))
 
         def shared_of(settings: dict[str, Any], keys: list[str] = shared_keys) -> tuple[Any, ...]:

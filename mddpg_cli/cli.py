@@ -7,6 +7,7 @@ Every `MddpgError` is caught in one place (`guarded`) and printed as one line.
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from collections.abc import Callable
 from typing import Annotated, Any, NoReturn, TypeVar
@@ -108,6 +109,12 @@ def _fail(message: str) -> NoReturn:
     raise typer.Exit(1) from None
 
 
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so flushing it at exit cannot fail again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+
+
 def guarded(fn: F) -> F:
     """Turn a user error into one line on stderr and exit code 1 (130 on Ctrl-C)."""
 
@@ -123,6 +130,9 @@ def guarded(fn: F) -> F:
                 f"database error: {reason}; check that --db is writable, its disk has "
                 "space and its server is up"
             )
+        except BrokenPipeError:  # the reader of stdout stopped (`mddpg export --out - | head`)
+            _quiet_stdout()
+            raise typer.Exit(0) from None
         except OSError as exc:  # e.g. a checkpoint or figure that cannot be written
             _fail(f"cannot write {exc.filename or 'a file'}: {exc.strerror or exc}")
         except KeyboardInterrupt:

@@ -465,3 +465,23 @@ def test_export_to_stdout_writes_the_same_csv_as_a_file(
     assert to_file.exit_code == 0 and to_stdout.exit_code == 0, to_stdout.output
     pd.testing.assert_frame_equal(pd.read_csv(io.StringIO(to_stdout.stdout)), pd.read_csv(out))
     assert "rows" in to_stdout.stderr and not Path("-").exists()
+
+
+def test_export_to_a_reader_that_stops_early_ends_quietly() -> None:
+    import subprocess
+    import sys
+
+    db = Path(__file__).resolve().parents[1] / "experiments" / "paper" / "pendulum.db"
+    command = [sys.executable, "-m", "mddpg_cli.cli", "export", "--group", "paper-pendulum"]
+    command += ["--table", "episodes", "--out", "-", "--db", str(db)]
+    # like `mddpg export --out - | head -1`: far more CSV than the pipe holds
+    with subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    ) as proc:
+        assert proc.stdout is not None and proc.stderr is not None
+        header = proc.stdout.readline()
+        proc.stdout.close()
+        errors = proc.stderr.read()
+        code = proc.wait(timeout=120)
+    assert header.startswith("run_id,") and code == 0
+    assert "error" not in errors and "Traceback" not in errors, errors

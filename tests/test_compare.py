@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 from pathlib import Path
 from typing import Any
@@ -502,3 +503,20 @@ def test_report_table_fits_80_columns_of_a_real_terminal(grid_db: tuple[Path, st
     assert code == 0, screen
     assert max(len(line) for line in lines) <= 80, screen
     assert "…" not in screen and "P(multi > method)" in screen
+
+
+@pytest.mark.parametrize("width", [60, 80, 120])
+def test_the_live_progress_table_fits_the_terminal_and_never_cuts_an_env_id(
+    grid_db: tuple[Path, str, Any], width: int
+) -> None:
+    from rich.console import Console
+
+    from mddpg_cli.commands.compare import _progress_table
+    from mddpg_cli.store import Store
+
+    db, group, _ = grid_db
+    console = Console(width=width, record=True, file=open(os.devnull, "w"))  # noqa: SIM115
+    console.print(_progress_table(Store(str(db), create=False), group, 14, console))
+    text = console.export_text()
+    assert "InvertedPendulum-v5" in text and "Pendulum-v1" in text and "…" not in text
+    assert "2 waiting" in text and max(len(line) for line in text.splitlines()) <= width

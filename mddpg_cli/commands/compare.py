@@ -23,6 +23,7 @@ from mddpg_cli.commands.options import (
 from mddpg_cli.config import PAPER_ENVS, Algo
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import RunFilter, Store, database_url
+from mddpg_cli.tables import Column, fitted_table
 
 
 class Backend(StrEnum):
@@ -223,10 +224,10 @@ def compare(
     )
     total = len(job_list) + kept
     started = time.perf_counter()
-    with Live(_progress_table(store, group, total), console=err, refresh_per_second=1) as live:
+    with Live(_progress_table(store, group, total, err), console=err, refresh_per_second=1) as live:
 
         def poll() -> None:
-            live.update(_progress_table(store, group, total))
+            live.update(_progress_table(store, group, total, err))
 
         try:
             if backend is Backend.local:
@@ -235,7 +236,7 @@ def compare(
                 errors = grid.run_ray(packs, url, group, workers, address, poll)
         except KeyboardInterrupt:
             marked = grid.mark_unfinished_interrupted(store, group)
-            live.update(_progress_table(store, group, total))
+            live.update(_progress_table(store, group, total, err))
             err.print(
                 f"interrupted: finished runs are kept, {marked} unfinished run(s) marked "
                 f"interrupted; continue with the same command and --resume --group {group}"
@@ -376,29 +377,33 @@ def _check_envs(env_ids: list[str], jobs: list[Any]) -> None:
         resolve(job.settings)  # every cell's config is valid
 
 
-def _progress_table(store: Store, group: str, total: int) -> Table:
+def _progress_table(store: Store, group: str, total: int, console: Console) -> Table:
+    """The live table of the grid's runs, fitted to the terminal like the result tables:
+    env ids are never cut; the rate, then the last eval, go first when it is narrow."""
     from mddpg_cli import compare as grid
 
     runs = grid.group_runs(store, group)
-    table = Table(title=f"{group}: {sum(r.status == 'finished' for r in runs)}/{total} finished")
-    for column in ("run", "env", "algo", "seed", "status", "env steps", "last eval", "steps/s"):
-        table.add_column(column)
-    for r in runs:
-        rate = f"{r.env_steps / r.wall_s:.0f}" if r.wall_s else "-"
-        last = "-" if r.final_return is None else f"{r.final_return:.1f}"
-        table.add_row(
-            str(r.id),
-            r.env_id,
-            r.algo,
-            str(r.seed),
-            r.status,
-            f"{r.env_steps}/{r.budget}",
-            last,
-            rate,
-        )
-    if len(runs) < total:
-        table.add_row("", f"{total - len(runs)} waiting", "", "", "", "", "", "")
-    return table
+    waiting = [f"{total - len(runs)} waiting"] if len(runs) < total else []
+    blank = [""] * len(waiting)
+
+    def rate(r: Any) -> str:
+        return f"{r.env_steps / r.wall_s:.0f}" if r.wall_s else "-"
+
+    def last(r: Any) -> str:
+        return "-" if r.final_return is None else f"{r.final_return:.1f}"
+
+    columns = [
+        Column("run", [str(r.id) for r in runs] + blank),
+        Column("env", [r.env_id for r in runs] + waiting),
+        Column("algo", [r.algo for r in runs] + blank),
+        Column("seed", [str(r.seed) for r in runs] + blank),
+        Column("status", [r.status for r in runs] + blank),
+        Column("env steps", [f"{r.env_steps}/{r.budget}" for r in runs] + blank, priority=1),
+        Column("last eval", [last(r) for r in runs] + blank, priority=2, justify="right"),
+        Column("steps/s", [rate(r) for r in runs] + blank, priority=3, justify="right"),
+    ]
+    title = f"{group}: {sum(r.status == 'finished' for r in runs)}/{total} finished"
+    return fitted_table(console, title, columns)
 
 
 def _report(

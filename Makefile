@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 # server the tests start on a loopback port.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install system-deps run test lint check-learning check-bf16 sample paper paper-report tune bench bench-grid bench-install clean
+.PHONY: install system-deps run test lint check-learning check-halfcheetah check-bf16 sample paper paper-report tune bench bench-grid bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -41,6 +41,10 @@ test: lint
 
 check-learning: install
 	$(BIN)/python experiments/check_learning.py
+
+# ddpg 256-256 on HalfCheetah-v5, 200k steps, 3 seeds, beside SB3 DDPG (needs the bench extra).
+check-halfcheetah: bench-install
+	$(BIN)/python experiments/check_halfcheetah.py
 
 check-bf16: install
 	$(BIN)/python experiments/check_bf16.py

@@ -1,0 +1,129 @@
+"""`ddpg` at 256-256 on HalfCheetah-v5 for 200,000 env steps, beside Stable-Baselines3
+DDPG at the same settings (`make check-halfcheetah`).
+
+1. Tuning, on seed 100 only (never a reported seed), at half the budget: `ou_dt` 0.01
+   against 1, ddpg's one exploration setting. The better final evaluation wins.
+2. The check: seeds 0-2 at 200,000 env steps with the chosen `ou_dt`, through
+   `mddpg compare` (one process per run), 20 evaluations of 10 deterministic episodes.
+3. SB3 DDPG, seed 0, at the same settings and budget: 256-256, batch 256, Adam 1e-3 for
+   both networks, tau 0.005, gamma 0.99, OU theta 0.15 / sigma 0.2 at the chosen dt,
+   1,000 learning starts, one update per env step, then 10 deterministic episodes.
+
+Everything goes to `experiments/halfcheetah_256.db` (groups `check256-tune-*` and
+`check256`) and `experiments/halfcheetah_256.json`; a phase already done is skipped, an
+interrupted compare group resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sqlite3
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+DB = HERE / "halfcheetah_256.db"
+RESULTS = HERE / "halfcheetah_256.json"
+ENV = "HalfCheetah-v5"
+STEPS = 200_000
+CANDIDATES = (0.01, 1.0)
+SETTINGS = {"hidden": 256, "eval_episodes": 10, "eval_every": 10_000, "checkpoint_every": 20_000}
+
+
+def compare(group: str, seeds: int, first_seed: int, steps: int, extra: dict[str, Any]) -> None:
+    args = [
+        sys.executable, "-m", "mddpg_cli.cli", "compare", "--envs", ENV, "--algos", "ddpg",
+        "--seeds", str(seeds), "--first-seed", str(first_seed), "--steps", str(steps),
+        "--group", group, "--db", str(DB), "--out", str(HERE / f"{group}.png"),
+        "--pack", "none", "--jobs", str(min(seeds, 2)),
+    ]  # fmt: skip
+    args += [a for k, v in {**SETTINGS, **extra}.items() for a in ("--set", f"{k}={v}")]
+    if DB.exists():
+        with sqlite3.connect(DB) as con:
+            if con.execute("select 1 from runs where group_name = ?", (group,)).fetchone():
+                args.append("--resume")
+    print(" ".join(args), flush=True)
+    subprocess.run(args, check=True, stdout=subprocess.DEVNULL)
+
+
+def finals(group: str) -> list[float]:
+    with sqlite3.connect(DB) as con:
+        rows = con.execute(
+            "select r.seed, e.mean_return from runs r join evaluations e on e.run_id = r.id"
+            " where r.group_name = ? and r.status = 'finished' and e.idx ="
+            " (select max(idx) from evaluations where run_id = r.id) order by r.seed",
+            (group,),
+        ).fetchall()
+    return [float(v) for _, v in rows]
+
+
+def sb3(ou_dt: float, seed: int) -> dict[str, Any]:
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import DDPG
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+    torch.set_num_threads(1)
+    env = gym.make(ENV)
+    act = env.action_space.shape[0]
+    noise = OrnsteinUhlenbeckActionNoise(np.zeros(act), 0.2 * np.ones(act), theta=0.15, dt=ou_dt)
+    model = DDPG(
+        "MlpPolicy", env, learning_rate=1e-3, buffer_size=STEPS, learning_starts=1000,
+        batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
+        action_noise=noise, policy_kwargs={"net_arch": [256, 256]}, device="cpu", seed=seed,
+    )  # fmt: skip
+    started = time.perf_counter()
+    model.learn(total_timesteps=STEPS)
+    seconds = time.perf_counter() - started
+    returns, _ = evaluate_policy(
+        model, gym.make(ENV), n_eval_episodes=10, deterministic=True, return_episode_rewards=True
+    )
+    return {"seed": seed, "final": float(np.mean(returns)), "seconds": seconds}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.parse_args()
+    results: dict[str, Any] = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    cpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    results.setdefault("cpu", next((ln for ln in cpu.splitlines() if "Model name" in ln), ""))
+
+    if "ou_dt" not in results:
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            jobs = [
+                pool.submit(compare, f"check256-tune-ou_dt{dt}", 1, 100, STEPS // 2, {"ou_dt": dt})
+                for dt in CANDIDATES
+            ]
+            for job in jobs:
+                job.result()
+        tuning = {str(dt): finals(f"check256-tune-ou_dt{dt}")[0] for dt in CANDIDATES}
+        results["tuning (seed 100, 100k steps)"] = tuning
+        results["ou_dt"] = float(max(tuning, key=lambda k: tuning[k]))
+        RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+    ou_dt = results["ou_dt"]
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        check = pool.submit(compare, "check256", 3, 0, STEPS, {"ou_dt": ou_dt})
+        baseline = None if "sb3" in results else pool.submit(sb3, ou_dt, 0)
+        check.result()
+        if baseline is not None:
+            results["sb3"] = baseline.result()
+    values = finals("check256")
+    results["mddpg ddpg"] = {"seeds": [0, 1, 2], "finals": values, "mean": float(np.mean(values))}
+    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+    print(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

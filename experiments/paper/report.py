@@ -178,11 +178,11 @@ def figure4(
         all_lines += plots.lines(store, ids, y="eval", x=x)
     if x == "agent_steps":
         marks = dict(PAPER_POINTS)
-        label = "the paper's Multi-DDPG (1 run, best of 3 agents)"
+        label = "the paper: Multi-DDPG, 1 run"
         title = "Figure 4 at equal agent steps (the paper's x-axis)"
     else:
         marks = {env: (PAPER_AGENTS * a, y) for env, (a, y) in PAPER_POINTS.items()}
-        label = "the paper's Multi-DDPG (1 run), at 3 x its agent steps"
+        label = "the paper: Multi-DDPG, 1 run, at 3x its agent steps"
         title = "Figure 4 at equal total env steps"
     fig = plots.draw(all_lines, x=x, title=title, marks=marks, mark_label=label)
     for ax, env in zip(fig.axes, dict.fromkeys(line.env_id for line in all_lines), strict=False):

@@ -48,6 +48,7 @@ METHODS = {  # name -> (colour, label); the same in every figure
 }
 OTHER_COLOUR = "#7f7f7f"
 GRID_POINTS = 200
+SHORT_STRETCH = 0.05  # of the x-range: a faint stretch this short gets one count label
 # Settings that never change what a run learns: the trainer stops at `steps` and
 # evaluates on its own env with fixed seeds, so `steps`, `eval_every` and
 # `eval_episodes` only change when and how precisely a run is measured; the seed is
@@ -453,9 +454,9 @@ def _draw(ax: plt.Axes, line: Line, colour: str, style: str) -> Artist:
         ax.plot(line.x, faint, color=colour, ls=style, lw=1.2, alpha=0.45)
         lone = _lone(faint)
         ax.plot(line.x[lone], faint[lone], ls="", marker="o", ms=3, color=colour, alpha=0.45)
-        for i in np.flatnonzero(partial & (np.diff(line.runs, prepend=-1) != 0)):
+        for i, text in _count_marks(line.x, line.runs, partial):
             ax.annotate(
-                f"n={line.runs[i]}",
+                text,
                 (line.x[i], line.mean[i]),
                 xytext=(2, 4),
                 textcoords="offset points",
@@ -467,6 +468,23 @@ def _draw(ax: plt.Axes, line: Line, colour: str, style: str) -> Artist:
     for _, px, py in line.single:
         ax.plot([px], [py], ls="", marker="D", ms=7, mfc="white", mec=colour, mew=1.5, zorder=3)
     return Line2D([], [], color=colour, ls=style, lw=1.8)
+
+
+def _count_marks(x: np.ndarray, runs: np.ndarray, partial: np.ndarray) -> list[tuple[int, str]]:
+    """Where to say how many runs a faint stretch has: at every change of the count, but
+    only once ("n=1-4") on a stretch too short to hold more labels, such as the start,
+    where each run's first evaluation comes at its own first episode end."""
+    marks = []
+    span = (x[-1] - x[0]) or 1.0
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], partial.astype(int), [0]])))
+    for start, stop in zip(edges[::2], edges[1::2], strict=True):  # [start, stop) partial
+        counts = runs[start:stop]
+        if x[stop - 1] - x[start] < SHORT_STRETCH * span and counts.min() != counts.max():
+            marks.append((int(start), f"n={counts.min()}-{counts.max()}"))
+            continue
+        changes = np.flatnonzero(np.diff(counts, prepend=-1) != 0)
+        marks += [(int(start + i), f"n={counts[i]}") for i in changes]
+    return marks
 
 
 def _agent_lines(store: Store, ax: plt.Axes, run_id: int, x: str, window: int) -> bool:

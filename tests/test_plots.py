@@ -485,3 +485,13 @@ def test_export_to_a_reader_that_stops_early_ends_quietly() -> None:
         code = proc.wait(timeout=120)
     assert header.startswith("run_id,") and code == 0
     assert "error" not in errors and "Traceback" not in errors, errors
+
+
+def test_a_short_faint_stretch_gets_one_count_label_and_a_long_one_every_change() -> None:
+    x = np.arange(100.0)
+    runs = np.full(100, 5)
+    runs[:3] = [1, 2, 4]  # the start: each run's first evaluation at its own episode end
+    runs[60:] = 3  # two runs end early
+    runs[80:] = 2
+    marks = plots._count_marks(x, runs, runs < 5)
+    assert marks == [(0, "n=1-4"), (60, "n=3"), (80, "n=2")]

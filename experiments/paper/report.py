@@ -58,6 +58,7 @@ VIEWS = {
         "baselines' env steps"
     ),
 }
+METHODS = ("ddpg", "ddpg-param", "multi")
 FRAME_ENV = "HalfCheetah-v5"
 FRAMES = 6
 
@@ -139,6 +140,47 @@ def aggregate_lines(rows: list[Row]) -> list[str]:
     return lines
 
 
+def summary(reports: dict[str, dict[str, Report]]) -> list[str]:
+    """One line per env and view: each method's final mean, and P(multi > each baseline)."""
+    lines = [
+        "| env | view, at | ddpg | ddpg-param | multi | P(multi > ddpg) | P(multi > ddpg-param) |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for env, by_view in reports.items():
+        for view, report in by_view.items():
+            mine = {r["algo"]: r for r in report.records if r["env_id"] == env}
+            clock = "env" if view == "env_steps" else "agent"
+            cells = [_num(mine[a]["final_mean"]) if a in mine else "-" for a in METHODS]
+            probabilities = []
+            for a in ("ddpg", "ddpg-param"):
+                r = mine.get(a)
+                if r is None or r["p_improvement"] is None:
+                    probabilities.append("-")
+                    continue
+                interval = f"[{_num(r['p_ci_low'], 2)}, {_num(r['p_ci_high'], 2)}]"
+                probabilities.append(f"{r['p_improvement']:.2f} {interval}")
+            at = f"{clock} steps, {report.records[0]['at']:,.0f}"
+            lines.append(f"| {env} | {at} | {' | '.join(cells)} | {' | '.join(probabilities)} |")
+    for view in VIEWS:
+        every = aggregate([row for by_view in reports.values() for row in by_view[view].rows])
+        if not every:
+            continue
+        found = {a.algo: a for a in every}
+        cells = [f"{found[a].iqm:.2f}" if a in found else "-" for a in METHODS]
+        probabilities = [
+            "-"
+            if a not in found or found[a].p_improvement is None
+            else f"{found[a].p_improvement:.2f} [{found[a].p_low:.2f}, {found[a].p_high:.2f}]"
+            for a in ("ddpg", "ddpg-param")
+        ]
+        clock = "env" if view == "env_steps" else "agent"
+        lines.append(
+            f"| all {len(reports)} envs (IQM of normalized scores) | {clock} steps | "
+            f"{' | '.join(cells)} | {' | '.join(probabilities)} |"
+        )
+    return lines
+
+
 def write_tables(reports: dict[str, dict[str, Report]], out: Path) -> None:
     md = [
         "# The study's report",
@@ -148,6 +190,7 @@ def write_tables(reports: dict[str, dict[str, Report]], out: Path) -> None:
         'is "multi better" or "multi worse" only where the 95% interval of '
         "P(multi > method) excludes 0.5.",
     ]
+    md += ["", "## Summary", "", *summary(reports)]
     records: list[dict[str, Any]] = []
     for view, words in VIEWS.items():
         md += ["", f"## {words}", ""]

@@ -179,6 +179,8 @@ BAD_TRAIN = [
     (["--algo", "multi", "--alpha", "1"], "--alpha must be greater than 1"),
     (["--algo", "ddpg", "--agents", "3"], "applies to multi only"),
     (["--algo", "ddpg-param", "--agents", "2"], "applies to multi only"),
+    (["--algo", "ddpg", "--perturbed-training"], "--perturbed-training applies to multi only"),
+    (["--algo", "ddpg-param", "--perturbed-training"], "--perturbed-training applies to multi"),
     (["--gamma", "nan"], "finite"),
     (["--device", "tpu"], "--device must be one of"),
     (["--steps", "100000000000000000000"], "--steps must be at most"),

@@ -495,3 +495,20 @@ def test_a_short_faint_stretch_gets_one_count_label_and_a_long_one_every_change(
     runs[80:] = 2
     marks = plots._count_marks(x, runs, runs < 5)
     assert marks == [(0, "n=1-4"), (60, "n=3"), (80, "n=2")]
+
+
+def test_an_episode_the_budget_cut_off_is_left_out_of_training_return_curves(
+    tmp_path: Path,
+) -> None:
+    db = tmp_path / "cut.db"
+    args = ["train", "--algo", "ddpg", "--env", "Pendulum-v1", "--steps", "500"]
+    args += ["--hidden", "16", "--learning-starts", "100", "--eval-every", "500"]
+    result = runner.invoke(app, [*args, "--eval-episodes", "1", "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    store = Store(str(db))
+    (run,) = store.runs(RunFilter())
+    assert [e.complete for e in store.episodes(run.id)] == [True, True, False]  # 200, 200, 100
+    (train,) = plots.lines(store, [run.id], y="train")
+    assert train.x.tolist() == [200.0, 400.0]  # the 100-step stub is no return to plot
+    (loss,) = plots.lines(store, [run.id], y="critic_loss")
+    assert loss.x.tolist() == [200.0, 400.0, 500.0]  # other series keep it

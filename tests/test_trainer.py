@@ -161,6 +161,20 @@ def test_evaluations_run_at_the_first_episode_end_after_each_mark_and_at_the_end
     assert kinds[-1] == "final" and "best" in kinds
 
 
+def test_evaluation_uses_the_env_s_own_time_limit_not_the_run_s(sink: ListSink) -> None:
+    pack = solo(algo="ddpg", env="Pendulum-v1", steps=200, max_episode_steps=50)
+    pack.run([sink])
+    assert [sum(r.lengths) for r in sink.episodes] == [50, 50, 50, 50]  # training: 50
+    env = pack.eval_envs[0]
+    env.reset(seed=0)
+    steps, done = 0, False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        steps, done = steps + 1, terminated or truncated
+    pack.close()
+    assert steps == 200  # Pendulum-v1's own limit
+
+
 def test_evaluation_is_deterministic_for_a_fixed_policy() -> None:
     run = solo(algo="ddpg", env="Pendulum-v1", steps=200).runs[0]
     a, b = run.evaluate(), run.evaluate()

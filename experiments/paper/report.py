@@ -85,11 +85,14 @@ def verdict(p: float | None, low: float | None, high: float | None) -> str:
 
 
 def _num(value: float | None, digits: int = 1) -> str:
-    return (
-        "-"
-        if value is None or (isinstance(value, float) and math.isnan(value))
-        else (f"{value:,.{digits}f}")
-    )
+    if value is None or math.isnan(value):
+        return "-"
+    return f"{value:,.{digits}f}"
+
+
+def _p_text(p: float | None, low: float | None, high: float | None) -> str:
+    """P(multi > method) with its interval, e.g. `0.52 [0.16, 0.88]`."""
+    return "-" if p is None else f"{p:.2f} [{_num(low, 2)}, {_num(high, 2)}]"
 
 
 def env_table(report: Report, env: str) -> list[str]:
@@ -107,10 +110,7 @@ def env_table(report: Report, env: str) -> list[str]:
             reach = f"{r['steps_to_threshold']:,.0f} ({r['reached']}/{r['seeds']})"
         else:
             reach = "not reached"
-        if r["p_improvement"] is None:
-            p = "-"
-        else:
-            p = f"{r['p_improvement']:.2f} [{_num(r['p_ci_low'], 2)}, {_num(r['p_ci_high'], 2)}]"
+        p = _p_text(r["p_improvement"], r["p_ci_low"], r["p_ci_high"])
         word = verdict(r["p_improvement"], r["p_ci_low"], r["p_ci_high"])
         lines.append(
             f"| {r['algo']} | {r['seeds']} | {_num(r['final_mean'])} {ci} | {_num(r['iqm'])} "
@@ -128,11 +128,7 @@ def aggregate_lines(rows: list[Row]) -> list[str]:
         "|---|---:|---:|---:|---:|---|",
     ]
     for a in result:
-        p = (
-            "-"
-            if a.p_improvement is None
-            else (f"{a.p_improvement:.2f} [{_num(a.p_low, 2)}, {_num(a.p_high, 2)}]")
-        )
+        p = _p_text(a.p_improvement, a.p_low, a.p_high)
         lines.append(
             f"| {a.algo} | {a.envs} | {a.runs} | {a.iqm:.2f} [{a.iqm_low:.2f}, {a.iqm_high:.2f}] "
             f"| {p} | {verdict(a.p_improvement, a.p_low, a.p_high)} |"
@@ -151,14 +147,10 @@ def summary(reports: dict[str, dict[str, Report]]) -> list[str]:
             mine = {r["algo"]: r for r in report.records if r["env_id"] == env}
             clock = "env" if view == "env_steps" else "agent"
             cells = [_num(mine[a]["final_mean"]) if a in mine else "-" for a in METHODS]
-            probabilities = []
-            for a in ("ddpg", "ddpg-param"):
-                r = mine.get(a)
-                if r is None or r["p_improvement"] is None:
-                    probabilities.append("-")
-                    continue
-                interval = f"[{_num(r['p_ci_low'], 2)}, {_num(r['p_ci_high'], 2)}]"
-                probabilities.append(f"{r['p_improvement']:.2f} {interval}")
+            probabilities = [
+                _p_text(r["p_improvement"], r["p_ci_low"], r["p_ci_high"]) if r else "-"
+                for r in (mine.get(a) for a in ("ddpg", "ddpg-param"))
+            ]
             at = f"{clock} steps, {report.records[0]['at']:,.0f}"
             lines.append(f"| {env} | {at} | {' | '.join(cells)} | {' | '.join(probabilities)} |")
     for view in VIEWS:
@@ -168,10 +160,8 @@ def summary(reports: dict[str, dict[str, Report]]) -> list[str]:
         found = {a.algo: a for a in every}
         cells = [f"{found[a].iqm:.2f}" if a in found else "-" for a in METHODS]
         probabilities = [
-            "-"
-            if a not in found or found[a].p_improvement is None
-            else f"{found[a].p_improvement:.2f} [{found[a].p_low:.2f}, {found[a].p_high:.2f}]"
-            for a in ("ddpg", "ddpg-param")
+            _p_text(b.p_improvement, b.p_low, b.p_high) if b else "-"
+            for b in (found.get(a) for a in ("ddpg", "ddpg-param"))
         ]
         clock = "env" if view == "env_steps" else "agent"
         lines.append(

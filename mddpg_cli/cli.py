@@ -121,7 +121,9 @@ def guarded(fn: F) -> F:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return fn(*args, **kwargs)
+            result = fn(*args, **kwargs)
+            sys.stdout.flush()  # a reader that stopped early fails here, not at exit
+            return result
         except MddpgError as exc:
             _fail(str(exc))
         except SQLAlchemyError as exc:  # e.g. a read-only file, a full disk, a lost server

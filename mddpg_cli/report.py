@@ -8,6 +8,7 @@ below 5, with a legend line saying why.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +23,7 @@ from mddpg_cli.store import RunFilter, Store, read_frame
 from mddpg_cli.tables import Column, fitted_table
 
 CHALLENGER = "multi"
+CLOCKS = {"env_steps": "env steps", "agent_steps": "agent steps", "wall": "s of wall time"}
 ROUGH = "*"
 FIELDS = [
     "env_id",
@@ -95,7 +97,7 @@ def group_report(
     evals = read_frame(store, "evals", ids)
     finished = run_frame[run_frame["status"] == "finished"]
     thresholds = {env: threshold(env) for env in run_frame["env_id"].unique()}
-    _check_at(finished, evals, x, at or {})
+    _check_points(finished, evals, x, at or {})
     rows = stats.summarize(finished, evals, thresholds, x, at)
     if not rows:
         raise MddpgError(f"group {group!r} has no finished run with an evaluation yet.")
@@ -127,23 +129,38 @@ def group_report(
     return Report(group, len(finished), len(runs), x, records, ids, rows, aggregate(rows))
 
 
-def _check_at(finished: Any, evals: Any, x: str, at: dict[str, float]) -> None:
-    """Refuse a point of the clock outside some run's evaluations (no extrapolation)."""
-    reach = stats.common_range(finished, evals, x)
-    column = stats.X_COLUMNS[x]
-    first = finished.assign(first=finished["run_id"].map(evals.groupby("run_id")[column].min()))
-    start = first.dropna(subset=["first"]).groupby("env_id")["first"].max()
-    for env, value in at.items():
-        if env in reach and value > reach[env]:
+def _check_points(finished: Any, evals: Any, x: str, at: dict[str, float]) -> None:
+    """Refuse a point of the clock outside some run's evaluations (no extrapolation), and
+    a clock on which some env's runs share no stretch at all."""
+    clock = CLOCKS[x]
+    for env, (start, end) in stats.shared_range(finished, evals, x).items():
+        if start > end:
+            raise MddpgError(
+                f"the {env} runs' evaluations share no stretch of {clock}: one run's end "
+                f"({_bound(end, up=False)}) comes before another's first evaluation "
+                f"({_bound(start, up=True)}); compare on another clock (--x) or evaluate "
+                "more often (eval_every)."
+            )
+        value = at.get(env)
+        if value is not None and value > end:
             raise MddpgError(
                 f"--at {value:g} is past the last evaluation of some {env} run "
-                f"({reach[env]:g} {CLOCKS[x]}); give at most {reach[env]:g}, or leave --at out."
+                f"({_bound(end, up=False)} {clock}); give at most {_bound(end, up=False)}, "
+                "or leave --at out."
             )
-        if env in start and value < start[env]:
+        if value is not None and value < start:
             raise MddpgError(
                 f"--at {value:g} is before the first evaluation of some {env} run "
-                f"({start[env]:g} {CLOCKS[x]}); give at least {start[env]:g}."
+                f"({_bound(start, up=True)} {clock}); give at least {_bound(start, up=True)}."
             )
+
+
+def _bound(value: float, up: bool) -> str:
+    """A bound to print that is itself inside: whole steps as they are, seconds rounded
+    inwards to 0.01."""
+    if value == int(value):
+        return str(int(value))
+    return f"{(math.ceil if up else math.floor)(value * 100) / 100:.2f}"
 
 
 def _improvement(
@@ -169,8 +186,9 @@ def _row(rows: list[stats.Row], env: str, algo: str) -> stats.Row | None:
 def aggregate(rows: list[stats.Row]) -> list[Aggregate]:
     """Per method, over the envs whose settings file gives a score range: the IQM of the
     normalized scores and P(multi > method), both with stratified bootstrap intervals
-    (Agarwal et al., 2021). Empty unless at least 2 such envs have the method, every one
-    with at least MIN_SEEDS seeds."""
+    (Agarwal et al., 2021). The IQM pools the runs, so an env weighs by its seeds (equal
+    where the grid gave every cell the same seeds). Empty unless at least 2 such envs
+    have the method, every one with at least MIN_SEEDS seeds."""
     ranges = {r.env: score_range(r.env) for r in rows}
     result = []
     for algo in dict.fromkeys(r.algo for r in rows):
@@ -211,9 +229,6 @@ def interval_cell(low: float | None, high: float | None, quality: str, digits: i
     return f"[{low:.{digits}f}, {high:.{digits}f}]{mark}"
 
 
-CLOCKS = {"env_steps": "env steps", "agent_steps": "agent steps", "wall": "s of wall time"}
-
-
 def render(report: Report, console: Console) -> RenderableType:
     """One table per env (statistics down, methods across), the aggregate over envs when
     there is one, and the legend they need."""
@@ -230,7 +245,7 @@ def render(report: Report, console: Console) -> RenderableType:
         limit = rows[0]["threshold"]
         unit = "s" if report.x == "wall" else "steps"
         reach_label = f"{unit} to threshold" if limit is None else f"{unit} to {limit:g}"
-        labels = ["seeds", "final mean", "95% CI", "IQM", "AUC", reach_label]
+        labels = ["seeds", "mean", "95% CI", "IQM", "AUC", reach_label]
         labels.append(f"P({CHALLENGER} > method)")
         columns = [Column("", labels)]
         for r in rows:

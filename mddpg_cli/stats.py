@@ -109,12 +109,23 @@ def until(x: np.ndarray, y: np.ndarray, at: float) -> tuple[np.ndarray, np.ndarr
     return np.append(x[keep], at), np.append(y[keep], np.interp(at, x, y))
 
 
-def common_range(runs: pd.DataFrame, evals: pd.DataFrame, x: str = "env_steps") -> dict[str, float]:
-    """Per env, the largest x that every run's evaluations reach: where all are compared."""
+def shared_range(
+    runs: pd.DataFrame, evals: pd.DataFrame, x: str = "env_steps"
+) -> dict[str, tuple[float, float]]:
+    """Per env, the stretch of the clock `x` that every run's evaluations cover: from the
+    latest first evaluation to the earliest last one (empty where start > end)."""
     column = X_COLUMNS[x]
-    last = evals.groupby("run_id")[column].max()
-    ends = runs.assign(end=runs["run_id"].map(last)).dropna(subset=["end"])
-    return {str(env): float(end) for env, end in ends.groupby("env_id")["end"].min().items()}
+    by_run = evals.groupby("run_id")[column]
+    ends = runs.assign(
+        first=runs["run_id"].map(by_run.min()), last=runs["run_id"].map(by_run.max())
+    )
+    ends = ends.dropna(subset=["first", "last"]).groupby("env_id")
+    return {
+        str(env): (float(first), float(last))
+        for (env, first), last in zip(
+            ends["first"].max().items(), ends["last"].min().to_numpy(), strict=True
+        )
+    }
 
 
 @dataclass(frozen=True)
@@ -146,12 +157,13 @@ def summarize(
     Every run of an env is cut at the same point of the clock `x` (env steps, agent
     steps or wall time): `at[env]`, by default the env's common range (with equal
     budgets, the budget). Its score is its evaluation return there, its AUC and steps
-    to the threshold are over the curve up to there.
+    to the threshold are over the curve up to there. Every run's evaluations must cover
+    that point (`shared_range`).
     """
     rows = []
     column = X_COLUMNS[x]
     evals = evals.sort_values(["run_id", column])
-    at = {**common_range(runs, evals, x), **(at or {})}
+    at = {env: end for env, (_, end) in shared_range(runs, evals, x).items()} | (at or {})
     for (env, algo), group in runs.sort_values("seed").groupby(["env_id", "algo"], sort=True):
         finals, aucs, hits = [], [], []
         threshold = thresholds.get(str(env))
@@ -163,7 +175,7 @@ def summarize(
             xs, ys = until(x_all, y_all, at[str(env)])
             finals.append(ys[-1])
             aucs.append(area_under_curve(xs, ys))
-            inside = x_all <= xs[-1]
+            inside = x_all <= at[str(env)]
             if threshold is not None:
                 hit = steps_to_threshold(x_all[inside], y_all[inside], threshold)
                 if hit is not None:

@@ -427,8 +427,45 @@ def test_a_point_outside_some_run_s_evaluations_is_refused(
     assert "give at most" in late.stderr and late.stderr.count("\n") == 1
     early = _report(db, group, "--at", "100")  # multi's first Pendulum evaluation is at 600
     assert early.exit_code == 1
-    assert "--at 100 is before the first evaluation of some Pendulum-v1" in early.stderr
+    assert "--at 100 is before the first evaluation of some" in early.stderr
     assert early.stderr.count("\n") == 1
+
+
+def test_the_grid_s_own_report_is_on_the_clock_it_is_given(tmp_path: Path) -> None:
+    db = tmp_path / "clock.db"
+    grid = [*SMALL, "--steps", "1200", "--group", "clock", "--db", str(db)]
+    result = runner.invoke(
+        app,
+        [
+            "compare",
+            *grid,
+            "--x",
+            "agent_steps",
+            "--format",
+            "json",
+            "--out",
+            str(tmp_path / "c.png"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    records = json.loads(result.stdout)
+    # multi's 3 agents take 400 steps each of the 1,200: where both runs are compared
+    assert {(r["x"], r["at"]) for r in records} == {("agent_steps", 400.0)}
+
+
+def test_runs_whose_evaluations_share_no_stretch_of_the_clock_are_refused(
+    tmp_path: Path,
+) -> None:
+    db = tmp_path / "apart.db"
+    grid = [*SMALL, "--group", "apart", "--db", str(db), "--out", str(tmp_path / "a.png")]
+    assert runner.invoke(app, ["compare", *grid]).exit_code == 0
+    # the 400-step budget cuts multi's first 600-step episode: its only evaluation is at
+    # 134 agent steps, before ddpg's first at 200
+    result = _report(db, "apart", "--x", "agent_steps")
+    assert result.exit_code == 1
+    assert "the Pendulum-v1 runs' evaluations share no stretch of agent steps" in result.stderr
+    assert "compare on another clock (--x)" in result.stderr
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.output
 
 
 def test_report_csv_has_one_row_per_env_and_method(grid_db: tuple[Path, str, Any]) -> None:

@@ -467,11 +467,15 @@ def test_export_to_stdout_writes_the_same_csv_as_a_file(
     assert "rows" in to_stdout.stderr and not Path("-").exists()
 
 
+STUDY_PENDULUM = Path(__file__).resolve().parents[1] / "experiments" / "paper" / "pendulum.db"
+
+
+@pytest.mark.skipif(not STUDY_PENDULUM.exists(), reason="needs the study's Pendulum-v1 group")
 def test_export_to_a_reader_that_stops_early_ends_quietly() -> None:
     import subprocess
     import sys
 
-    db = Path(__file__).resolve().parents[1] / "experiments" / "paper" / "pendulum.db"
+    db = STUDY_PENDULUM
     command = [sys.executable, "-m", "mddpg_cli.cli", "export", "--group", "paper-pendulum"]
     command += ["--table", "episodes", "--out", "-", "--db", str(db)]
     # like `mddpg export --out - | head -1`: far more CSV than the pipe holds

@@ -99,14 +99,17 @@ def env_table(report: Report, env: str) -> list[str]:
     records = [r for r in report.records if r["env_id"] == env]
     limit = records[0]["threshold"]
     clock = "env steps" if report.x == "env_steps" else "agent steps"
+    to = f"{clock} to {limit:g}" if limit is not None else f"{clock} to threshold"
     lines = [
-        f"| method | seeds | final mean [95% CI] | IQM | AUC | {clock} to {limit:g} "
+        f"| method | seeds | final mean [95% CI] | IQM | AUC | {to} "
         f"| P({CHALLENGER} > method) [95% CI] | verdict |",
         "|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in records:
         ci = f"[{_num(r['ci_low'])}, {_num(r['ci_high'])}]" if r["ci_low"] is not None else "no CI"
-        if r["reached"]:
+        if r["threshold"] is None:
+            reach = "-"
+        elif r["reached"]:
             reach = f"{r['steps_to_threshold']:,.0f} ({r['reached']}/{r['seeds']})"
         else:
             reach = "not reached"
@@ -122,7 +125,10 @@ def env_table(report: Report, env: str) -> list[str]:
 def aggregate_lines(rows: list[Row]) -> list[str]:
     result = aggregate(rows)
     if not result:
-        return ["(no aggregate: it needs at least 2 envs with 3 or more seeds)"]
+        return [
+            "(no aggregate: it needs at least 2 envs with a score range in their settings "
+            "file and 3 or more seeds)"
+        ]
     lines = [
         "| method | envs | runs | IQM [95% CI] | P(multi > method) [95% CI] | verdict |",
         "|---|---:|---:|---:|---:|---|",
@@ -164,8 +170,9 @@ def summary(reports: dict[str, dict[str, Report]]) -> list[str]:
             for b in (found.get(a) for a in ("ddpg", "ddpg-param"))
         ]
         clock = "env" if view == "env_steps" else "agent"
+        envs = max(a.envs for a in every)
         lines.append(
-            f"| all {len(reports)} envs (IQM of normalized scores) | {clock} steps | "
+            f"| all {envs} envs (IQM of normalized scores) | {clock} steps | "
             f"{' | '.join(cells)} | {' | '.join(probabilities)} |"
         )
     return lines

@@ -18,6 +18,7 @@ import itertools
 import json
 import sqlite3
 import subprocess
+import tempfile
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -76,7 +77,7 @@ def run_trial(
         steps=steps,
         group=group,
         db=DB,
-        out=HERE / "tuning.png",
+        out=Path(tempfile.gettempdir()) / f"{group}.png",  # each trial its own figure
         settings={**base, **settings},
     )
     # One pack per trial (its seeds batched together), `--parallel` trials at once.
@@ -95,6 +96,8 @@ def main() -> int:
     parser.add_argument("--envs", help="comma-separated env ids (default: every env of the study)")
     parser.add_argument("--parallel", type=int, default=2, help="trials at once (one core each)")
     args = parser.parse_args()
+    if args.parallel < 1:
+        parser.error("--parallel must be at least 1")
     tune = tomllib.loads(Path(args.tune).read_text())
     study = tomllib.loads(Path(args.study).read_text())
     envs = args.envs.split(",") if args.envs else list(study["env"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from enum import StrEnum
 from pathlib import Path
@@ -111,9 +112,9 @@ def compare(
         float | None,
         typer.Option(
             "--at",
-            help="Compare every run at this point of the --x clock; without it, at the "
-            "furthest point every run of the env reaches (with equal budgets in env "
-            "steps, the budget).",
+            help="Compare every run, of every env of the group, at this point of the --x "
+            "clock; without it, each env at the furthest point all its runs reach (with "
+            "equal budgets in env steps, the budget).",
         ),
     ] = None,
     overrides: Annotated[
@@ -158,6 +159,8 @@ def compare(
 
     if out is not None:
         plots.check_output(out)
+    if at is not None and not (math.isfinite(at) and at >= 0):
+        raise MddpgError(f"--at must be a finite number of steps or seconds >= 0, got {at}.")
     if report:
         if group is None:
             raise MddpgError("--report needs --group NAME; `mddpg groups` lists them.")
@@ -246,7 +249,7 @@ def compare(
     err.print(f"group {group} finished in {time.perf_counter() - started:.0f} s")
     for error in errors:
         err.print(f"[red]a run failed:[/] {error}")
-    _report(store, group, out, fmt)
+    _report(store, group, out, fmt, x, at)
     if errors:
         raise MddpgError(
             f"{len(errors)} run(s) of group {group} failed; see `mddpg runs --group {group}`."

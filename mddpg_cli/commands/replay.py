@@ -110,8 +110,10 @@ def replay(
         playback.check_video_path(video)
     if strip is not None:
         check_output_file(strip, "--strip", STRIP_SUFFIXES)
-        if not 1 <= frames <= 24:
-            raise MddpgError(f"--frames must be 1 to 24, got {frames}.")
+    if not 1 <= frames <= 24:
+        raise MddpgError(f"--frames must be 1 to 24, got {frames}.")
+    if frames != 6 and strip is None:
+        raise MddpgError("--frames is the number of frames of --strip FILE; give --strip too.")
     if render:
         playback.check_display()
     store = Store(db, create=False)
@@ -155,7 +157,7 @@ def replay(
             progress=show,
         )
     if strip is not None:
-        _write_strip(policy, run, strip, frames, seed, options)
+        _write_strip(policy, run, strip, result.lengths[0], frames, seed, options)
     out = stdout_console()
     out.print(
         f"run {run_id} ({run.algo} on {run.env_id}), {checkpoint.value} policy from env "
@@ -172,30 +174,34 @@ def replay(
 
 
 def _write_strip(
-    policy: Policy, run: Run, path: Path, count: int, seed: int, options: VideoOptions
+    policy: Policy,
+    run: Run,
+    path: Path,
+    length: int,
+    count: int,
+    seed: int,
+    options: VideoOptions,
 ) -> None:
-    """The first episode again (deterministic, so the same), keeping `count` frames."""
+    """The first episode again (deterministic, so the same one, `length` steps long),
+    keeping `count` frames spread over it."""
+    import matplotlib.pyplot as plt
+
     from mddpg_cli import replay as playback
 
-    limit = int(run.config.get("max_episode_steps", 0))
-    length = playback.replay(
-        policy, run.env_id, episodes=1, seed=seed, max_episode_steps=limit
-    ).lengths[0]
     result = playback.replay(
         policy,
         run.env_id,
         episodes=1,
         seed=seed,
-        max_episode_steps=limit,
+        max_episode_steps=int(run.config.get("max_episode_steps", 0)),
         options=options,
         stills=playback.still_steps(length, count),
     )
     label = f"run {run.id}: {run.algo}"
-    title = (
-        f"{run.env_id}, {policy.kind} policy from env step {policy.env_steps}, reset seed {seed}"
-    )
+    title = f"{run.env_id}, {policy.kind} policy (env step {policy.env_steps}), reset seed {seed}"
     fig = playback.strip_figure([(label, result.stills)], title)
     fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def _parse_size(text: str) -> tuple[int, int]:

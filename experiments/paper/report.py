@@ -241,7 +241,7 @@ def sigma_figure(found: dict[str, tuple[Store, str]], path: Path) -> None:
         store, group = found[env]
         runs = [r for r in store.runs(RunFilter(group=group)) if r.algo != "ddpg"]
         ids = [r.id for r in runs]
-        delta = float(runs[0].config["delta"])
+        deltas = {r.algo: float(r.config["delta"]) for r in runs}  # tuned per method
         for row, y in enumerate(("sigma", "distance")):
             ax = axes[row, col]
             for line in plots.lines(store, ids, y=y, x="env_steps", window=5):
@@ -249,14 +249,19 @@ def sigma_figure(found: dict[str, tuple[Store, str]], path: Path) -> None:
                 ax.plot(line.x, line.mean, color=colour, lw=1.4, label=line.label)
                 if line.low is not None and line.high is not None:
                     ax.fill_between(line.x, line.low, line.high, color=colour, alpha=0.2, lw=0)
-            if y == "distance":
+            if y == "distance" and len(set(deltas.values())) == 1:
+                delta = next(iter(deltas.values()))
                 ax.axhline(delta, color="black", ls="--", lw=1.0, label=f"delta = {delta:g}")
+            elif y == "distance":  # each method's own target, in its colour
+                for algo, delta in deltas.items():
+                    colour = plots.METHODS[algo][0]
+                    ax.axhline(delta, color=colour, ls="--", lw=1.0, label=f"delta = {delta:g}")
             ax.set_title(env if row == 0 else "")
             ax.set_xlabel("environment steps (all agents)")
             ax.set_ylabel("sigma (parameter noise std)" if y == "sigma" else "distance d")
             ax.grid(alpha=0.3)
             ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
-            if col == 0:
+            if col == 0 or (y == "distance" and len(set(deltas.values())) > 1):
                 ax.legend(fontsize=7)
     fig.suptitle(
         "Adaptive parameter noise: sigma, and d against its target delta\n"

@@ -179,7 +179,7 @@ def strip_figure(rows: list[tuple[str, list[tuple[int, np.ndarray]]]], title: st
             ax.imshow(frame)
             ax.set_title(f"step {step}", fontsize=8)
             if c == 0:
-                ax.set_ylabel(label, fontsize=9)
+                ax.set_ylabel(label, fontsize=8)
     fig.suptitle(title, fontsize=10)
     return fig
 

@@ -281,16 +281,12 @@ def frame_strip(store: Store, group: str, path: Path) -> None:
     )
     for run in runs:
         policy = store.policy(run.id, "final")
+        length = replay.replay(policy, run.env_id, episodes=1, seed=0).lengths[0]
         played = replay.replay(
-            policy,
-            run.env_id,
-            episodes=1,
-            seed=0,
-            stills=replay.still_steps(1000, FRAMES),
+            policy, run.env_id, episodes=1, seed=0, stills=replay.still_steps(length, FRAMES)
         )
-        label = f"{run.algo} (return {played.returns[0]:,.0f})"
-        rows.append((label, played.stills))
-    title = f"{FRAME_ENV}, seed 0 of each method: the final policy's episode (reset seed 0)"
+        rows.append((f"{run.algo}\nreturn {played.returns[0]:,.0f}", played.stills))
+    title = f"{runs[0].env_id}, seed 0 of each method: the final policy's episode (reset seed 0)"
     fig = replay.strip_figure(rows, title)
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -129,11 +129,17 @@ def series(store: Store, run_ids: list[int], y: str, x: str) -> pd.DataFrame:
         ["run_id", "env_id", "algo", "seed", "agents", "config"]
     ]
     points = read_frame(store, table, run_ids)
-    if y == "train":  # an episode the budget cut off is no return to compare
-        points = points[points["complete"] != False]  # noqa: E712 (None: stored before the flag)
+    if y == "train":
+        points = _complete(points)
     frame = points[["run_id", x_column, column]].rename(columns={x_column: "x", column: "y"})
     frame = frame.dropna(subset=["y"]).merge(runs, on="run_id").sort_values(["run_id", "x"])
     return frame
+
+
+def _complete(episodes: pd.DataFrame) -> pd.DataFrame:
+    """The episodes whose return counts: not one the budget cut off (None: an episode
+    stored before the flag existed)."""
+    return episodes[episodes["complete"] != False]  # noqa: E712
 
 
 def _value_text(value: Any) -> str:
@@ -495,7 +501,7 @@ def _agent_lines(store: Store, ax: plt.Axes, run_id: int, x: str, window: int) -
     if agents["agent"].nunique() < 2:
         return False
     episodes = read_frame(store, "episodes", [run_id])
-    episodes = episodes[episodes["complete"] != False]  # noqa: E712 (as in `series`)
+    episodes = _complete(episodes)
     merged = agents.merge(episodes[["idx", X_AXES[x][0]]], left_on="episode", right_on="idx")
     for _, g in merged.groupby("agent"):
         ax.plot(

@@ -82,11 +82,10 @@ class Report:
     aggregate: list[Aggregate]
 
 
-def group_report(
-    store: Store, group: str, x: str = "env_steps", at: dict[str, float] | None = None
-) -> Report:
-    """The group's finished runs compared per env at one point of the clock `x`: `at[env]`,
-    by default where every run's evaluations reach (with equal budgets, the budget)."""
+def group_report(store: Store, group: str, x: str = "env_steps", at: float | None = None) -> Report:
+    """The group's finished runs compared per env at one point of the clock `x`: `at` for
+    every env, by default each env's furthest point all its runs' evaluations reach (with
+    equal budgets, the budget)."""
     runs = store.runs(RunFilter(group=group))
     if not runs:
         raise MddpgError(
@@ -97,8 +96,10 @@ def group_report(
     evals = read_frame(store, "evals", ids)
     finished = run_frame[run_frame["status"] == "finished"]
     thresholds = {env: threshold(env) for env in run_frame["env_id"].unique()}
-    _check_points(finished, evals, x, at or {})
-    rows = stats.summarize(finished, evals, thresholds, x, at)
+    spans = stats.shared_range(finished, evals, x)
+    _check_points(spans, x, at)
+    points = {env: end if at is None else at for env, (_, end) in spans.items()}
+    rows = stats.summarize(finished, evals, thresholds, x, points)
     if not rows:
         raise MddpgError(f"group {group!r} has no finished run with an evaluation yet.")
     records = []
@@ -129,11 +130,11 @@ def group_report(
     return Report(group, len(finished), len(runs), x, records, ids, rows, aggregate(rows))
 
 
-def _check_points(finished: Any, evals: Any, x: str, at: dict[str, float]) -> None:
+def _check_points(spans: dict[str, tuple[float, float]], x: str, at: float | None) -> None:
     """Refuse a point of the clock outside some run's evaluations (no extrapolation), and
     a clock on which some env's runs share no stretch at all."""
     clock = CLOCKS[x]
-    for env, (start, end) in stats.shared_range(finished, evals, x).items():
+    for env, (start, end) in spans.items():
         if start > end:
             raise MddpgError(
                 f"the {env} runs' evaluations share no stretch of {clock}: one run's end "
@@ -141,16 +142,15 @@ def _check_points(finished: Any, evals: Any, x: str, at: dict[str, float]) -> No
                 f"({_bound(start, up=True)}); compare on another clock (--x) or evaluate "
                 "more often (eval_every)."
             )
-        value = at.get(env)
-        if value is not None and value > end:
+        if at is not None and at > end:
             raise MddpgError(
-                f"--at {value:g} is past the last evaluation of some {env} run "
+                f"--at {at:g} is past the last evaluation of some {env} run "
                 f"({_bound(end, up=False)} {clock}); give at most {_bound(end, up=False)}, "
                 "or leave --at out."
             )
-        if value is not None and value < start:
+        if at is not None and at < start:
             raise MddpgError(
-                f"--at {value:g} is before the first evaluation of some {env} run "
+                f"--at {at:g} is before the first evaluation of some {env} run "
                 f"({_bound(start, up=True)} {clock}); give at least {_bound(start, up=True)}."
             )
 

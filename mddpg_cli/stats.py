@@ -114,18 +114,12 @@ def shared_range(
 ) -> dict[str, tuple[float, float]]:
     """Per env, the stretch of the clock `x` that every run's evaluations cover: from the
     latest first evaluation to the earliest last one (empty where start > end)."""
-    column = X_COLUMNS[x]
-    by_run = evals.groupby("run_id")[column]
+    by_run = evals.groupby("run_id")[X_COLUMNS[x]]
     ends = runs.assign(
         first=runs["run_id"].map(by_run.min()), last=runs["run_id"].map(by_run.max())
-    )
-    ends = ends.dropna(subset=["first", "last"]).groupby("env_id")
-    return {
-        str(env): (float(first), float(last))
-        for (env, first), last in zip(
-            ends["first"].max().items(), ends["last"].min().to_numpy(), strict=True
-        )
-    }
+    ).dropna(subset=["first", "last"])
+    spans = ends.groupby("env_id").agg(start=("first", "max"), end=("last", "min"))
+    return {str(env): (float(r.start), float(r.end)) for env, r in spans.iterrows()}
 
 
 @dataclass(frozen=True)
@@ -149,21 +143,19 @@ def summarize(
     runs: pd.DataFrame,
     evals: pd.DataFrame,
     thresholds: dict[str, float | None],
-    x: str = "env_steps",
-    at: dict[str, float] | None = None,
+    x: str,
+    at: dict[str, float],
 ) -> list[Row]:
     """One row per env x algo over its seeds, from the `runs` and `evals` frames.
 
     Every run of an env is cut at the same point of the clock `x` (env steps, agent
-    steps or wall time): `at[env]`, by default the env's common range (with equal
-    budgets, the budget). Its score is its evaluation return there, its AUC and steps
-    to the threshold are over the curve up to there. Every run's evaluations must cover
-    that point (`shared_range`).
+    steps or wall time): `at[env]`. Its score is its evaluation return there, its AUC
+    and steps to the threshold are over the curve up to there. Every run's evaluations
+    must cover that point (`shared_range`).
     """
     rows = []
     column = X_COLUMNS[x]
     evals = evals.sort_values(["run_id", column])
-    at = {env: end for env, (_, end) in shared_range(runs, evals, x).items()} | (at or {})
     for (env, algo), group in runs.sort_values("seed").groupby(["env_id", "algo"], sort=True):
         finals, aucs, hits = [], [], []
         threshold = thresholds.get(str(env))

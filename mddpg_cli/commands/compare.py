@@ -23,7 +23,7 @@ from mddpg_cli.commands.options import (
 )
 from mddpg_cli.config import PAPER_ENVS, Algo
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.store import RunFilter, Store, database_url
+from mddpg_cli.store import Store, database_url
 from mddpg_cli.tables import Column, fitted_table
 
 
@@ -420,8 +420,7 @@ def _report(
     from mddpg_cli import plots
     from mddpg_cli.report import FIELDS, group_report, render
 
-    envs = {r.env_id for r in store.runs(RunFilter(group=group))}
-    report = group_report(store, group, str(x), None if at is None else dict.fromkeys(envs, at))
+    report = group_report(store, group, str(x), at)
     if fmt is OutputFormat.table:
         console = stdout_console()
         console.print(render(report, console))

@@ -26,6 +26,7 @@ if TYPE_CHECKING:
     from mddpg_cli.replay import ReplayProgress, VideoOptions
 
 STRIP_SUFFIXES = (".png", ".svg", ".pdf")
+STRIP_FRAMES = 6
 
 
 class Checkpoint(StrEnum):
@@ -85,7 +86,9 @@ def replay(
             "--frames steps spread over it, rendered off-screen.",
         ),
     ] = None,
-    frames: Annotated[int, typer.Option("--frames", help="Frames in the --strip image.")] = 6,
+    frames: Annotated[
+        int, typer.Option("--frames", help="Frames in the --strip image.")
+    ] = STRIP_FRAMES,
     quality: Annotated[
         Quality,
         typer.Option(
@@ -112,7 +115,7 @@ def replay(
         check_output_file(strip, "--strip", STRIP_SUFFIXES)
     if not 1 <= frames <= 24:
         raise MddpgError(f"--frames must be 1 to 24, got {frames}.")
-    if frames != 6 and strip is None:
+    if frames != STRIP_FRAMES and strip is None:
         raise MddpgError("--frames is the number of frames of --strip FILE; give --strip too.")
     if render:
         playback.check_display()

@@ -34,8 +34,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from mddpg_cli import plots, replay
-from mddpg_cli.report import CHALLENGER, Report, aggregate, group_report
-from mddpg_cli.stats import Row
+from mddpg_cli.report import CHALLENGER, CLOCKS, Aggregate, Report, aggregate, group_report
 from mddpg_cli.store import RunFilter, Store
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -98,7 +97,7 @@ def _p_text(p: float | None, low: float | None, high: float | None) -> str:
 def env_table(report: Report, env: str) -> list[str]:
     records = [r for r in report.records if r["env_id"] == env]
     limit = records[0]["threshold"]
-    clock = "env steps" if report.x == "env_steps" else "agent steps"
+    clock = CLOCKS[report.x]
     to = f"{clock} to {limit:g}" if limit is not None else f"{clock} to threshold"
     lines = [
         f"| method | seeds | final mean [95% CI] | IQM | AUC | {to} "
@@ -122,8 +121,7 @@ def env_table(report: Report, env: str) -> list[str]:
     return lines
 
 
-def aggregate_lines(rows: list[Row]) -> list[str]:
-    result = aggregate(rows)
+def aggregate_lines(result: list[Aggregate]) -> list[str]:
     if not result:
         return [
             "(no aggregate: it needs at least 2 envs with a score range in their settings "
@@ -142,7 +140,9 @@ def aggregate_lines(rows: list[Row]) -> list[str]:
     return lines
 
 
-def summary(reports: dict[str, dict[str, Report]]) -> list[str]:
+def summary(
+    reports: dict[str, dict[str, Report]], aggregates: dict[str, list[Aggregate]]
+) -> list[str]:
     """One line per env and view: each method's final mean, and P(multi > each baseline)."""
     lines = [
         "| env | view, at | ddpg | ddpg-param | multi | P(multi > ddpg) | P(multi > ddpg-param) |",
@@ -151,16 +151,14 @@ def summary(reports: dict[str, dict[str, Report]]) -> list[str]:
     for env, by_view in reports.items():
         for view, report in by_view.items():
             mine = {r["algo"]: r for r in report.records if r["env_id"] == env}
-            clock = "env" if view == "env_steps" else "agent"
             cells = [_num(mine[a]["final_mean"]) if a in mine else "-" for a in METHODS]
             probabilities = [
                 _p_text(r["p_improvement"], r["p_ci_low"], r["p_ci_high"]) if r else "-"
                 for r in (mine.get(a) for a in ("ddpg", "ddpg-param"))
             ]
-            at = f"{clock} steps, {report.records[0]['at']:,.0f}"
+            at = f"{CLOCKS[view]}, {report.records[0]['at']:,.0f}"
             lines.append(f"| {env} | {at} | {' | '.join(cells)} | {' | '.join(probabilities)} |")
-    for view in VIEWS:
-        every = aggregate([row for by_view in reports.values() for row in by_view[view].rows])
+    for view, every in aggregates.items():
         if not every:
             continue
         found = {a.algo: a for a in every}
@@ -169,10 +167,9 @@ def summary(reports: dict[str, dict[str, Report]]) -> list[str]:
             _p_text(b.p_improvement, b.p_low, b.p_high) if b else "-"
             for b in (found.get(a) for a in ("ddpg", "ddpg-param"))
         ]
-        clock = "env" if view == "env_steps" else "agent"
         envs = max(a.envs for a in every)
         lines.append(
-            f"| all {envs} envs (IQM of normalized scores) | {clock} steps | "
+            f"| all {envs} envs (IQM of normalized scores) | {CLOCKS[view]} | "
             f"{' | '.join(cells)} | {' | '.join(probabilities)} |"
         )
     return lines
@@ -187,24 +184,25 @@ def write_tables(reports: dict[str, dict[str, Report]], out: Path) -> None:
         'is "multi better" or "multi worse" only where the 95% interval of '
         "P(multi > method) excludes 0.5.",
     ]
-    md += ["", "## Summary", "", *summary(reports)]
+    aggregates = {
+        view: aggregate([row for by_view in reports.values() for row in by_view[view].rows])
+        for view in VIEWS
+    }
+    md += ["", "## Summary", "", *summary(reports, aggregates)]
     records: list[dict[str, Any]] = []
     for view, words in VIEWS.items():
         md += ["", f"## {words}", ""]
-        rows: list[Row] = []
         for env, by_view in reports.items():
             report = by_view[view]
             at = report.records[0]["at"]
-            clock = "env steps" if view == "env_steps" else "agent steps"
-            md += [f"### {env} at {at:,.0f} {clock}", "", *env_table(report, env), ""]
-            rows += report.rows
+            md += [f"### {env} at {at:,.0f} {CLOCKS[view]}", "", *env_table(report, env), ""]
             records += report.records
         md += [
             "### All envs: normalized score (0: a random policy, 1: the stated best return)",
             "",
-            *aggregate_lines(rows),
+            *aggregate_lines(aggregates[view]),
         ]
-        records += [{"x": view, "env_id": "aggregate", **vars(a)} for a in aggregate(rows)]
+        records += [{"x": view, "env_id": "aggregate", **vars(a)} for a in aggregates[view]]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     out.with_suffix(".json").write_text(json.dumps(records, indent=1) + "\n")
 

@@ -325,13 +325,21 @@ def test_a_short_run_never_extends_its_line(settings_db: tuple[Path, dict[str, i
 
 
 def test_a_run_stops_counting_after_its_last_evaluation_on_any_clock(
-    settings_db: tuple[Path, dict[str, int]],
+    settings_db: tuple[Path, dict[str, int]], tmp_path: Path
 ) -> None:
-    db, ids = settings_db
-    (line,) = plots.lines(Store(str(db)), [ids["a"], ids["short"]], x="wall")
+    source, ids = settings_db
+    db = tmp_path / "runs.db"
+    with sqlite3.connect(source) as src, sqlite3.connect(db) as dst:
+        src.backup(dst)
     wall_a, returns_a = _evals(db, ids["a"], "wall_s")
-    (wall_short,), _ = _evals(db, ids["short"], "wall_s")
-    # On the wall clock the short run's only evaluation falls between run a's points.
+    # The short run's only evaluation between run a's first and last ones on the wall
+    # clock, by construction (a loaded machine can make a short run's seconds anything).
+    wall_short = float(wall_a[0] + wall_a[-1]) / 2
+    with sqlite3.connect(db) as con:
+        con.execute(
+            "update evaluations set wall_s = ? where run_id = ?", (wall_short, ids["short"])
+        )
+    (line,) = plots.lines(Store(str(db)), [ids["a"], ids["short"]], x="wall")
     past = line.x > wall_short
     assert past.any() and line.x.max() == wall_a[-1]
     np.testing.assert_array_equal(line.runs[past], 1)

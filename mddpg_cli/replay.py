@@ -102,9 +102,11 @@ def replay(
     options: VideoOptions | None = None,
     progress: Callable[[ReplayProgress], None] | None = None,
     stills: tuple[int, ...] = (),
+    watch: Callable[[Any], None] | None = None,
 ) -> ReplayResult:
     """Play `episodes` deterministic episodes (reset seeds seed, seed + 1, ...); `stills`
-    keeps the first episode's frames at those steps (0: the state after reset)."""
+    keeps the first episode's frames at those steps (0: the state after reset); `watch`
+    is called after every step with the unwrapped env (a MuJoCo env's state is `.data`)."""
     net, params = actor_from_policy(policy)
     look = options or VideoOptions()
     record = video is not None or bool(stills)
@@ -133,6 +135,8 @@ def replay(
                 obs, reward, terminated, truncated, _ = env.step(info.to_env(action))
                 total += float(reward)
                 steps += 1
+                if watch is not None:
+                    watch(env.unwrapped)
                 done = terminated or truncated
                 if progress is not None:
                     progress(ReplayProgress(k, steps, info.max_episode_steps, frames, done))

@@ -246,3 +246,18 @@ def test_stills_are_the_rendered_frames_at_their_steps(grid_db: tuple[Path, str,
     assert first.stills[0][1].ndim == 3 and first.stills[0][1].shape[2] == 3
     np.testing.assert_array_equal(first.stills[1][1], again.stills[0][1])  # deterministic
     assert np.abs(first.stills[0][1].astype(int) - first.stills[1][1]).sum() > 0  # it moved
+
+
+def test_watch_sees_the_simulator_after_every_step(grid_db: tuple[Path, str, Any]) -> None:
+    from mddpg_cli.replay import replay
+    from mddpg_cli.store import Store
+
+    db, _, _ = grid_db
+    policy = Store(str(db), create=False).policy(_run(db, "InvertedPendulum-v5"), "final")
+    hinges: list[float] = []
+    played = replay(
+        policy, "InvertedPendulum-v5", episodes=2, seed=0,
+        watch=lambda env: hinges.append(float(env.data.qpos[1])),
+    )  # fmt: skip
+    assert len(hinges) == sum(played.lengths)  # once per step, every episode
+    assert len(set(hinges)) > 1  # the live state, not a copy taken once

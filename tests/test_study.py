@@ -54,6 +54,15 @@ def test_the_study_report_has_both_views_as_compare_reports_them(tmp_path: Path)
         assert mine == json.loads(compare.stdout)
         for r in mine:  # every mean of the JSON is in the markdown table
             assert f"{r['final_mean']:,.1f} [{r['ci_low']:,.1f}, {r['ci_high']:,.1f}]" in text
+    if (PAPER / "half_cheetah.db").exists():  # every HalfCheetah run's posture, one row a method
+        section = text.split("## HalfCheetah-v5: on its back")[1]
+        lines = section.split("| runs mostly on its back |")[1].splitlines()[2:5]
+        table = [[cell.strip() for cell in line.strip("|").split("|")] for line in lines]
+        assert [row[0] for row in table] == ["ddpg", "ddpg-param", "multi"]
+        for row in table:
+            shares = [float(cell.rstrip("%")) / 100 for cell in row[1:6]]
+            assert all(0 <= share <= 1 for share in shares)
+            assert row[6] == f"{sum(share > 0.5 for share in shares)}/5"
     for figure in ("figure4_env_steps.png", "figure4_agent_steps.png", "sigma.png"):
         image = iio.imread(tmp_path / figure)
         assert image.shape[0] > 300 and image[..., :3].std() > 20, figure

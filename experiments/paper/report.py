@@ -16,6 +16,8 @@ writes beside them:
 - sigma.png: sigma and the distance d against delta over training, for the two
   parameter-noise methods.
 - half_cheetah_frames.png: frames of the seed-0 HalfCheetah policies of each method.
+  report.md also says, for every HalfCheetah run, how much of its final policy's episode
+  it spends on its back (the paper says the OU agent flips while the others run).
 """
 
 from __future__ import annotations
@@ -175,7 +177,47 @@ def summary(
     return lines
 
 
-def write_tables(reports: dict[str, dict[str, Report]], out: Path) -> None:
+def on_its_back(store: Store, group: str) -> dict[str, list[tuple[int, float]]]:
+    """Per method, each HalfCheetah run's (seed, share of steps upside down) in its final
+    policy's episode from reset seed 0: the torso pitched more than 90 degrees from
+    upright (the root's rotation, qpos[2], has a negative cosine)."""
+    shares: dict[str, list[tuple[int, float]]] = {}
+    for run in sorted(
+        store.runs(RunFilter(group=group)), key=lambda r: (METHODS.index(r.algo), r.seed)
+    ):
+        flipped: list[bool] = []
+
+        def watch(env: Any, flipped: list[bool] = flipped) -> None:
+            flipped.append(math.cos(float(env.data.qpos[2])) < 0)
+
+        replay.replay(store.policy(run.id, "final"), run.env_id, episodes=1, seed=0, watch=watch)
+        shares.setdefault(run.algo, []).append((run.seed, sum(flipped) / len(flipped)))
+    return shares
+
+
+def posture_lines(shares: dict[str, list[tuple[int, float]]]) -> list[str]:
+    seeds = sorted({seed for runs in shares.values() for seed, _ in runs})
+    lines = [
+        f"## {FRAME_ENV}: on its back",
+        "",
+        "The paper says the OU agent flips on its back while the parameter-noise agents run. "
+        "Share of the steps each run's final policy spends upside down (torso pitched past "
+        "90 degrees) in one episode from reset seed 0:",
+        "",
+        f"| method | {' | '.join(f'seed {s}' for s in seeds)} | runs mostly on its back |",
+        f"|---|{'---:|' * len(seeds)}---:|",
+    ]
+    for algo, runs in shares.items():
+        by_seed = dict(runs)
+        cells = [f"{by_seed[s]:.0%}" if s in by_seed else "-" for s in seeds]
+        mostly = sum(share > 0.5 for _, share in runs)
+        lines.append(f"| {algo} | {' | '.join(cells)} | {mostly}/{len(runs)} |")
+    return lines
+
+
+def write_tables(
+    reports: dict[str, dict[str, Report]], out: Path, extra: list[str] | None = None
+) -> None:
     md = [
         "# The study's report",
         "",
@@ -203,6 +245,8 @@ def write_tables(reports: dict[str, dict[str, Report]], out: Path) -> None:
             *aggregate_lines(aggregates[view]),
         ]
         records += [{"x": view, "env_id": "aggregate", **vars(a)} for a in aggregates[view]]
+    if extra:
+        md += ["", *extra]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     out.with_suffix(".json").write_text(json.dumps(records, indent=1) + "\n")
 
@@ -311,7 +355,8 @@ def main() -> int:
         env: {view: group_report(store, group, view) for view in VIEWS}
         for env, (store, group) in found.items()
     }
-    write_tables(reports, out / "report")
+    posture = on_its_back(*found[FRAME_ENV]) if FRAME_ENV in found else {}
+    write_tables(reports, out / "report", posture_lines(posture) if posture else None)
     figure4(found, reports, "env_steps", out / "figure4_env_steps.png")
     figure4(found, reports, "agent_steps", out / "figure4_agent_steps.png")
     sigma_figure(found, out / "sigma.png")

@@ -4,7 +4,9 @@ DDPG at the same settings (`make check-halfcheetah`).
 1. Tuning, on seed 100 only (never a reported seed), at half the budget: `ou_dt` 0.01
    against 1, ddpg's one exploration setting. The better final evaluation wins.
 2. The check: seeds 0-2 at 200,000 env steps with the chosen `ou_dt`, through
-   `mddpg compare` (one process per run), 20 evaluations of 10 deterministic episodes.
+   `mddpg compare` (one process per run, all at once beside step 3: on 2 cores the four
+   processes share the cores and end together, where 2 at a time would leave the third
+   run alone on one core at the end), 20 evaluations of 10 deterministic episodes.
 3. SB3 DDPG, seed 0, at the same settings and budget: 256-256, batch 256, Adam 1e-3 for
    both networks, tau 0.005, gamma 0.99, OU theta 0.15 / sigma 0.2 at the chosen dt,
    1,000 learning starts, one update per env step, then 10 deterministic episodes.
@@ -42,7 +44,7 @@ def compare(group: str, seeds: int, first_seed: int, steps: int, extra: dict[str
         sys.executable, "-m", "mddpg_cli.cli", "compare", "--envs", ENV, "--algos", "ddpg",
         "--seeds", str(seeds), "--first-seed", str(first_seed), "--steps", str(steps),
         "--group", group, "--db", str(DB), "--out", str(HERE / f"{group}.png"),
-        "--pack", "none", "--jobs", str(min(seeds, 2)),
+        "--pack", "none", "--jobs", str(seeds),
     ]  # fmt: skip
     args += [a for k, v in {**SETTINGS, **extra}.items() for a in ("--set", f"{k}={v}")]
     if DB.exists():

@@ -92,6 +92,19 @@ def sb3(ou_dt: float, seed: int) -> dict[str, Any]:
 
 
 def main() -> int:
+    try:
+        return check()
+    except (subprocess.CalledProcessError, KeyboardInterrupt) as exc:
+        code = exc.returncode if isinstance(exc, subprocess.CalledProcessError) else 130
+        print(
+            f"error: the check stopped (exit code {code}); run `make check-halfcheetah` "
+            "again to resume it where it stopped.",
+            file=sys.stderr,
+        )
+        return 1
+
+
+def check() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

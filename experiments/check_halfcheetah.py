@@ -91,6 +91,16 @@ def sb3(ou_dt: float, seed: int) -> dict[str, Any]:
     return {"seed": seed, "final": float(np.mean(returns)), "seconds": seconds}
 
 
+def cpu() -> str:
+    """The CPU's model name and the vector units that decide the update's speed (the
+    same model name hides machines with and without AVX-512)."""
+    text = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    fields = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
+    flags = set(fields.get("Flags", "").split())
+    units = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
+    return f"{fields.get('Model name', '?').strip()} ({', '.join(units) or 'no AVX2'})"
+
+
 def main() -> int:
     try:
         return check()
@@ -110,8 +120,7 @@ def check() -> int:
     )
     parser.parse_args()
     results: dict[str, Any] = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    cpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    results.setdefault("cpu", next((ln for ln in cpu.splitlines() if "Model name" in ln), ""))
+    results.setdefault("cpu", cpu())
 
     if "ou_dt" not in results:
         with ThreadPoolExecutor(max_workers=2) as pool:

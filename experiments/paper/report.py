@@ -37,7 +37,7 @@ import matplotlib.pyplot as plt
 
 from mddpg_cli import plots, replay
 from mddpg_cli.report import CHALLENGER, CLOCKS, Aggregate, Report, aggregate, group_report
-from mddpg_cli.store import RunFilter, Store
+from mddpg_cli.store import Policy, RunFilter, Store
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from run import short
@@ -185,14 +185,18 @@ def on_its_back(store: Store, group: str) -> dict[str, list[tuple[int, float]]]:
     for run in sorted(
         store.runs(RunFilter(group=group)), key=lambda r: (METHODS.index(r.algo), r.seed)
     ):
-        flipped: list[bool] = []
-
-        def watch(env: Any, flipped: list[bool] = flipped) -> None:
-            flipped.append(math.cos(float(env.data.qpos[2])) < 0)
-
-        replay.replay(store.policy(run.id, "final"), run.env_id, episodes=1, seed=0, watch=watch)
-        shares.setdefault(run.algo, []).append((run.seed, sum(flipped) / len(flipped)))
+        share = _share_upside_down(store.policy(run.id, "final"), run.env_id)
+        shares.setdefault(run.algo, []).append((run.seed, share))
     return shares
+
+
+def _share_upside_down(policy: Policy, env_id: str) -> float:
+    flipped: list[bool] = []
+    replay.replay(
+        policy, env_id, episodes=1, seed=0,
+        watch=lambda env: flipped.append(math.cos(float(env.data.qpos[2])) < 0),
+    )  # fmt: skip
+    return sum(flipped) / len(flipped)
 
 
 def posture_lines(shares: dict[str, list[tuple[int, float]]]) -> list[str]:
@@ -284,6 +288,7 @@ def sigma_figure(found: dict[str, tuple[Store, str]], path: Path) -> None:
         runs = [r for r in store.runs(RunFilter(group=group)) if r.algo != "ddpg"]
         ids = [r.id for r in runs]
         deltas = {r.algo: float(r.config["delta"]) for r in runs}  # tuned per method
+        one_delta = len(set(deltas.values())) == 1
         for row, y in enumerate(("sigma", "distance")):
             ax = axes[row, col]
             for line in plots.lines(store, ids, y=y, x="env_steps", window=5):
@@ -291,7 +296,7 @@ def sigma_figure(found: dict[str, tuple[Store, str]], path: Path) -> None:
                 ax.plot(line.x, line.mean, color=colour, lw=1.4, label=line.label)
                 if line.low is not None and line.high is not None:
                     ax.fill_between(line.x, line.low, line.high, color=colour, alpha=0.2, lw=0)
-            if y == "distance" and len(set(deltas.values())) == 1:
+            if y == "distance" and one_delta:
                 delta = next(iter(deltas.values()))
                 ax.axhline(delta, color="black", ls="--", lw=1.0, label=f"delta = {delta:g}")
             elif y == "distance":  # each method's own target, in its colour
@@ -303,7 +308,7 @@ def sigma_figure(found: dict[str, tuple[Store, str]], path: Path) -> None:
             ax.set_ylabel("sigma (parameter noise std)" if y == "sigma" else "distance d")
             ax.grid(alpha=0.3)
             ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
-            if col == 0 or (y == "distance" and len(set(deltas.values())) > 1):
+            if col == 0 or (y == "distance" and not one_delta):
                 ax.legend(fontsize=7)
     fig.suptitle(
         "Adaptive parameter noise: sigma, and d against its target delta\n"

@@ -1,19 +1,23 @@
 """`ddpg` at 256-256 on HalfCheetah-v5 for 200,000 env steps, beside Stable-Baselines3
 DDPG at the same settings (`make check-halfcheetah`).
 
-1. Tuning, on seed 100 only (never a reported seed), at half the budget: `ou_dt` 0.01
-   against 1, ddpg's one exploration setting. The better final evaluation wins.
-2. The check: seeds 0-2 at 200,000 env steps with the chosen `ou_dt`, through
+1. Tuning, on seed 100 only (never a reported seed), at half the budget for every
+   candidate: ddpg's exploration settings, `ou_dt` 0.01 or 1, each with and without
+   10,000 env steps of uniform random actions before the first update
+   (`random_warmup = learning_starts = 10000`). The best final evaluation wins.
+2. The check: seeds 0-2 at 200,000 env steps with the chosen settings, through
    `mddpg compare` (one process per run, all at once beside step 3: on 2 cores the four
    processes share the cores and end together, where 2 at a time would leave the third
    run alone on one core at the end), 20 evaluations of 10 deterministic episodes.
 3. SB3 DDPG, seed 0, at the same settings and budget: 256-256, batch 256, Adam 1e-3 for
    both networks, tau 0.005, gamma 0.99, OU theta 0.15 / sigma 0.2 at the chosen dt,
-   1,000 learning starts, one update per env step, then 10 deterministic episodes.
+   the chosen learning starts (SB3 acts uniformly at random until then, as
+   `random_warmup` does), one update per env step, then 10 deterministic episodes.
 
-Everything goes to `experiments/halfcheetah_256.db` (groups `check256-tune-*` and
-`check256`) and `experiments/halfcheetah_256.json`; a phase already done is skipped, an
-interrupted compare group resumes.
+Everything goes to `experiments/halfcheetah_256.db` (groups `check256-tune-<settings>`
+and `check256-<settings>`) and `experiments/halfcheetah_256.json`; a phase already done
+is skipped, an interrupted compare group resumes. The first check (`ou_dt` alone, group
+`check256`) stays in both under "first check".
 """
 
 from __future__ import annotations
@@ -35,7 +39,8 @@ DB = HERE / "halfcheetah_256.db"
 RESULTS = HERE / "halfcheetah_256.json"
 ENV = "HalfCheetah-v5"
 STEPS = 200_000
-CANDIDATES = (0.01, 1.0)
+WARMUP = {"random_warmup": 10_000, "learning_starts": 10_000}
+CANDIDATES = [{"ou_dt": dt, **warmup} for warmup in ({}, WARMUP) for dt in (0.01, 1.0)]
 SETTINGS = {"hidden": 256, "eval_episodes": 10, "eval_every": 10_000, "checkpoint_every": 20_000}
 
 
@@ -66,7 +71,12 @@ def finals(group: str) -> list[float]:
     return [float(v) for _, v in rows]
 
 
-def sb3(ou_dt: float, seed: int) -> dict[str, Any]:
+def name(settings: dict[str, Any]) -> str:
+    """A group name's suffix for a candidate: `ou_dt0.01-random_warmup10000-...`."""
+    return "-".join(f"{k}{v}" for k, v in settings.items())
+
+
+def sb3(chosen: dict[str, Any], seed: int) -> dict[str, Any]:
     import gymnasium as gym
     import torch
     from stable_baselines3 import DDPG
@@ -76,9 +86,12 @@ def sb3(ou_dt: float, seed: int) -> dict[str, Any]:
     torch.set_num_threads(1)
     env = gym.make(ENV)
     act = env.action_space.shape[0]
-    noise = OrnsteinUhlenbeckActionNoise(np.zeros(act), 0.2 * np.ones(act), theta=0.15, dt=ou_dt)
+    noise = OrnsteinUhlenbeckActionNoise(
+        np.zeros(act), 0.2 * np.ones(act), theta=0.15, dt=chosen["ou_dt"]
+    )
     model = DDPG(
-        "MlpPolicy", env, learning_rate=1e-3, buffer_size=STEPS, learning_starts=1000,
+        "MlpPolicy", env, learning_rate=1e-3, buffer_size=STEPS,
+        learning_starts=chosen.get("learning_starts", 1000),
         batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
         action_noise=noise, policy_kwargs={"net_arch": [256, 256]}, device="cpu", seed=seed,
     )  # fmt: skip
@@ -122,27 +135,28 @@ def check() -> int:
     results: dict[str, Any] = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     results.setdefault("cpu", cpu())
 
-    if "ou_dt" not in results:
+    if "chosen" not in results:
         with ThreadPoolExecutor(max_workers=2) as pool:
             jobs = [
-                pool.submit(compare, f"check256-tune-ou_dt{dt}", 1, 100, STEPS // 2, {"ou_dt": dt})
-                for dt in CANDIDATES
+                pool.submit(compare, f"check256-tune-{name(c)}", 1, 100, STEPS // 2, c)
+                for c in CANDIDATES
             ]
             for job in jobs:
                 job.result()
-        tuning = {str(dt): finals(f"check256-tune-ou_dt{dt}")[0] for dt in CANDIDATES}
+        tuning = {name(c): finals(f"check256-tune-{name(c)}")[0] for c in CANDIDATES}
         results["tuning (seed 100, 100k steps)"] = tuning
-        results["ou_dt"] = float(max(tuning, key=lambda k: tuning[k]))
+        results["chosen"] = max(CANDIDATES, key=lambda c: tuning[name(c)])
         RESULTS.write_text(json.dumps(results, indent=1) + "\n")
-    ou_dt = results["ou_dt"]
+    chosen = results["chosen"]
 
+    group = f"check256-{name(chosen)}"
     with ThreadPoolExecutor(max_workers=2) as pool:
-        check = pool.submit(compare, "check256", 3, 0, STEPS, {"ou_dt": ou_dt})
-        baseline = None if "sb3" in results else pool.submit(sb3, ou_dt, 0)
+        check = pool.submit(compare, group, 3, 0, STEPS, chosen)
+        baseline = None if "sb3" in results else pool.submit(sb3, chosen, 0)
         check.result()
         if baseline is not None:
             results["sb3"] = baseline.result()
-    values = finals("check256")
+    values = finals(group)
     results["mddpg ddpg"] = {"seeds": [0, 1, 2], "finals": values, "mean": float(np.mean(values))}
     RESULTS.write_text(json.dumps(results, indent=1) + "\n")
     print(json.dumps(results, indent=1))

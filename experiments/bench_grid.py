@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import platform
 import sys
 import tempfile
 import time
@@ -37,6 +36,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_throughput import matmul_peak, sb3_ddpg, update_flops
+from machine import cpu
 
 ENVS = {  # env -> (hidden, obs, act)
     "Pendulum-v1": (64, 3, 1),
@@ -182,16 +182,6 @@ def pack_memory() -> float:
     return int(out[-1]) / 1e6
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--envs", default=",".join(ENVS))
@@ -209,14 +199,14 @@ def main() -> int:
     runs = len(ALGOS) * SEEDS
     peak = matmul_peak(2, "fp32")
     results: dict[str, Any] = {
-        "cpu": cpu_name(),
+        "cpu": cpu(),
         "cores": mp.cpu_count(),
         "steps_per_run": [short, steps],
         "runs": runs,
         "fp32_matmul_peak_2_threads_gflops": peak,
         "envs": {},
     }
-    print(f"{cpu_name()}, {mp.cpu_count()} cores; 2-thread fp32 matmul peak {peak:.0f} GFLOP/s")
+    print(f"{cpu()}, {mp.cpu_count()} cores; 2-thread fp32 matmul peak {peak:.0f} GFLOP/s")
     for env in args.envs.split(","):
         hidden, obs, act = ENVS[env]
         row: dict[str, Any] = {"hidden": hidden}

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from machine import cpu
 
 HIDDEN, BATCH, LEARNING_STARTS = 256, 256, 1000
 ENVS = {"Pendulum-v1": (3, 1), "HalfCheetah-v5": (17, 6)}  # obs, act dims
@@ -316,7 +317,7 @@ def main() -> int:
         rows.append(row)
 
     print(
-        f"\nmachine: {platform.processor() or platform.machine()}, "
+        f"\nmachine: {cpu()}, "
         f"{torch.get_num_threads()} torch threads max, torch {torch.__version__}; "
         f"{args.repeats} repeats of {args.timed} timed env steps; "
         f"{time.perf_counter() - started:.0f} s in all"
@@ -360,6 +361,7 @@ def main() -> int:
                 "rows": rows,
                 "memory": memory,
                 "machine": platform.platform(),
+                "cpu": cpu(),
                 "torch": torch.__version__,
             },
             indent=2,

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from machine import cpu
 
 HERE = Path(__file__).resolve().parent
 DB = HERE / "halfcheetah_256.db"
@@ -102,16 +103,6 @@ def sb3(chosen: dict[str, Any], seed: int) -> dict[str, Any]:
         model, gym.make(ENV), n_eval_episodes=10, deterministic=True, return_episode_rewards=True
     )
     return {"seed": seed, "final": float(np.mean(returns)), "seconds": seconds}
-
-
-def cpu() -> str:
-    """The CPU's model name and the vector units that decide the update's speed (the
-    same model name hides machines with and without AVX-512)."""
-    text = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    fields = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
-    flags = set(fields.get("Flags", "").split())
-    units = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
-    return f"{fields.get('Model name', '?').strip()} ({', '.join(units) or 'no AVX2'})"
 
 
 def main() -> int:

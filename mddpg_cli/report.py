@@ -45,6 +45,8 @@ FIELDS = [
     "p_ci_high",
     "p_ci_quality",
 ]
+AGGREGATE = "aggregate"  # the env_id of the aggregate's rows in JSON and CSV
+AGGREGATE_FIELDS = ["envs", "runs", "iqm_low", "iqm_high", "p_low", "p_high"]
 NO_CI_WHY = (
     f"no CI: fewer than {stats.MIN_SEEDS} seeds; the bootstrap of 2 seeds spans only their "
     "min and max, which is not a 95% interval."
@@ -80,6 +82,16 @@ class Report:
     run_ids: list[int]
     rows: list[stats.Row]
     aggregate: list[Aggregate]
+
+    def script_records(self) -> list[dict[str, Any]]:
+        """What JSON and CSV print: the per env x method records, then the aggregate's."""
+        return self.records + aggregate_records(self.aggregate, self.x)
+
+
+def aggregate_records(rows: list[Aggregate], x: str) -> list[dict[str, Any]]:
+    """One record per method, env_id "aggregate"; its iqm and P(multi > method) are of
+    normalized scores, its intervals iqm_low/high and p_low/high."""
+    return [{"x": x, "env_id": AGGREGATE, **vars(a)} for a in rows]
 
 
 def group_report(store: Store, group: str, x: str = "env_steps", at: float | None = None) -> Report:

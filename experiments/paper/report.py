@@ -36,7 +36,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from mddpg_cli import plots, replay
-from mddpg_cli.report import CHALLENGER, CLOCKS, Aggregate, Report, aggregate, group_report
+from mddpg_cli.report import (
+    CHALLENGER,
+    CLOCKS,
+    Aggregate,
+    Report,
+    aggregate,
+    aggregate_records,
+    group_report,
+)
 from mddpg_cli.store import Policy, RunFilter, Store
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -248,7 +256,7 @@ def write_tables(
             "",
             *aggregate_lines(aggregates[view]),
         ]
-        records += [{"x": view, "env_id": "aggregate", **vars(a)} for a in aggregates[view]]
+        records += aggregate_records(aggregates[view], view)
     if extra:
         md += ["", *extra]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")

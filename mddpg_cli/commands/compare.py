@@ -418,14 +418,14 @@ def _report(
     at: float | None = None,
 ) -> None:
     from mddpg_cli import plots
-    from mddpg_cli.report import FIELDS, group_report, render
+    from mddpg_cli.report import AGGREGATE_FIELDS, FIELDS, group_report, render
 
     report = group_report(store, group, str(x), at)
     if fmt is OutputFormat.table:
         console = stdout_console()
         console.print(render(report, console))
     else:
-        print_records(report.records, fmt, FIELDS)
+        print_records(report.script_records(), fmt, FIELDS + AGGREGATE_FIELDS)
     fig = plots.figure(
         store,
         report.run_ids,

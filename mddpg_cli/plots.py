@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -429,7 +430,10 @@ def draw(
         title_fontsize=7,
         frameon=False,
     )
-    fig.suptitle(title or f"{Y_AXES[y][2]} vs {X_AXES[x][1]}")
+    # Wrapped to the figure's width (about 9 characters an inch at the title's size), so
+    # a long group name is not cut at both edges.
+    text = title or f"{Y_AXES[y][2]} vs {X_AXES[x][1]}"
+    fig.suptitle(textwrap.fill(text, width=int(9 * fig.get_figwidth())))
     return fig
 
 

@@ -392,6 +392,21 @@ def test_the_figure_has_one_legend_outside_every_panel(
         assert _colour_count(pixels, colour) > 20, colour  # the handles, below the panels
 
 
+def test_a_long_title_is_wrapped_inside_the_figure(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db, group, _ = grid_db
+    run = Store(str(db)).runs(RunFilter(group=group, env_id="Pendulum-v1"))[0]
+    title = "group check256-ou_dt0.01-random_warmup10000-learning_starts10000: evaluation return"
+    fig = _figure(db, [run.id], tmp_path / "long.png", title=title)
+    shown = fig.get_suptitle()
+    assert shown.count("\n") >= 1  # no word lost: only spaces became line breaks
+    assert shown.replace("\n", "").replace(" ", "") == title.replace(" ", "")
+    assert fig._suptitle is not None
+    box = fig._suptitle.get_window_extent().transformed(fig.transFigure.inverted())
+    assert 0 <= box.x0 < box.x1 <= 1 and box.y1 <= 1  # inside the figure
+
+
 def test_return_panels_draw_the_envs_threshold(
     grid_db: tuple[Path, str, Any], tmp_path: Path
 ) -> None:

@@ -40,6 +40,7 @@ DB = HERE / "halfcheetah_256.db"
 RESULTS = HERE / "halfcheetah_256.json"
 ENV = "HalfCheetah-v5"
 STEPS = 200_000
+TARGET = 6_000  # the mean final evaluation of the three seeds
 WARMUP = {"random_warmup": 10_000, "learning_starts": 10_000}
 CANDIDATES = [{"ou_dt": dt, **warmup} for warmup in ({}, WARMUP) for dt in (0.01, 1.0)]
 SETTINGS = {"hidden": 256, "eval_episodes": 10, "eval_every": 10_000, "checkpoint_every": 20_000}
@@ -151,7 +152,10 @@ def check() -> int:
     results["mddpg ddpg"] = {"seeds": [0, 1, 2], "finals": values, "mean": float(np.mean(values))}
     RESULTS.write_text(json.dumps(results, indent=1) + "\n")
     print(json.dumps(results, indent=1))
-    return 0
+    mean = results["mddpg ddpg"]["mean"]
+    verdict = "met" if mean >= TARGET else "missed"
+    print(f"\nmean {mean:.0f} over seeds 0-2: the target of {TARGET:,} is {verdict}")
+    return 0 if mean >= TARGET else 1
 
 
 if __name__ == "__main__":

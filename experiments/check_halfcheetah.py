@@ -11,13 +11,18 @@ DDPG at the same settings (`make check-halfcheetah`).
    run alone on one core at the end), 20 evaluations of 10 deterministic episodes.
 3. SB3 DDPG, seed 0, at the same settings and budget: 256-256, batch 256, Adam 1e-3 for
    both networks, tau 0.005, gamma 0.99, OU theta 0.15 / sigma 0.2 at the chosen dt,
-   the chosen learning starts (SB3 acts uniformly at random until then, as
-   `random_warmup` does), one update per env step, then 10 deterministic episodes.
+   the chosen learning starts, one update per env step, then 10 deterministic episodes.
+   Until its learning starts SB3 acts uniformly at random plus its OU noise, clipped to
+   the action bounds (mddpg's `random_warmup` acts uniformly at random, no noise).
 
 Everything goes to `experiments/halfcheetah_256.db` (groups `check256-tune-<settings>`
 and `check256-<settings>`) and `experiments/halfcheetah_256.json`; a phase already done
-is skipped, an interrupted compare group resumes. The first check (`ou_dt` alone, group
-`check256`) stays in both under "first check".
+is skipped, an interrupted compare group resumes; the SB3 result is kept only while its
+settings are the chosen ones. The first round of this check tuned `ou_dt` alone: its runs
+are group `check256`, its numbers the JSON's "first check".
+
+The last line says whether the three seeds' mean final evaluation reaches 6,000; the
+script exits 1 when it does not (as when the check stopped).
 """
 
 from __future__ import annotations
@@ -144,18 +149,20 @@ def check() -> int:
     group = f"check256-{name(chosen)}"
     with ThreadPoolExecutor(max_workers=2) as pool:
         check = pool.submit(compare, group, 3, 0, STEPS, chosen)
-        baseline = None if "sb3" in results else pool.submit(sb3, chosen, 0)
+        done = results.get("sb3", {}).get("settings") == chosen
+        baseline = None if done else pool.submit(sb3, chosen, 0)
         check.result()
         if baseline is not None:
-            results["sb3"] = baseline.result()
+            results["sb3"] = {**baseline.result(), "settings": chosen}
     values = finals(group)
     results["mddpg ddpg"] = {"seeds": [0, 1, 2], "finals": values, "mean": float(np.mean(values))}
     RESULTS.write_text(json.dumps(results, indent=1) + "\n")
     print(json.dumps(results, indent=1))
     mean = results["mddpg ddpg"]["mean"]
-    verdict = "met" if mean >= TARGET else "missed"
+    met = mean >= TARGET
+    verdict = "met" if met else "missed"
     print(f"\nmean {mean:.0f} over seeds 0-2: the target of {TARGET:,} is {verdict}")
-    return 0 if mean >= TARGET else 1
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

@@ -17,6 +17,8 @@ def cpu() -> str:
         return platform.processor() or platform.machine() or "unknown"
     pairs = (line.split(":", 1) for line in text.splitlines() if ":" in line)
     fields = {key.strip(): value.strip() for key, value in pairs}  # the last core's
-    flags = set(fields.get("flags", "").split())
-    units = [unit for unit in UNITS if unit in flags]
-    return f"{fields.get('model name', 'unknown')} ({', '.join(units) or 'no AVX2'})"
+    model = fields.get("model name") or platform.processor() or platform.machine()
+    if "flags" not in fields:  # not x86 (an ARM cpuinfo has "Features")
+        return model or "unknown"
+    units = [unit for unit in UNITS if unit in fields["flags"].split()]
+    return f"{model} ({', '.join(units) or 'no AVX2'})"

@@ -9,7 +9,7 @@ below 5, with a legend line saying why.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -46,7 +46,6 @@ FIELDS = [
     "p_ci_quality",
 ]
 AGGREGATE = "aggregate"  # the env_id of the aggregate's rows in JSON and CSV
-AGGREGATE_FIELDS = ["envs", "runs", "iqm_low", "iqm_high", "p_low", "p_high"]
 NO_CI_WHY = (
     f"no CI: fewer than {stats.MIN_SEEDS} seeds; the bootstrap of 2 seeds spans only their "
     "min and max, which is not a 95% interval."
@@ -72,6 +71,10 @@ class Aggregate:
     p_high: float | None
 
 
+# The aggregate's columns in CSV beyond the per-env ones (algo, iqm, p_improvement).
+AGGREGATE_FIELDS = [f.name for f in fields(Aggregate) if f.name not in FIELDS]
+
+
 @dataclass
 class Report:
     group: str
@@ -89,8 +92,9 @@ class Report:
 
 
 def aggregate_records(rows: list[Aggregate], x: str) -> list[dict[str, Any]]:
-    """One record per method, env_id "aggregate"; its iqm and P(multi > method) are of
-    normalized scores, its intervals iqm_low/high and p_low/high."""
+    """One record per method, env_id "aggregate": iqm is the IQM of the normalized scores
+    (iqm_low/high its interval), p_improvement the mean over envs of P(multi > method)
+    (p_low/high its interval)."""
     return [{"x": x, "env_id": AGGREGATE, **vars(a)} for a in rows]
 
 

@@ -511,9 +511,6 @@ def test_report_with_3_seeds_marks_its_intervals_rough(tmp_path: Path) -> None:
     assert ddpg["p_ci_quality"] == "rough" and ddpg["p_ci_low"] <= ddpg["p_improvement"]
 
 
-ALGOS = ("ddpg", "multi")
-
-
 def test_json_and_csv_end_with_the_aggregate_over_envs(tmp_path: Path) -> None:
     import csv
     import io
@@ -524,21 +521,24 @@ def test_json_and_csv_end_with_the_aggregate_over_envs(tmp_path: Path) -> None:
     from mddpg_cli.stats import aggregate_iqm, normalized
 
     db = tmp_path / "runs.db"
-    grid = [*GRID_ARGS, "--algos", ",".join(ALGOS), "--seeds", "3", "--group", "two"]
+    algos = ("ddpg", "multi")
+    grid = [*GRID_ARGS, "--algos", ",".join(algos), "--seeds", "3", "--group", "two"]
     grid += ["--db", str(db)]
     result = runner.invoke(app, ["compare", *grid, "--out", str(tmp_path / "two.png")])
     assert result.exit_code == 0, result.output
     records = json.loads(_report(db, "two", "--format", "json").stdout)
     envs = ("Pendulum-v1", "InvertedPendulum-v5")
     *per_env, ddpg, multi = records  # every env's rows, then the aggregate's
-    assert {(r["env_id"], r["algo"]) for r in per_env} == {(e, a) for e in envs for a in ALGOS}
+    assert {(r["env_id"], r["algo"]) for r in per_env} == {(e, a) for e in envs for a in algos}
     assert ddpg["env_id"] == multi["env_id"] == "aggregate"
     scores = _final_scores(db, "two")
     normal = [normalized(np.array(scores[(env, "ddpg")]), *score_range(env)) for env in envs]  # type: ignore[misc]
     assert (ddpg["algo"], ddpg["x"], ddpg["envs"], ddpg["runs"]) == ("ddpg", "env_steps", 2, 6)
-    assert ddpg["iqm_low"] <= ddpg["iqm"] == pytest.approx(aggregate_iqm(normal)[0])
+    assert ddpg["iqm"] == pytest.approx(aggregate_iqm(normal)[0])
+    assert ddpg["iqm_low"] <= ddpg["iqm"] <= ddpg["iqm_high"]
     p = [probability_of_improvement(scores[(e, "multi")], scores[(e, "ddpg")]) for e in envs]
-    assert ddpg["p_low"] <= ddpg["p_improvement"] == pytest.approx(np.mean(p))
+    assert ddpg["p_improvement"] == pytest.approx(np.mean(p))
+    assert ddpg["p_low"] <= ddpg["p_improvement"] <= ddpg["p_high"]
     assert multi["algo"] == "multi" and multi["p_improvement"] is None
     rows = list(csv.DictReader(io.StringIO(_report(db, "two", "--format", "csv").stdout)))
     assert [r["env_id"] for r in rows] == [r["env_id"] for r in records]

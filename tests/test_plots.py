@@ -400,9 +400,9 @@ def test_a_long_title_is_wrapped_inside_the_figure(
     title = "group check256-ou_dt0.01-random_warmup10000-learning_starts10000: evaluation return"
     fig = _figure(db, [run.id], tmp_path / "long.png", title=title)
     shown = fig.get_suptitle()
-    assert shown.count("\n") >= 1  # no word lost: only spaces became line breaks
+    assert shown.count("\n") >= 1  # broken at spaces or after hyphens, no character lost
     assert shown.replace("\n", "").replace(" ", "") == title.replace(" ", "")
-    assert fig._suptitle is not None
+    assert fig._suptitle is not None  # the Text itself: matplotlib gives only its string
     box = fig._suptitle.get_window_extent().transformed(fig.transFigure.inverted())
     assert 0 <= box.x0 < box.x1 <= 1 and box.y1 <= 1  # inside the figure
 

@@ -419,17 +419,24 @@ def draw(
         ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
     for ax in list(axes.flat)[len(envs) :]:
         ax.set_visible(False)
-    # One legend for the whole figure, below the panels, so it never covers data.
-    fig.legend(
-        list(legend.values()),
-        list(legend),
-        loc="outside lower center",
-        ncols=min(len(legend), 2),
-        fontsize=8,
-        title=NOTE if any(len(line.run_ids) > 1 for line in all_lines) else None,
-        title_fontsize=7,
-        frameon=False,
-    )
+    # One legend for the whole figure, below the panels, so it never covers data: in two
+    # columns, or one where two would be wider than the figure (long labels).
+    note = NOTE if any(len(line.run_ids) > 1 for line in all_lines) else None
+    for ncols in range(min(len(legend), 2), 0, -1):
+        box = fig.legend(
+            list(legend.values()),
+            list(legend),
+            loc="outside lower center",
+            ncols=ncols,
+            fontsize=8,
+            title=note,
+            title_fontsize=7,
+            frameon=False,
+        )
+        width = box.get_window_extent(fig.canvas.get_renderer()).width
+        if ncols == 1 or width <= fig.bbox.width:
+            break
+        box.remove()
     # Wrapped to the figure's width (about 9 characters an inch at the title's size), so
     # a long group name is not cut at both edges.
     text = title or f"{Y_AXES[y][2]} vs {X_AXES[x][1]}"

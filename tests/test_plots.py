@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sqlite3
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -405,6 +406,23 @@ def test_a_long_title_is_wrapped_inside_the_figure(
     assert fig._suptitle is not None  # the Text itself: matplotlib gives only its string
     box = fig._suptitle.get_window_extent().transformed(fig.transFigure.inverted())
     assert 0 <= box.x0 < box.x1 <= 1 and box.y1 <= 1  # inside the figure
+
+
+def test_a_legend_too_wide_for_two_columns_takes_one(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db, group, _ = grid_db
+    store = Store(str(db))
+    ids = [r.id for r in store.runs(RunFilter(group=group, env_id="Pendulum-v1"))]
+    drawn = plots.lines(store, ids)
+    long = [replace(line, label=f"{line.label}, adapt_every=100, a long setting") for line in drawn]
+    for all_lines, columns in ((drawn, 2), (long, 1)):
+        fig = plots.draw(all_lines)
+        (legend,) = fig.legends
+        assert legend._ncols == columns  # matplotlib keeps the column count private
+        plots.write(fig, tmp_path / "legend.png")
+        box = legend.get_window_extent().transformed(fig.transFigure.inverted())
+        assert 0 <= box.x0 < box.x1 <= 1  # every label inside the figure
 
 
 def test_return_panels_draw_the_envs_threshold(

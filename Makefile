@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 # server the tests start on a loopback port.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install system-deps run test lint check-learning check-halfcheetah check-bf16 sample paper paper-report tune bench bench-grid bench-install clean
+.PHONY: install system-deps run test lint check-learning check-halfcheetah check-bf16 sample paper paper-report paper-adapt tune bench bench-grid bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -61,6 +61,10 @@ paper: install
 
 paper-report: install
 	$(BIN)/python experiments/paper/report.py
+
+# multi on HalfCheetah with sigma adapted every 100 env steps, on tuning seeds 100-102.
+paper-adapt: install
+	$(BIN)/python experiments/paper/adapt_every.py
 
 # Tuning for the study on seeds 100 and up (experiments/paper/tune.toml).
 tune: install

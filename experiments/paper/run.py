@@ -60,24 +60,29 @@ def compare_command(
     return args
 
 
-def command(study: dict[str, Any], env_id: str) -> list[str]:
+def study_settings(study: dict[str, Any], env_id: str) -> dict[str, Any]:
+    """The `--set` pairs of an env's runs: the study's, the env's table's, then the tuned
+    settings (experiments/paper/tune.py), shared ones, then each method's own."""
     table = study["env"][env_id]
     settings = {**study.get("settings", {}), **{k: v for k, v in table.items() if k != "steps"}}
-    # The tuned settings (experiments/paper/tune.py): shared ones, then each method's own.
     tuned_file = HERE / "tuned.toml"
     tuned = tomllib.loads(tuned_file.read_text()).get(env_id, {}) if tuned_file.exists() else {}
     for part, values in tuned.items():
         prefix = "" if part == "shared" else f"{part}."
         settings.update({f"{prefix}{k}": v for k, v in values.items()})
+    return settings
+
+
+def command(study: dict[str, Any], env_id: str) -> list[str]:
     return compare_command(
         env_id,
         study["algos"],
         seeds=study["seeds"],
-        steps=table["steps"],
+        steps=study["env"][env_id]["steps"],
         group=f"paper-{short(env_id)}",
         db=HERE / f"{short(env_id)}.db",
         out=HERE / f"{short(env_id)}.png",
-        settings=settings,
+        settings=study_settings(study, env_id),
     )
 
 

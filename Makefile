@@ -62,7 +62,7 @@ paper: install
 paper-report: install
 	$(BIN)/python experiments/paper/report.py
 
-# multi on HalfCheetah with sigma adapted every 100 env steps, on tuning seeds 100-102.
+# multi on HalfCheetah with sigma adapted every 100 env steps, on tuning seeds 100-104.
 paper-adapt: install
 	$(BIN)/python experiments/paper/adapt_every.py
 

@@ -2,7 +2,7 @@
 
 In the study sigma adapts once per episode (the paper's rule) by alpha = 1.01, and in
 HalfCheetah's 70 episodes per `multi` agent its distance d never comes down to delta.
-This runs `multi` at the study's HalfCheetah settings on tuning seeds 100-102 (never the
+This runs `multi` at the study's HalfCheetah settings on tuning seeds 100-104 (never the
 study's seeds) twice: with that rule (`adapt_every = 0`) and adapting every 100 env
 steps on a replay batch (`adapt_every = 100`), both groups at once, into
 `experiments/paper/adapt_every.db` (groups `adapt-every-0` and `adapt-every-100`; a
@@ -29,7 +29,7 @@ HERE = Path(__file__).resolve().parent
 DB = HERE / "adapt_every.db"
 ENV = "HalfCheetah-v5"
 EVERY = (0, 100)
-SEEDS = 3
+SEEDS = 5
 FIRST_SEED = 100
 
 

@@ -7,7 +7,8 @@ study's seeds) twice: with that rule (`adapt_every = 0`) and adapting every 100 
 steps on a replay batch (`adapt_every = 100`), both groups at once, into
 `experiments/paper/adapt_every.db` (groups `adapt-every-0` and `adapt-every-100`; a
 group that exists is resumed). Then it prints each run's final evaluation and its mean
-d over the last 30,000 env steps, and draws the evaluation return and d over training
+d over the last 30,000 env steps, each group's mean, and P(every 100 > once per episode)
+with its 95% bootstrap interval; and it draws the evaluation return and d over training
 (`adapt_every.png`, `adapt_every_distance.png`: a line per `adapt_every`).
 """
 
@@ -24,6 +25,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from run import compare_command, study_settings
+
+from mddpg_cli import stats
 
 HERE = Path(__file__).resolve().parent
 DB = HERE / "adapt_every.db"
@@ -64,6 +67,13 @@ def main() -> int:
     print("|---|---:|---:|---:|")
     for group, seed, final, d in rows:
         print(f"| {group} | {seed} | {final:,.0f} | {d:.2f} |")
+    finals = {every: [r[2] for r in rows if r[0] == f"adapt-every-{every}"] for every in EVERY}
+    for every, values in finals.items():
+        print(f"\nadapt_every = {every}: mean final eval {sum(values) / len(values):,.0f}", end="")
+    often, paper = finals[EVERY[1]], finals[EVERY[0]]
+    p = stats.probability_of_improvement(often, paper)
+    low, high = stats.probability_of_improvement_ci(often, paper)
+    print(f"\nP(adapt_every {EVERY[1]} > {EVERY[0]}) = {p:.2f} [{low:.2f}, {high:.2f}]\n")
     for y, name in (("eval", "adapt_every.png"), ("distance", "adapt_every_distance.png")):
         plot = [sys.executable, "-m", "mddpg_cli.cli", "plot", "--env", ENV, "--db", str(DB)]
         subprocess.run([*plot, "--y", y, "--out", str(HERE / name)], check=True)

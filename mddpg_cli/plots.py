@@ -433,7 +433,7 @@ def draw(
             title_fontsize=7,
             frameon=False,
         )
-        width = box.get_window_extent(fig.canvas.get_renderer()).width
+        width = box.get_window_extent().width
         if ncols == 1 or width <= fig.bbox.width:
             break
         box.remove()

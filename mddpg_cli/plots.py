@@ -17,7 +17,7 @@ import json
 import math
 import textwrap
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +61,8 @@ SPLIT_ALWAYS = ("env", "algo")  # a panel per env, and a method is always its ow
 LINE_STYLES = ("-", "--", ":", "-.")
 RETURN_AXES = ("eval", "train")  # the y axes a return threshold applies to
 THRESHOLD_COLOUR = "#d62728"
+DELTA_COLOUR = "#555555"
+PARAMETER_NOISE = ("ddpg-param", "multi")  # the methods whose sigma adapts to delta
 NOTE = (
     "line: mean over its runs (seeds) where they have data, never extrapolated;\n"
     "faint and marked n=k where only k of its runs have data; band: 95% bootstrap CI\n"
@@ -83,6 +85,7 @@ class Line:
     low: np.ndarray | None  # [points] 95% band (NaN where fewer than 2 runs)
     high: np.ndarray | None
     single: tuple[tuple[int, float, float], ...]  # (run_id, x, y) of runs with one point
+    delta: float | None = None  # the target distance of a parameter-noise method's runs
 
 
 def check_output(out: Path) -> None:
@@ -269,7 +272,10 @@ def lines(
                 if by is not None:
                     _check_only_seeds_differ(members, configs, by, algo, env)
                 settings = tuple(zip(keys, values, strict=True))
-                result.append(_line(chosen, members, env, algo, settings, window))
+                line = _line(chosen, members, env, algo, settings, window)
+                if algo in PARAMETER_NOISE:  # a line's runs share every learning setting
+                    line = replace(line, delta=configs[members[0]].get("delta"))
+                result.append(line)
     return result
 
 
@@ -409,6 +415,13 @@ def draw(
             and _agent_lines(store, ax, panel[0].run_ids[0], x, window)
         ):
             legend.setdefault("each agent", Line2D([], [], color="#444444", lw=0.6))
+        if y == "distance":  # d against the target it adapts to
+            for delta in sorted({line.delta for line in panel if line.delta is not None}):
+                ax.axhline(delta, color=DELTA_COLOUR, ls=":", lw=1.2)
+                legend.setdefault(
+                    f"delta = {delta:g} (the distance sigma adapts to)",
+                    Line2D([], [], color=DELTA_COLOUR, ls=":", lw=1.2),
+                )
         if marks and env in marks:
             star = ax.plot(*marks[env], marker="*", ms=13, color="black", ls="none", zorder=5)
             legend.setdefault(mark_label, star[0])

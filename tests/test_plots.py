@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from mddpg_cli import plots
 from mddpg_cli.cli import app
 from mddpg_cli.experiments import threshold
-from mddpg_cli.plots import METHODS, THRESHOLD_COLOUR, smooth
+from mddpg_cli.plots import DELTA_COLOUR, METHODS, THRESHOLD_COLOUR, smooth
 from mddpg_cli.store import RunFilter, Store
 from tests.conftest import TINY_CLI
 
@@ -454,6 +454,27 @@ def test_other_panels_draw_no_threshold(grid_db: tuple[Path, str, Any], tmp_path
     assert not [ln for ln in fig.axes[0].get_lines() if ln.get_color() == THRESHOLD_COLOUR]
     panel = _crop(_pixels(out), fig.axes[0].get_position())
     assert _colour_count(panel, THRESHOLD_COLOUR, tolerance=0.08) == 0
+
+
+def test_distance_panels_draw_each_parameter_noise_method_s_delta(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db, group, _ = grid_db
+    store = Store(str(db))
+    ids = [r.id for r in store.runs(RunFilter(group=group, env_id="Pendulum-v1"))]
+    drawn = plots.lines(store, ids, y="distance")
+    assert {line.algo: line.delta for line in drawn} == {"ddpg-param": 0.2, "multi": 0.2}
+    apart = [replace(line, delta=0.1) if line.algo == "multi" else line for line in drawn]
+    for all_lines, deltas in ((drawn, {0.2}), (apart, {0.1, 0.2})):
+        fig = plots.draw(all_lines, y="distance")
+        found = [ln for ln in fig.axes[0].get_lines() if ln.get_color() == DELTA_COLOUR]
+        assert {ln.get_ydata()[0] for ln in found} == deltas and len(found) == len(deltas)
+        texts = [t.get_text() for t in fig.legends[0].get_texts()]
+        assert [t for t in texts if t.startswith("delta = ")] == [
+            f"delta = {d:g} (the distance sigma adapts to)" for d in sorted(deltas)
+        ]
+    fig = _figure(db, ids, tmp_path / "eval.png")  # other panels: none
+    assert not [ln for ln in fig.axes[0].get_lines() if ln.get_color() == DELTA_COLOUR]
 
 
 def test_compare_report_says_which_figure_it_writes_and_replaces(

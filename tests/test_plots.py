@@ -408,13 +408,18 @@ def test_a_long_title_is_wrapped_inside_the_figure(
     assert 0 <= box.x0 < box.x1 <= 1 and box.y1 <= 1  # inside the figure
 
 
+def _pendulum_lines(grid_db: tuple[Path, str, Any], y: str = "eval") -> list[plots.Line]:
+    """The drawn lines of the grid's Pendulum-v1 runs, one per method."""
+    db, group, _ = grid_db
+    store = Store(str(db))
+    runs = store.runs(RunFilter(group=group, env_id="Pendulum-v1"))
+    return plots.lines(store, [r.id for r in runs], y=y)
+
+
 def test_a_legend_too_wide_for_two_columns_takes_one(
     grid_db: tuple[Path, str, Any], tmp_path: Path
 ) -> None:
-    db, group, _ = grid_db
-    store = Store(str(db))
-    ids = [r.id for r in store.runs(RunFilter(group=group, env_id="Pendulum-v1"))]
-    drawn = plots.lines(store, ids)
+    drawn = _pendulum_lines(grid_db)
     long = [replace(line, label=f"{line.label}, adapt_every=100, a long setting") for line in drawn]
     for all_lines, columns in ((drawn, 2), (long, 1)):
         fig = plots.draw(all_lines)
@@ -457,12 +462,9 @@ def test_other_panels_draw_no_threshold(grid_db: tuple[Path, str, Any], tmp_path
 
 
 def test_distance_panels_draw_each_parameter_noise_method_s_delta(
-    grid_db: tuple[Path, str, Any], tmp_path: Path
+    grid_db: tuple[Path, str, Any],
 ) -> None:
-    db, group, _ = grid_db
-    store = Store(str(db))
-    ids = [r.id for r in store.runs(RunFilter(group=group, env_id="Pendulum-v1"))]
-    drawn = plots.lines(store, ids, y="distance")
+    drawn = _pendulum_lines(grid_db, y="distance")
     assert {line.algo: line.delta for line in drawn} == {"ddpg-param": 0.2, "multi": 0.2}
     apart = [replace(line, delta=0.1) if line.algo == "multi" else line for line in drawn]
     for all_lines, deltas in ((drawn, {0.2}), (apart, {0.1, 0.2})):
@@ -473,7 +475,7 @@ def test_distance_panels_draw_each_parameter_noise_method_s_delta(
         assert [t for t in texts if t.startswith("delta = ")] == [
             f"delta = {d:g} (the distance sigma adapts to)" for d in sorted(deltas)
         ]
-    fig = _figure(db, ids, tmp_path / "eval.png")  # other panels: none
+    fig = plots.draw(_pendulum_lines(grid_db))  # other panels: none
     assert not [ln for ln in fig.axes[0].get_lines() if ln.get_color() == DELTA_COLOUR]
 
 

@@ -17,7 +17,7 @@ import json
 import math
 import textwrap
 from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -85,7 +85,7 @@ class Line:
     low: np.ndarray | None  # [points] 95% band (NaN where fewer than 2 runs)
     high: np.ndarray | None
     single: tuple[tuple[int, float, float], ...]  # (run_id, x, y) of runs with one point
-    delta: float | None = None  # the target distance of a parameter-noise method's runs
+    delta: float | None  # the target distance of a parameter-noise method's runs (else None)
 
 
 def check_output(out: Path) -> None:
@@ -272,10 +272,9 @@ def lines(
                 if by is not None:
                     _check_only_seeds_differ(members, configs, by, algo, env)
                 settings = tuple(zip(keys, values, strict=True))
-                line = _line(chosen, members, env, algo, settings, window)
-                if algo in PARAMETER_NOISE:  # a line's runs share every learning setting
-                    line = replace(line, delta=configs[members[0]].get("delta"))
-                result.append(line)
+                # a line's runs share every learning setting, delta among them
+                delta = configs[members[0]].get("delta") if algo in PARAMETER_NOISE else None
+                result.append(_line(chosen, members, env, algo, settings, window, delta))
     return result
 
 
@@ -301,6 +300,7 @@ def _line(
     algo: str,
     settings: tuple[tuple[str, Any], ...],
     window: int,
+    delta: float | None,
 ) -> Line:
     per_run = [
         (g["x"].to_numpy(float), smooth(g["y"].to_numpy(float), window))
@@ -314,7 +314,9 @@ def _line(
     grid, mean, runs, low, high = _mean_over_runs(per_run)
     name = METHODS.get(algo, (OTHER_COLOUR, algo))[1]
     label = ", ".join([name, *(f"{k}={_value_text(v)}" for k, v in settings)])
-    return Line(env, algo, label, settings, tuple(members), grid, mean, runs, low, high, single)
+    return Line(
+        env, algo, label, settings, tuple(members), grid, mean, runs, low, high, single, delta
+    )
 
 
 def _styles(all_lines: list[Line]) -> dict[str, tuple[str, str]]:

@@ -13,12 +13,12 @@ def cpu() -> str:
     model name ("Intel(R) Xeon(R) Processor") hides machines with and without AVX-512."""
     try:
         text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor() or platform.machine() or "unknown"
+    except OSError:  # not Linux
+        text = ""
     pairs = (line.split(":", 1) for line in text.splitlines() if ":" in line)
     fields = {key.strip(): value.strip() for key, value in pairs}  # the last core's
-    model = fields.get("model name") or platform.processor() or platform.machine()
+    model = fields.get("model name") or platform.processor() or platform.machine() or "unknown"
     if "flags" not in fields:  # not x86 (an ARM cpuinfo has "Features")
-        return model or "unknown"
+        return model
     units = [unit for unit in UNITS if unit in fields["flags"].split()]
     return f"{model} ({', '.join(units) or 'no AVX2'})"

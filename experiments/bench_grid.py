@@ -62,7 +62,7 @@ def settings(env: str, hidden: int, steps: int) -> dict[str, Any]:
 
 
 def grid_jobs(env: str, hidden: int, steps: int, threads: int) -> list[Any]:
-    from mddpg_cli.compare import Job
+    from mddpg_cli.grid import Job
 
     return [
         Job(
@@ -86,7 +86,7 @@ def time_compare(
     env: str, hidden: int, steps: int, pack: int | None, jobs: int, threads: int
 ) -> float:
     """Wall seconds of the grid through compare's own local backend."""
-    from mddpg_cli import compare as grid
+    from mddpg_cli import grid
 
     cells = grid_jobs(env, hidden, steps, threads)
     # pack None: the runs dealt out to the workers as compare's --pack auto deals out

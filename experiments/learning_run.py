@@ -14,8 +14,8 @@ def train_to_final(
     env: str, algo: str, seed: int, db: str, **overrides: Any
 ) -> tuple[int, float, float]:
     """Train one run into `db`; returns its run id, final eval return and wall seconds."""
-    from mddpg_cli.experiments import resolve_settings
     from mddpg_cli.runner import execute, resolve
+    from mddpg_cli.settings import resolve_settings
     from mddpg_cli.store import Store
 
     started = time.perf_counter()

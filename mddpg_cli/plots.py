@@ -36,8 +36,8 @@ from scipy import stats as sps
 from mddpg_cli.axes import X_AXES, Y_AXES
 from mddpg_cli.config import FIELDS, PAPER_ENVS
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.experiments import threshold
 from mddpg_cli.outputs import check_output_file
+from mddpg_cli.settings import threshold
 from mddpg_cli.stats import MIN_SEEDS
 from mddpg_cli.store import Store, read_frame
 

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.networks import LN_EPS
-from mddpg_cli.replay import actor_from_policy
+from mddpg_cli.playback import actor_from_policy
 from mddpg_cli.store import Policy
 
 SUFFIXES = (".pt", ".onnx")

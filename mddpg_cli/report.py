@@ -18,7 +18,7 @@ from rich.text import Text
 
 from mddpg_cli import stats
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.experiments import score_range, threshold
+from mddpg_cli.settings import score_range, threshold
 from mddpg_cli.store import RunFilter, Store, read_frame
 from mddpg_cli.tables import Column, fitted_table
 

@@ -30,7 +30,7 @@ OnStart = Callable[[int, Run], None]
 
 
 def resolve(settings: dict[str, Any]) -> TrainConfig:
-    """The typed config of layered `settings` (see `experiments.resolve_settings`), checked
+    """The typed config of layered `settings` (see `settings.resolve_settings`), checked
     and with automatic values filled."""
     return build_config(settings).resolved()
 
@@ -116,35 +116,35 @@ def resume_pack(
     """Continue interrupted runs, trained as one pack, each from its last checkpoint
     (with `steps`: to that budget, finished runs too, from their kept final checkpoint)."""
     store = Store(db, create=False)  # marks runs whose process is gone as interrupted
-    runs = [store.get_run(run_id) for run_id in run_ids]
+    rows = [store.get_run(run_id) for run_id in run_ids]
     configs = []
-    for run in runs:
-        if run.status == "running":
+    for row in rows:
+        if row.status == "running":
             raise MddpgError(
-                f"run {run.id} is still running (pid {run.pid} on {run.host}); stop it "
+                f"run {row.id} is still running (pid {row.pid} on {row.host}); stop it "
                 "first, or wait."
             )
-        config = build_config(run.config).resolved()
+        config = build_config(row.config).resolved()
         if steps is not None:
-            if steps <= run.env_steps:
+            if steps <= row.env_steps:
                 raise MddpgError(
-                    f"--steps {steps} is not beyond run {run.id}'s {run.env_steps} env "
+                    f"--steps {steps} is not beyond run {row.id}'s {row.env_steps} env "
                     "steps; give a larger budget."
                 )
             config = build_config({"steps": steps}, base=config)
-        elif run.status == "finished":
+        elif row.status == "finished":
             raise MddpgError(
-                f"run {run.id} already finished; continue it to a larger budget with "
-                f"--steps N (above {run.env_steps})."
+                f"run {row.id} already finished; continue it to a larger budget with "
+                f"--steps N (above {row.env_steps})."
             )
-        if run.status == "finished" and run.checkpoint_path is None:
+        if row.status == "finished" and row.checkpoint_path is None:
             raise MddpgError(
-                f"run {run.id} finished without keeping its final checkpoint, so it cannot "
+                f"run {row.id} finished without keeping its final checkpoint, so it cannot "
                 "be continued; train runs you may continue with --keep-checkpoint."
             )
-        if steps is not None and run.status == "finished" and _cut_short(store, run.id):
+        if steps is not None and row.status == "finished" and _cut_short(store, row.id):
             raise MddpgError(
-                f"run {run.id}'s budget ({run.env_steps} env steps) cut its last episode "
+                f"run {row.id}'s budget ({row.env_steps} env steps) cut its last episode "
                 "short, so training it on would not be as if it had been trained to "
                 f"{steps} in one go; train a new run with --steps {steps}, or give a first "
                 "budget that ends at an episode's end (every episode of an env without "
@@ -153,13 +153,13 @@ def resume_pack(
         configs.append(config)
     pack = Pack(configs)
     try:
-        for run, trainee, config in zip(runs, pack.runs, configs, strict=True):
-            state = store.load_checkpoint(run)
+        for row, run, config in zip(rows, pack.runs, configs, strict=True):
+            state = store.load_checkpoint(row)
             if state is not None:
-                trainee.load_state_dict(state)
-            store.rewind(run.id, state["counters"] if state else None, trainee.best_snapshot)
-            if config.steps != run.budget:
-                store.set_budget(run.id, config.to_dict())
+                run.load_state_dict(state)
+            store.rewind(row.id, state["counters"] if state else None, run.best_snapshot)
+            if config.steps != row.budget:
+                store.set_budget(row.id, config.to_dict())
         return list(zip(run_ids, _train(store, run_ids, pack, progress, on_start), strict=True))
     finally:
         pack.close()

@@ -77,9 +77,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from mddpg_cli import experiments, plots, stats
+from mddpg_cli import plots, stats
 from mddpg_cli.report import CLOCKS as CLOCK_WORDS
-from mddpg_cli.store import Run, Store, read_frame
+from mddpg_cli.settings import compare_table
+from mddpg_cli.store import RunRow, Store, read_frame
 
 if TYPE_CHECKING:  # study_report may import this module: no import cycle at run time
     from mddpg_cli.study import Study
@@ -95,11 +96,11 @@ BUDGETS = {"env_steps": "budget", "agent_steps": "agent_steps"}
 def success_above(env_id: str) -> float | None:
     """The `[compare] success_above` of the env's settings file: an episode whose return
     is above it reached the goal; None where the file or the key is missing."""
-    value = experiments.compare_table(env_id).get("success_above")
+    value = compare_table(env_id).get("success_above")
     return float(value) if value is not None else None
 
 
-def groups_of_runs(store: Store, runs: Sequence[Run]) -> dict[str, EnvGroup]:
+def groups_of_runs(store: Store, runs: Sequence[RunRow]) -> dict[str, EnvGroup]:
     """Plain runs (not a study's) as the env groups the tables take: per env, each run's
     method its algo."""
     from mddpg_cli.study_report import EnvGroup

@@ -75,7 +75,7 @@ class Meta(Base):
     value: Mapped[str] = mapped_column(String(256))
 
 
-class Run(Base):
+class RunRow(Base):
     __tablename__ = "runs"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str | None] = mapped_column(String(200))
@@ -496,7 +496,7 @@ class Store:
         group: str | None = None,
         pack: str | None = None,
     ) -> int:
-        run = Run(
+        run = RunRow(
             name=name,
             group_name=group,
             pack=pack,
@@ -562,7 +562,7 @@ class Store:
             )
             last = {run_id: r for run_id, r in queued}  # each run's newest episode
             for run_id, r in last.items():
-                run = session.get_one(Run, run_id)
+                run = session.get_one(RunRow, run_id)
                 run.env_steps = r.env_steps
                 run.agent_steps = r.agent_steps
                 run.episodes = r.index + 1
@@ -570,7 +570,7 @@ class Store:
 
     def finish_run(self, run_id: int, status: str, message: str | None = None) -> None:
         with self.sessions.begin() as session:
-            run = session.get(Run, run_id)
+            run = session.get(RunRow, run_id)
             if run is None:
                 return
             run.status = status
@@ -588,7 +588,7 @@ class Store:
             stale = [
                 run
                 for run in session.scalars(
-                    select(Run).where(Run.status == "running", Run.host == host)
+                    select(RunRow).where(RunRow.status == "running", RunRow.host == host)
                 )
                 if not process_alive(run.pid, run.pid_start)
             ]
@@ -619,12 +619,12 @@ class Store:
             os.fsync(f.fileno())
         os.replace(temp, path)
         with self.sessions.begin() as session:
-            run = session.get_one(Run, run_id)
+            run = session.get_one(RunRow, run_id)
             run.checkpoint_path = str(path)
             run.checkpoint_env_steps = int(state["counters"]["env_steps"])
         return path
 
-    def load_checkpoint(self, run: Run) -> dict[str, Any] | None:
+    def load_checkpoint(self, run: RunRow) -> dict[str, Any] | None:
         import torch
 
         if run.checkpoint_path is None:
@@ -650,12 +650,12 @@ class Store:
         with contextlib.suppress(OSError):
             folder.rmdir()
         with self.sessions.begin() as session:
-            session.get_one(Run, run_id).checkpoint_path = None
+            session.get_one(RunRow, run_id).checkpoint_path = None
 
     def set_budget(self, run_id: int, config: dict[str, Any]) -> None:
         """A run continued to a larger budget: its stored config and budget say so."""
         with self.sessions.begin() as session:
-            run = session.get_one(Run, run_id)
+            run = session.get_one(RunRow, run_id)
             run.config, run.budget = config, config["steps"]
 
     def rewind(
@@ -679,7 +679,7 @@ class Store:
                 delete(Evaluation).where(Evaluation.run_id == run_id, Evaluation.index >= evals)
             )
             session.execute(delete(Policy).where(Policy.run_id == run_id))
-            run = session.get_one(Run, run_id)
+            run = session.get_one(RunRow, run_id)
             run.status, run.message, run.ended_at = "running", None, None
             run.pid, run.pid_start, run.host = (
                 os.getpid(),
@@ -695,28 +695,28 @@ class Store:
             self.sink(run_id).policy(best)
 
     # --------------------------------------------------------------- reading
-    def get_run(self, run_id: int) -> Run:
+    def get_run(self, run_id: int) -> RunRow:
         run = None
         if 0 < run_id < 2**63:  # anything else cannot be an id (and overflows SQL integers)
             with self.session() as session:
-                run = session.get(Run, run_id)
+                run = session.get(RunRow, run_id)
         if run is None:
             raise MddpgError(f"no run with id {run_id} in {self.target}; `mddpg runs` lists them.")
         return run
 
-    def runs(self, where: RunFilter | None = None) -> list[Run]:
+    def runs(self, where: RunFilter | None = None) -> list[RunRow]:
         f = where or RunFilter()
-        query = select(Run).order_by(Run.id)
+        query = select(RunRow).order_by(RunRow.id)
         if f.env_id:
-            query = query.where(Run.env_id == f.env_id)
+            query = query.where(RunRow.env_id == f.env_id)
         if f.algo:
-            query = query.where(Run.algo == f.algo)
+            query = query.where(RunRow.algo == f.algo)
         if f.status:
-            query = query.where(Run.status == f.status)
+            query = query.where(RunRow.status == f.status)
         if f.group:
-            query = query.where(Run.group_name == f.group)
+            query = query.where(RunRow.group_name == f.group)
         if f.limit:
-            query = query.order_by(None).order_by(Run.id.desc()).limit(f.limit)
+            query = query.order_by(None).order_by(RunRow.id.desc()).limit(f.limit)
         with self.session() as session:
             rows = list(session.scalars(query))
         return sorted(rows, key=lambda r: r.id)
@@ -760,7 +760,7 @@ class Store:
 
 
 TABLES: dict[str, type[Base]] = {
-    "runs": Run,
+    "runs": RunRow,
     "episodes": Episode,
     "agents": AgentEpisode,
     "evals": Evaluation,
@@ -772,7 +772,7 @@ def read_frame(store: Store, table: str, run_ids: list[int]) -> pd.DataFrame:
     import pandas as pd  # only the readers need it
 
     model = TABLES[table]
-    key = model.id if model is Run else model.run_id  # type: ignore[attr-defined]
+    key = model.id if model is RunRow else model.run_id  # type: ignore[attr-defined]
     query = select(model.__table__).where(key.in_(run_ids))
     with store.engine.connect() as con:
         frame = pd.read_sql(query, con)
@@ -826,7 +826,7 @@ class RunSink:
                     episodes=len(r),
                 )
             )
-            run = session.get_one(Run, self.run_id)
+            run = session.get_one(RunRow, self.run_id)
             run.final_return = float(r.mean())
             if run.best_return is None or r.mean() > run.best_return:
                 run.best_return = float(r.mean())

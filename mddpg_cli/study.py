@@ -4,7 +4,7 @@ Envs with their budgets and settings, named methods (an algo plus settings, so a
 ablation is one more entry), the study seeds, the comparison and its clocks, the
 tuning (seeds disjoint from the study's, a search space per method) and the report's
 marks. `load` reads and checks it; `cell_settings` gives one run's settings through the
-one precedence of every command (`experiments.resolve_settings`): defaults < the env's
+one precedence of every command (`settings.resolve_settings`): defaults < the env's
 settings file < the study file < CLI. Every mistake is one line naming the file, the key
 and the fix. The format, with the paper's study as its worked example, is described in
 docs/study-file.md.
@@ -526,7 +526,7 @@ def cell_settings(
 ) -> dict[str, Any]:
     """One run's settings: defaults < the env's settings file < the study file (its
     settings, the env's table, the method's entry, then `tuned`) < `extra` (the CLI's)."""
-    from mddpg_cli.experiments import resolve_settings
+    from mddpg_cli.settings import resolve_settings
 
     m = study.methods[method]
     layer = {"threads": 1, **study.settings, **study.envs[env].settings, **m.settings, **tuned}
@@ -568,7 +568,7 @@ def jobs_for(
 ) -> list[Any]:
     """The grid cells of one env's group: every method x seed (`trial`: a tuning trial's
     values, in place of the tuned settings)."""
-    from mddpg_cli.compare import Job
+    from mddpg_cli.grid import Job
 
     jobs = []
     for method in methods:
@@ -590,7 +590,7 @@ def plan(store: Any, group: str | None, jobs: list[Any]) -> Plan:
     """Match every cell to the group's stored run with its settings (any group's, with
     `group` None): a finished one is kept, an interrupted one resumed, a missing one
     started; a running one is refused."""
-    from mddpg_cli.compare import Job
+    from mddpg_cli.grid import Job
     from mddpg_cli.runner import resolve
     from mddpg_cli.store import RunFilter
 

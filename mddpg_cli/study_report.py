@@ -25,9 +25,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from mddpg_cli import plots, replay, sparse_report, stats, variance
+from mddpg_cli import playback, plots, sparse_report, stats, variance
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.experiments import score_range
 from mddpg_cli.report import (
     CLOCKS,
     ROUGH,
@@ -38,6 +37,7 @@ from mddpg_cli.report import (
     aggregate_records,
     compare_runs,
 )
+from mddpg_cli.settings import score_range
 from mddpg_cli.store import Policy, RunFilter, Store, read_frame
 from mddpg_cli.study import Study, method_of_runs, read_tuned
 
@@ -471,13 +471,13 @@ def frame_strip(study: Study, g: EnvGroup, path: Path) -> None:
     for method in [m for m in _order(study) if m in by_method]:
         run = by_method[method]
         policy = g.store.policy(run.id, "final")
-        length = replay.replay(policy, run.env_id, episodes=1, seed=0).lengths[0]
-        played = replay.replay(
-            policy, run.env_id, episodes=1, seed=0, stills=replay.still_steps(length, FRAMES)
+        length = playback.replay(policy, run.env_id, episodes=1, seed=0).lengths[0]
+        played = playback.replay(
+            policy, run.env_id, episodes=1, seed=0, stills=playback.still_steps(length, FRAMES)
         )
         rows.append((f"{method}\nreturn {played.returns[0]:,.0f}", played.stills))
     title = f"{g.env}, seed {seed} of each method: the final policy's episode (reset seed 0)"
-    fig = replay.strip_figure(rows, title)
+    fig = playback.strip_figure(rows, title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -511,7 +511,7 @@ def on_its_back(study: Study, g: EnvGroup) -> list[str]:
 
 def _share_upside_down(policy: Policy, env_id: str) -> float:
     flipped: list[bool] = []
-    replay.replay(
+    playback.replay(
         policy, env_id, episodes=1, seed=0,
         watch=lambda env: flipped.append(math.cos(float(env.data.qpos[2])) < 0),
     )  # fmt: skip

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from mddpg_cli.compare import raise_interrupt
+from mddpg_cli.grid import raise_interrupt
 from mddpg_cli.study import Param, Study, jobs_for, plan, short
 
 POLL_S = 1.0
@@ -119,7 +119,7 @@ class _Running:
     def __init__(
         self, opt: Any, trial: Any, result: TrialResult, jobs: list[Any], db: str, reported: int
     ) -> None:
-        from mddpg_cli.compare import run_in_child
+        from mddpg_cli.grid import run_in_child
 
         self.opt, self.trial, self.result, self.jobs = opt, trial, result, jobs
         self.reported = reported  # evaluations reported to the pruner (before a restart too)

@@ -25,7 +25,7 @@ report.md, None with `..._unbounded` True in report.json). The point ratio is +i
 undefined) in the same way. No interval below `stats.MIN_SEEDS` seeds on either side.
 
 Instability within a run. T is the env's threshold (the study's `[report.threshold]`,
-else `experiments.threshold`), r the env's random_return (`experiments.score_range`),
+else `settings.threshold`), r the env's random_return (`settings.score_range`),
 0 where its settings file has none. The run first reaches T at the first evaluation j
 with y_j >= T (as "steps to threshold"); b_i = max(y_1, ..., y_i) is its best so far.
 A later evaluation i > j dips when y_i < r + 0.5 (b_i - r): below half of the way from
@@ -47,7 +47,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mddpg_cli import experiments, stats
+from mddpg_cli import stats
+from mddpg_cli.settings import score_range, threshold
 from mddpg_cli.store import read_frame
 
 if TYPE_CHECKING:  # study_report may import this module: no import cycle at run time
@@ -174,8 +175,8 @@ def variance_rows(
     (none without one); `thresholds` over the env settings files' thresholds."""
     rows = []
     for env, g in groups.items():
-        limit = (thresholds or {}).get(env, experiments.threshold(env))
-        span = experiments.score_range(env)
+        limit = (thresholds or {}).get(env, threshold(env))
+        span = score_range(env)
         random_return = span[0] if span is not None else 0.0
         by_method = _runs(g)
         scores = {

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mddpg_cli.cli import app
-from mddpg_cli.experiments import SETTINGS_DIR
+from mddpg_cli.settings import SETTINGS_DIR
 from mddpg_cli.store import Store
 from tests.conftest import TINY_CLI
 
@@ -266,7 +266,7 @@ def test_bad_runs_filters_are_refused(tmp_path: Path) -> None:
 @pytest.mark.parametrize("path", sorted(SETTINGS_DIR.glob("*.toml")), ids=lambda p: p.stem)
 def test_shipped_experiment_files_load(path: Path) -> None:
     from mddpg_cli.config import build_config, load_experiment
-    from mddpg_cli.experiments import FILES
+    from mddpg_cli.settings import FILES
 
     for algo in ("ddpg", "ddpg-param", "multi"):
         config = build_config({**load_experiment(path, algo), "algo": algo}).resolved()

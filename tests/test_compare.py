@@ -547,7 +547,7 @@ def test_json_and_csv_end_with_the_aggregate_over_envs(tmp_path: Path) -> None:
 
     import numpy as np
 
-    from mddpg_cli.experiments import score_range
+    from mddpg_cli.settings import score_range
     from mddpg_cli.stats import aggregate_iqm, normalized
 
     db = tmp_path / "runs.db"

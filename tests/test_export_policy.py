@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from mddpg_cli.cli import app
 from mddpg_cli.envs import make_env
-from mddpg_cli.replay import actor_from_policy
+from mddpg_cli.playback import actor_from_policy
 from mddpg_cli.store import Store
 from tests.conftest import TINY_CLI
 

@@ -17,8 +17,8 @@ from typer.testing import CliRunner
 
 from mddpg_cli import plots
 from mddpg_cli.cli import app
-from mddpg_cli.experiments import threshold
 from mddpg_cli.plots import DELTA_COLOUR, METHODS, THRESHOLD_COLOUR, smooth
+from mddpg_cli.settings import threshold
 from mddpg_cli.store import RunFilter, Store
 from tests.conftest import TINY_CLI
 

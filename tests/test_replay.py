@@ -126,7 +126,7 @@ def test_fast_and_full_quality_draw_the_same_scene_differently(
 
 
 def test_fast_quality_drops_reflections_and_keeps_the_picture() -> None:
-    from mddpg_cli.replay import VideoOptions, _make
+    from mddpg_cli.playback import VideoOptions, _make
 
     pictures = []
     for fast in (True, False):
@@ -208,7 +208,7 @@ def test_a_run_without_a_stored_policy_is_refused(tmp_path: Path) -> None:
 
 
 def test_still_steps_spread_over_the_episode_first_and_last_included() -> None:
-    from mddpg_cli.replay import still_steps
+    from mddpg_cli.playback import still_steps
 
     assert still_steps(1000, 6) == (0, 200, 400, 599, 799, 999)
     assert still_steps(3, 6) == (0, 1, 2)  # a short episode has fewer frames to show
@@ -236,7 +236,7 @@ def test_strip_is_one_image_of_frames_from_the_first_episode(
 
 
 def test_stills_are_the_rendered_frames_at_their_steps(grid_db: tuple[Path, str, Any]) -> None:
-    from mddpg_cli.replay import replay
+    from mddpg_cli.playback import replay
     from mddpg_cli.store import Store
 
     db, _, _ = grid_db
@@ -250,7 +250,7 @@ def test_stills_are_the_rendered_frames_at_their_steps(grid_db: tuple[Path, str,
 
 
 def test_watch_sees_the_simulator_after_every_step(grid_db: tuple[Path, str, Any]) -> None:
-    from mddpg_cli.replay import replay
+    from mddpg_cli.playback import replay
     from mddpg_cli.store import Store
 
     db, _, _ = grid_db

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from mddpg_cli.cli import app
 from mddpg_cli.config import PAPER_ENVS
-from mddpg_cli.experiments import FILES, SETTINGS_DIR, experiment_file
+from mddpg_cli.settings import FILES, SETTINGS_DIR, experiment_file
 from mddpg_cli.store import Store
 from tests.conftest import TINY_CLI
 

@@ -21,7 +21,7 @@ from mddpg_cli import sparse
 from mddpg_cli.cli import app
 from mddpg_cli.config import Algo, build_config, load_experiment
 from mddpg_cli.envs import EnvError, make_env, resolve_env_id
-from mddpg_cli.experiments import SETTINGS_DIR
+from mddpg_cli.settings import SETTINGS_DIR
 
 runner = CliRunner()
 

@@ -160,8 +160,7 @@ def compare(
     envs with a score range, the normalized IQM and P(multi > method) with stratified
     bootstrap intervals. An interval needs 3 seeds; below 5 it is marked rough.
     """
-    from mddpg_cli import compare as grid
-    from mddpg_cli import plots
+    from mddpg_cli import grid, plots
 
     if out is not None:
         plots.check_output(out)
@@ -256,7 +255,7 @@ def train_packs(
     """Train the packs of `group` with the live table on stderr (compare and study run);
     returns one line per failed pack. Ctrl-C marks the unfinished runs interrupted, and
     says how to continue (`again`: by default compare's --resume)."""
-    from mddpg_cli import compare as grid
+    from mddpg_cli import grid
 
     started = time.perf_counter()
     with Live(_progress_table(store, group, total, err), console=err, refresh_per_second=1) as live:
@@ -376,7 +375,7 @@ def _print_plan(packs: list[Any], store: Store | None, jobs: int | None) -> None
     for t in sorted(seconds, reverse=True):
         workers[workers.index(min(workers))] += t
     total = sum(len(p) for p in packs)
-    from mddpg_cli.compare import PACK_UP_TO_HIDDEN
+    from mddpg_cli.grid import PACK_UP_TO_HIDDEN
 
     hidden = {c.hidden for p in packs for c in map(_config, p)}
     wide = sorted(h for h in hidden if h > PACK_UP_TO_HIDDEN)
@@ -436,7 +435,7 @@ def _check_envs(env_ids: list[str], jobs: list[Any]) -> None:
 def _progress_table(store: Store, group: str, total: int, console: Console) -> Table:
     """The live table of the grid's runs, fitted to the terminal like the result tables:
     env ids are never cut; the rate, then the last eval, go first when it is narrow."""
-    from mddpg_cli import compare as grid
+    from mddpg_cli import grid
 
     runs = grid.group_runs(store, group)
     waiting = [f"{total - len(runs)} waiting"] if len(runs) < total else []

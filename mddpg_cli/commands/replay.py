@@ -20,10 +20,10 @@ from rich.progress import (
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.outputs import check_output_file
-from mddpg_cli.store import Policy, Run, Store
+from mddpg_cli.store import Policy, RunRow, Store
 
 if TYPE_CHECKING:
-    from mddpg_cli.replay import ReplayProgress, VideoOptions
+    from mddpg_cli.playback import ReplayProgress, VideoOptions
 
 STRIP_SUFFIXES = (".png", ".svg", ".pdf")
 STRIP_FRAMES = 6
@@ -100,7 +100,7 @@ def replay(
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Play a stored policy deterministically and print each return and their mean."""
-    from mddpg_cli import replay as playback  # torch and gymnasium load only here
+    from mddpg_cli import playback  # torch and gymnasium load only here
 
     if episodes < 1:
         raise MddpgError(f"--episodes must be at least 1, got {episodes}.")
@@ -179,7 +179,7 @@ def replay(
 
 def _write_strip(
     policy: Policy,
-    run: Run,
+    run: RunRow,
     path: Path,
     length: int,
     count: int,
@@ -190,7 +190,7 @@ def _write_strip(
     keeping `count` frames spread over it."""
     import matplotlib.pyplot as plt
 
-    from mddpg_cli import replay as playback
+    from mddpg_cli import playback
 
     result = playback.replay(
         policy,

@@ -13,7 +13,7 @@ from rich.table import Table
 from mddpg_cli.commands.formats import FormatOption, OutputFormat, number, print_records
 from mddpg_cli.commands.options import ALGO_METAVAR, ALGOS, DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.store import RUN_STATUSES, Run, RunFilter, Store
+from mddpg_cli.store import RUN_STATUSES, RunFilter, RunRow, Store
 from mddpg_cli.tables import Column, fitted_table
 
 # The fields of a run in JSON and CSV, named as in the database (and in `mddpg export`).
@@ -53,14 +53,14 @@ EVAL_FIELDS = [
 ]
 
 
-def run_record(r: Run) -> dict[str, Any]:
+def run_record(r: RunRow) -> dict[str, Any]:
     record = {f: getattr(r, f) for f in RUN_FIELDS if f != "run_id"}
     for when in ("started_at", "ended_at"):
         record[when] = None if record[when] is None else record[when].isoformat()
     return {"run_id": r.id, **record}
 
 
-def _steps(r: Run) -> str:
+def _steps(r: RunRow) -> str:
     return str(r.budget) if r.env_steps == r.budget else f"{r.env_steps}/{r.budget}"
 
 
@@ -133,7 +133,7 @@ def groups(
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """List the groups (of `mddpg compare`) with their runs, envs and methods."""
-    by_group: dict[str, list[Run]] = {}
+    by_group: dict[str, list[RunRow]] = {}
     for r in Store(db, create=False).runs():
         if r.group_name is not None:
             by_group.setdefault(r.group_name, []).append(r)

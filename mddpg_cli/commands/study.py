@@ -160,7 +160,7 @@ def run(
     """Run (or resume) the study's grid: every env x method x study seed, with the tuned
     settings, each env's runs a group of their own. Finished runs are kept, interrupted
     ones resumed, missing ones started."""
-    from mddpg_cli import compare as grid
+    from mddpg_cli import grid
     from mddpg_cli import study as studies
     from mddpg_cli.store import Store, database_url
 

@@ -230,7 +230,7 @@ def run_train(
     """
     from mddpg_cli import runner  # torch and gymnasium load only here
     from mddpg_cli.config import build_config
-    from mddpg_cli.experiments import train_settings
+    from mddpg_cli.settings import train_settings
     from mddpg_cli.store import Store
 
     sources = ""

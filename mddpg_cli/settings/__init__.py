@@ -18,7 +18,7 @@ from typing import Any
 from mddpg_cli.config import FIELDS, PAPER_ENVS, load_experiment
 from mddpg_cli.errors import MddpgError
 
-SETTINGS_DIR = Path(__file__).with_name("settings")
+SETTINGS_DIR = Path(__file__).parent
 
 FILES = {
     "Pendulum-v1": "pendulum.toml",

@@ -20,7 +20,7 @@ from typing import Any
 
 from mddpg_cli.config import Algo
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.experiments import resolve_settings
+from mddpg_cli.settings import resolve_settings
 from mddpg_cli.store import RunFilter, Store
 
 POLL_S = 1.0

@@ -1,5 +1,6 @@
 # The two commands of the README: `make run` (train on the default SQLite file) and
-# `make test` (lint, type check, the whole suite). Both set everything up first.
+# `make test` (lint, type check, the docs site built with --strict, the whole suite).
+# Both set everything up first. `make docs` serves the docs site (docs/, mkdocs.yml).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -8,7 +9,7 @@ STAMP := $(VENV)/.installed-stamp
 # server the tests start on a loopback port.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install system-deps run test lint check-learning check-halfcheetah check-bf16 sample paper paper-report paper-adapt tune bench bench-grid bench-install clean
+.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 sample paper paper-report paper-adapt tune bench bench-grid bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -25,7 +26,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray,docs]'
 	touch $(STAMP)
 
 run: install
@@ -36,8 +37,18 @@ lint: install
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy mddpg_cli
 
-test: lint
+test: lint docs-build
 	$(BIN)/pytest
+
+# The site goes to build/site (git-ignored); --strict makes a broken link, image or anchor
+# an error. NO_MKDOCS_2_WARNING silences the theme's banner about its end of life.
+DOCS_ENV := NO_MKDOCS_2_WARNING=1
+
+docs-build: install
+	$(DOCS_ENV) $(BIN)/mkdocs build --strict --site-dir build/site
+
+docs: install
+	$(DOCS_ENV) $(BIN)/mkdocs serve
 
 check-learning: install
 	$(BIN)/python experiments/check_learning.py
@@ -89,4 +100,4 @@ bench-install: install
 	$(BIN)/python -m pip install --quiet -e '.[dev,ray,bench]'
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache build/site

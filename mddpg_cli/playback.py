@@ -25,10 +25,10 @@ import torch
 
 from mddpg_cli.envs import make_env
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.models import Policy
 from mddpg_cli.networks import StackedMLP
 from mddpg_cli.outputs import check_output_file
 from mddpg_cli.records import POLICY_FORMAT
-from mddpg_cli.store import Policy
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FAST_SHADOW_SIZE = 1024  # pixels; MuJoCo's default 4096 costs 4x the time for a softer edge

@@ -21,9 +21,9 @@ import torch
 from torch import Tensor, nn
 
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.models import Policy
 from mddpg_cli.networks import LN_EPS
 from mddpg_cli.playback import actor_from_policy
-from mddpg_cli.store import Policy
 
 SUFFIXES = (".pt", ".onnx")
 ONNX_PACKAGES = "pip install 'mddpg[onnx]' (onnx and onnxscript)"

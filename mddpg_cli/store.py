@@ -1,15 +1,8 @@
-"""The run store: SQLAlchemy 2.0 models and the metrics sink that writes them.
+"""The run store: reads and writes of runs, episodes, evaluations and policies, and
+`RunSink`, the metrics sink a training run writes through; also which runs' processes died.
 
-SQLite by default (foreign keys on, WAL, a busy timeout, set by a connect
-listener on our engine); any SQLAlchemy URL works. Writes are batched: one short
-transaction per episode (its row and its per-agent rows), per evaluation and
-per stored policy; never one per environment step.
-
-The schema is versioned by Alembic (`mddpg_cli/migrations`): a new database is
-made by running every migration, an older one is refused until `mddpg db
-upgrade` has migrated it (after a backup copy of an SQLite file). Opening never
-creates a file unless asked (`create=True`: train, compare), and never writes to
-a file that is not an SQLite database: it is checked before SQLite touches it.
+Writes are batched: one short transaction per flush of queued episodes (their rows and
+per-agent rows), per evaluation and per stored policy; never one per environment step.
 """
 
 from __future__ import annotations
@@ -19,7 +12,6 @@ import json
 import os
 import platform
 import socket
-import sqlite3
 import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -28,168 +20,18 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from sqlalchemy import (
-    JSON,
-    BigInteger,
-    Boolean,
-    DateTime,
-    Float,
-    ForeignKey,
-    ForeignKeyConstraint,
-    Integer,
-    LargeBinary,
-    String,
-    create_engine,
-    delete,
-    event,
-    inspect,
-    make_url,
-    select,
-    text,
-)
-from sqlalchemy.engine import Connection, Engine
-from sqlalchemy.exc import ArgumentError, DatabaseError, OperationalError, SQLAlchemyError
-from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
-from sqlalchemy.pool import NullPool
+from sqlalchemy import delete, select
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session, sessionmaker
 
-from mddpg_cli import migrations
+from mddpg_cli import checkpoints
+from mddpg_cli.database import open_database
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.models import TABLES, AgentEpisode, Episode, Evaluation, Policy, RunRow
 from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
 
 if TYPE_CHECKING:
     import pandas as pd
-
-# The newest migration in mddpg_cli/migrations/versions (a test keeps the two equal).
-SCHEMA_REVISION = "2"
-SQLITE_HEADER = b"SQLite format 3\x00"
-RUN_STATUSES = ("running", "finished", "interrupted", "failed", "diverged", "pruned")
-
-
-class Base(DeclarativeBase):
-    pass
-
-
-class Meta(Base):
-    __tablename__ = "meta"
-    key: Mapped[str] = mapped_column(String(64), primary_key=True)
-    value: Mapped[str] = mapped_column(String(256))
-
-
-class RunRow(Base):
-    __tablename__ = "runs"
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    name: Mapped[str | None] = mapped_column(String(200))
-    group_name: Mapped[str | None] = mapped_column(String(200), index=True)
-    algo: Mapped[str] = mapped_column(String(32), index=True)
-    env_id: Mapped[str] = mapped_column(String(200), index=True)
-    seed: Mapped[int] = mapped_column(Integer)
-    agents: Mapped[int] = mapped_column(Integer)
-    status: Mapped[str] = mapped_column(String(16), index=True)
-    message: Mapped[str | None] = mapped_column(String(2000))
-    config: Mapped[dict[str, Any]] = mapped_column(JSON)
-    versions: Mapped[dict[str, str]] = mapped_column(JSON)
-    device: Mapped[str] = mapped_column(String(32))
-    host: Mapped[str] = mapped_column(String(200))
-    pid: Mapped[int] = mapped_column(Integer)
-    pid_start: Mapped[int | None] = mapped_column(BigInteger)  # to tell a reused pid apart
-    checkpoint_path: Mapped[str | None] = mapped_column(String(1000))
-    checkpoint_env_steps: Mapped[int | None] = mapped_column(Integer)
-    started_at: Mapped[datetime] = mapped_column(DateTime)
-    ended_at: Mapped[datetime | None] = mapped_column(DateTime)
-    budget: Mapped[int] = mapped_column(Integer)
-    env_steps: Mapped[int] = mapped_column(Integer, default=0)
-    agent_steps: Mapped[int] = mapped_column(Integer, default=0)
-    episodes: Mapped[int] = mapped_column(Integer, default=0)
-    wall_s: Mapped[float] = mapped_column(Float, default=0.0)
-    final_return: Mapped[float | None] = mapped_column(Float)
-    best_return: Mapped[float | None] = mapped_column(Float)
-    pack: Mapped[str | None] = mapped_column(String(64), default=None)  # runs trained together
-
-
-class Episode(Base):
-    __tablename__ = "episodes"
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
-    index: Mapped[int] = mapped_column("idx", Integer, primary_key=True)
-    env_steps: Mapped[int] = mapped_column(Integer)
-    agent_steps: Mapped[int] = mapped_column(Integer)
-    wall_s: Mapped[float] = mapped_column(Float)
-    selected_agent: Mapped[int] = mapped_column(Integer)
-    episode_return: Mapped[float] = mapped_column(Float)  # the selected agent's
-    length: Mapped[int] = mapped_column(Integer)
-    sigma: Mapped[float | None] = mapped_column(Float)
-    distance: Mapped[float | None] = mapped_column(Float)
-    critic_loss: Mapped[float | None] = mapped_column(Float)
-    actor_loss: Mapped[float | None] = mapped_column(Float)
-    # True: ran to its end; False: the budget cut it off; None: not recorded (revision 1).
-    complete: Mapped[bool | None] = mapped_column(Boolean, default=None)
-
-
-class AgentEpisode(Base):
-    __tablename__ = "agent_episodes"
-    __table_args__ = (
-        ForeignKeyConstraint(
-            ["run_id", "episode"], ["episodes.run_id", "episodes.idx"], ondelete="CASCADE"
-        ),
-    )
-    run_id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    episode: Mapped[int] = mapped_column(Integer, primary_key=True)
-    agent: Mapped[int] = mapped_column(Integer, primary_key=True)
-    episode_return: Mapped[float] = mapped_column(Float)
-    length: Mapped[int] = mapped_column(Integer)
-
-
-class Evaluation(Base):
-    __tablename__ = "evaluations"
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
-    index: Mapped[int] = mapped_column("idx", Integer, primary_key=True)
-    env_steps: Mapped[int] = mapped_column(Integer)
-    agent_steps: Mapped[int] = mapped_column(Integer)
-    wall_s: Mapped[float] = mapped_column(Float)
-    mean_return: Mapped[float] = mapped_column(Float)
-    std_return: Mapped[float] = mapped_column(Float)
-    min_return: Mapped[float] = mapped_column(Float)
-    max_return: Mapped[float] = mapped_column(Float)
-    episodes: Mapped[int] = mapped_column(Integer)
-
-
-class Policy(Base):
-    """An unperturbed actor, stored as raw float32 with its layout (no pickle)."""
-
-    __tablename__ = "policies"
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
-    kind: Mapped[str] = mapped_column(String(16), primary_key=True)  # final | best
-    env_steps: Mapped[int] = mapped_column(Integer)
-    eval_return: Mapped[float | None] = mapped_column(Float)
-    layout: Mapped[dict[str, Any]] = mapped_column(JSON)
-    params: Mapped[bytes] = mapped_column(LargeBinary)
-
-    def array(self) -> np.ndarray:
-        return np.frombuffer(self.params, dtype=np.float32).copy()
-
-
-def database_url(target: str) -> str:
-    """A path becomes an SQLite URL; anything with `://` is taken as a SQLAlchemy URL."""
-    if "://" in target:
-        return target
-    if not target.strip():
-        raise MddpgError("--db is empty; give a file path such as runs.db or a SQLAlchemy URL.")
-    path = Path(target).expanduser()
-    if path.is_dir():
-        raise MddpgError(f"--db {target} is a directory; give a file path such as {path}/runs.db.")
-    if not path.parent.exists():
-        raise MddpgError(
-            f"the directory of --db {target} does not exist; create {path.parent} first."
-        )
-    return f"sqlite:///{path.resolve()}"
-
-
-def _on_sqlite_connect(dbapi_connection: Any, _record: Any) -> None:
-    cursor = dbapi_connection.cursor()
-    cursor.execute("PRAGMA foreign_keys=ON")
-    cursor.execute("PRAGMA busy_timeout=30000")
-    cursor.execute("PRAGMA journal_mode=WAL")
-    cursor.execute("PRAGMA synchronous=NORMAL")
-    cursor.close()
 
 
 def package_versions() -> dict[str, str]:
@@ -246,197 +88,6 @@ class RunFilter:
     limit: int | None = None
 
 
-def sqlite_file(url: str) -> Path | None:
-    """The file behind an SQLite URL (also `sqlite:///file:PATH?uri=true`); None for a
-    server or an in-memory database."""
-    parsed = make_url(url)
-    if parsed.get_backend_name() != "sqlite" or not parsed.database:
-        return None
-    name = parsed.database
-    if name.startswith("file:"):  # an SQLite URI filename
-        name = name.removeprefix("file:").split("?")[0]
-        name = name.removeprefix("//localhost").removeprefix("//")  # file:///abs -> /abs
-        if parsed.query.get("mode") == "memory":
-            return None
-    return None if name == ":memory:" else Path(name).expanduser()
-
-
-def _check_sqlite_file(path: Path, target: str, *, create: bool) -> None:
-    """Refuse, before SQLite can create or touch it, a missing file (unless `create`) and
-    a file that is not an SQLite database (SQLite would turn it into one, or fail later)."""
-    if not path.exists():
-        if create:
-            return
-        raise MddpgError(
-            f"no database at --db {target} (no such file); check the path with "
-            f"`ls {path.parent}`; only `mddpg train` and `mddpg compare` create one."
-        )
-    if path.is_dir():
-        raise MddpgError(f"--db {target} is a directory; give a file path such as {path}/runs.db.")
-    with open(path, "rb") as f:
-        header = f.read(len(SQLITE_HEADER))
-    if header and header != SQLITE_HEADER:  # an empty file is an empty SQLite database
-        raise MddpgError(
-            f"cannot open --db {target}: it is not an SQLite database and was left as it "
-            "was; point --db at an mddpg database or a new file."
-        )
-
-
-def _sqlite_transactional(dbapi_connection: Any, _record: Any) -> None:
-    # pysqlite runs DDL outside transactions; let SQLAlchemy's BEGIN cover migrations too.
-    dbapi_connection.isolation_level = None
-
-
-def _plain_engine(url: str, target: str) -> Engine:
-    """An engine without our pragmas and without a pool, to read the schema revision (the
-    WAL pragma would rewrite a refused file's header) and to run migrations (a migration
-    that rebuilds a table must not cascade deletes through foreign keys)."""
-    try:
-        engine = create_engine(url, poolclass=NullPool)
-    except (ArgumentError, SQLAlchemyError, ImportError) as exc:
-        raise MddpgError(
-            f"cannot use --db {target}: {exc}; give a path or a valid SQLAlchemy URL."
-        ) from None
-    if engine.dialect.name == "sqlite":
-        event.listen(engine, "connect", _sqlite_transactional)
-        event.listen(engine, "begin", lambda con: con.exec_driver_sql("BEGIN"))
-    return engine
-
-
-@dataclass(frozen=True)
-class Schema:
-    """Which schema revision a database has; None for a database without tables."""
-
-    revision: str | None
-    stamped: bool  # False: written by the first release (no alembic_version table yet)
-
-
-def _read_schema(con: Connection, target: str) -> Schema:
-    tables = set(inspect(con).get_table_names())
-    if not tables:
-        return Schema(None, stamped=False)
-    if "alembic_version" in tables:
-        versions = list(con.execute(text("SELECT version_num FROM alembic_version")).scalars())
-        if len(versions) == 1:
-            return Schema(str(versions[0]), stamped=True)
-        raise MddpgError(
-            f"--db {target} records {len(versions)} schema revisions instead of one; "
-            "its alembic_version table is damaged."
-        )
-    if {"meta", "runs"} <= tables:
-        version = con.execute(text("SELECT value FROM meta WHERE key = 'schema_version'")).scalar()
-        if version == "1":
-            return Schema("1", stamped=False)
-        raise MddpgError(
-            f"{target} has schema version {version}, which no mddpg release wrote; "
-            "use a new --db file."
-        )
-    raise MddpgError(
-        f"--db {target} is a database of something else (tables: "
-        f"{', '.join(sorted(tables)[:5])}); point --db at an mddpg database or a new file."
-    )
-
-
-def _refuse_revision(schema: Schema, target: str) -> None:
-    """An open database must be at head: older ones are upgraded on request only."""
-    if schema.revision is not None and not migrations.known(schema.revision):
-        raise MddpgError(
-            f"--db {target} has schema revision {schema.revision}, newer than this mddpg "
-            f"knows (up to {SCHEMA_REVISION}); install a newer mddpg to read it."
-        )
-    raise MddpgError(
-        f"--db {target} has schema revision {schema.revision} and this mddpg needs "
-        f"{SCHEMA_REVISION}; run `mddpg db upgrade --db {target}` (it keeps a backup)."
-    )
-
-
-def _cannot_open(target: str, exc: BaseException) -> MddpgError:
-    if isinstance(exc, OperationalError):
-        return MddpgError(f"cannot open --db {target} ({_short(exc)}).")
-    return MddpgError(
-        f"cannot open --db {target} as a run database ({_short(exc)}); "
-        "point --db at an mddpg database or a new file."
-    )
-
-
-def _checked_engine(target: str, *, create: bool) -> tuple[str, Engine, Path | None]:
-    """The URL, a plain engine and the SQLite file (if any) of `target`, checked."""
-    url = database_url(target)
-    try:
-        file = sqlite_file(url)
-    except ArgumentError as exc:
-        raise MddpgError(
-            f"cannot use --db {target}: {exc}; give a path or a valid SQLAlchemy URL."
-        ) from None
-    if file is not None:
-        _check_sqlite_file(file, target, create=create)
-    return url, _plain_engine(url, target), file
-
-
-def schema_of(target: str) -> Schema:
-    """The schema revision of an existing database, read without writing anything."""
-    _, engine, _ = _checked_engine(target, create=False)
-    try:
-        with engine.connect() as con:
-            return _read_schema(con, target)
-    except (DatabaseError, sqlite3.DatabaseError) as exc:
-        raise _cannot_open(target, exc) from None
-    finally:
-        engine.dispose()
-
-
-@dataclass(frozen=True)
-class Upgrade:
-    before: str
-    after: str
-    backup: Path | None  # the copy of an SQLite file made first
-
-
-def upgrade_database(target: str) -> Upgrade:
-    """Migrate an existing database to this mddpg's revision, in one transaction; an
-    SQLite file is copied beside itself first."""
-    _, engine, file = _checked_engine(target, create=False)
-    try:
-        with engine.connect() as con:
-            schema = _read_schema(con, target)
-        if schema.revision is None:
-            raise MddpgError(
-                f"--db {target} has no mddpg tables, so nothing to upgrade; check the path."
-            )
-        if schema.revision == SCHEMA_REVISION:
-            return Upgrade(schema.revision, schema.revision, None)
-        if not migrations.known(schema.revision):
-            _refuse_revision(schema, target)
-        backup = _backup(file, schema.revision) if file is not None else None
-        try:
-            with engine.begin() as con:
-                migrations.upgrade(con, stamp=None if schema.stamped else schema.revision)
-        except (SQLAlchemyError, sqlite3.Error) as exc:
-            kept = f"; a copy from before is {backup}" if backup is not None else ""
-            raise MddpgError(
-                f"upgrading --db {target} failed ({_short(exc)}); it was left at revision "
-                f"{schema.revision}{kept}."
-            ) from None
-    except (DatabaseError, sqlite3.DatabaseError) as exc:
-        raise _cannot_open(target, exc) from None
-    finally:
-        engine.dispose()
-    return Upgrade(schema.revision, SCHEMA_REVISION, backup)
-
-
-def _backup(file: Path, revision: str) -> Path:
-    """A consistent copy (SQLite's backup API, which also takes what is still in the WAL)."""
-    copy = file.with_name(f"{file.name}.rev{revision}-{time.strftime('%Y%m%d-%H%M%S')}.bak")
-    source = sqlite3.connect(file)
-    try:
-        destination = sqlite3.connect(copy)
-        with contextlib.closing(destination):
-            source.backup(destination)
-    finally:
-        source.close()
-    return copy
-
-
 class Store:
     """Opens a run database at this mddpg's schema revision.
 
@@ -446,42 +97,12 @@ class Store:
 
     def __init__(self, target: str, *, create: bool = True) -> None:
         self.target = target
-        self.url, plain, _ = _checked_engine(target, create=create)
-        try:
-            self._prepare(plain, create)
-        finally:
-            plain.dispose()
-        try:
-            self.engine: Engine = create_engine(self.url)
-        except (ArgumentError, SQLAlchemyError, ImportError) as exc:
-            raise MddpgError(
-                f"cannot use --db {target}: {exc}; give a path or a valid SQLAlchemy URL."
-            ) from None
-        if self.engine.dialect.name == "sqlite":
-            event.listen(self.engine, "connect", _on_sqlite_connect)
+        self.url, self.engine = open_database(target, create=create)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._episodes: list[tuple[int, EpisodeRecord]] = []  # queued by the run sinks
         self._flushed = time.monotonic()
         with contextlib.suppress(OperationalError):  # a read-only file can still be read
             self.mark_gone_runs()
-
-    def _prepare(self, plain: Engine, create: bool) -> None:
-        """Check the revision; a database without tables gets every migration, if asked."""
-        try:
-            with plain.connect() as con:
-                schema = _read_schema(con, self.target)
-            if schema.revision is None and create:
-                with plain.begin() as con:
-                    migrations.upgrade(con)
-            elif schema.revision is None:
-                raise MddpgError(
-                    f"--db {self.target} is an empty database without runs; check the path, "
-                    "or train into it first."
-                )
-            elif schema.revision != SCHEMA_REVISION:
-                _refuse_revision(schema, self.target)
-        except (DatabaseError, sqlite3.DatabaseError) as exc:  # OperationalError included
-            raise _cannot_open(self.target, exc) from None
 
     def session(self) -> Session:
         return self.sessions()
@@ -598,26 +219,9 @@ class Store:
                 run.ended_at = _now()
             return [run.id for run in stale]
 
-    def checkpoint_dir(self, run_id: int) -> Path:
-        """`<db file>.checkpoints/run-N` beside an SQLite file; `./mddpg-checkpoints/...` else."""
-        if self.engine.dialect.name == "sqlite" and self.engine.url.database:
-            db_file = Path(self.engine.url.database)
-            return db_file.with_name(db_file.name + ".checkpoints") / f"run-{run_id}"
-        name = self.engine.url.database or "db"
-        return Path("mddpg-checkpoints").resolve() / f"{name}-run-{run_id}"
-
     def save_checkpoint(self, run_id: int, state: dict[str, Any]) -> Path:
-        """Write atomically (temp file, then rename) and record the path in the run."""
-        import torch
-
-        folder = self.checkpoint_dir(run_id)
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / "checkpoint.pt"
-        temp = folder / "checkpoint.pt.tmp"
-        torch.save(state, temp)
-        with open(temp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(temp, path)
+        """Write the run's checkpoint file and record its path in the run."""
+        path = checkpoints.write(checkpoints.run_dir(self.engine, run_id), state)
         with self.sessions.begin() as session:
             run = session.get_one(RunRow, run_id)
             run.checkpoint_path = str(path)
@@ -625,30 +229,13 @@ class Store:
         return path
 
     def load_checkpoint(self, run: RunRow) -> dict[str, Any] | None:
-        import torch
-
+        """The state of the run's last checkpoint; None if it has none."""
         if run.checkpoint_path is None:
             return None
-        path = Path(run.checkpoint_path)
-        if not path.exists():
-            raise MddpgError(
-                f"run {run.id}'s checkpoint {path} is missing; it cannot be "
-                "resumed (start a new run)."
-            )
-        try:
-            state: dict[str, Any] = torch.load(path, weights_only=True)
-        except Exception as exc:
-            raise MddpgError(
-                f"run {run.id}'s checkpoint {path} cannot be read ({exc}); start a new run."
-            ) from None
-        return state
+        return checkpoints.read(run.id, Path(run.checkpoint_path))
 
     def remove_checkpoint(self, run_id: int) -> None:
-        folder = self.checkpoint_dir(run_id)
-        for name in ("checkpoint.pt", "checkpoint.pt.tmp"):
-            (folder / name).unlink(missing_ok=True)
-        with contextlib.suppress(OSError):
-            folder.rmdir()
+        checkpoints.remove(checkpoints.run_dir(self.engine, run_id))
         with self.sessions.begin() as session:
             session.get_one(RunRow, run_id).checkpoint_path = None
 
@@ -729,16 +316,6 @@ class Store:
                 )
             )
 
-    def agent_episodes(self, run_id: int) -> list[AgentEpisode]:
-        with self.session() as session:
-            return list(
-                session.scalars(
-                    select(AgentEpisode)
-                    .where(AgentEpisode.run_id == run_id)
-                    .order_by(AgentEpisode.episode, AgentEpisode.agent)
-                )
-            )
-
     def evaluations(self, run_id: int) -> list[Evaluation]:
         with self.session() as session:
             return list(
@@ -759,14 +336,6 @@ class Store:
         return row
 
 
-TABLES: dict[str, type[Base]] = {
-    "runs": RunRow,
-    "episodes": Episode,
-    "agents": AgentEpisode,
-    "evals": Evaluation,
-}
-
-
 def read_frame(store: Store, table: str, run_ids: list[int]) -> pd.DataFrame:
     """One table's rows of `run_ids` as a DataFrame (column names as in the database)."""
     import pandas as pd  # only the readers need it
@@ -781,11 +350,6 @@ def read_frame(store: Store, table: str, run_ids: list[int]) -> pd.DataFrame:
             frame[column] = frame[column].map(lambda v: json.dumps(v, sort_keys=True))
         frame = frame.rename(columns={"id": "run_id"})
     return frame
-
-
-def _short(exc: BaseException) -> str:
-    text = str(getattr(exc, "orig", exc) or exc)
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 EPISODE_FLUSH_S = 1.0  # episode rows wait at most this long before they are written

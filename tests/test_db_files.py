@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mddpg_cli.cli import app
-from mddpg_cli.store import sqlite_file
+from mddpg_cli.database import sqlite_file
 from tests.conftest import TINY_CLI
 
 runner = CliRunner()

@@ -18,7 +18,9 @@ from typer.testing import CliRunner
 
 from mddpg_cli import migrations
 from mddpg_cli.cli import app
-from mddpg_cli.store import SCHEMA_REVISION, Base, Store, database_url
+from mddpg_cli.database import SCHEMA_REVISION, database_url
+from mddpg_cli.models import Base
+from mddpg_cli.store import Store, read_frame
 from tests.conftest import TINY_CLI
 
 runner = CliRunner()
@@ -58,7 +60,7 @@ def _sqlite_rows(db: Path) -> dict[str, list[dict[str, Any]]]:
 
 
 def _store_rows(store: Store, columns: dict[str, list[str]]) -> dict[str, list[dict[str, Any]]]:
-    """The same rows as mddpg reads them back (runs, episodes, evaluations, policies)."""
+    """The same rows as mddpg reads them back (the models; agent episodes as a frame)."""
 
     def values(obj: Any, table: str) -> dict[str, Any]:
         mapper = sa.inspect(type(obj))
@@ -75,9 +77,8 @@ def _store_rows(store: Store, columns: dict[str, list[str]]) -> dict[str, list[d
     }
     for run in runs:
         tables["episodes"] += [values(e, "episodes") for e in store.episodes(run.id)]
-        tables["agent_episodes"] += [
-            values(a, "agent_episodes") for a in store.agent_episodes(run.id)
-        ]
+        agents = read_frame(store, "agents", [run.id]).sort_values(["episode", "agent"])
+        tables["agent_episodes"] += agents[columns["agent_episodes"]].to_dict("records")
         tables["evaluations"] += [values(e, "evaluations") for e in store.evaluations(run.id)]
         for kind in ("best", "final"):
             tables["policies"].append(values(store.policy(run.id, kind), "policies"))
@@ -85,7 +86,7 @@ def _store_rows(store: Store, columns: dict[str, list[str]]) -> dict[str, list[d
 
 
 def test_the_shipped_sample_database_is_at_the_current_revision() -> None:
-    from mddpg_cli.store import schema_of
+    from mddpg_cli.database import schema_of
 
     sample = Path(__file__).parent.parent / "runs.db.sample"
     assert schema_of(str(sample)).revision == SCHEMA_REVISION

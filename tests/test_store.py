@@ -9,9 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mddpg_cli.database import SCHEMA_REVISION, database_url
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.models import Base
 from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
-from mddpg_cli.store import SCHEMA_REVISION, Base, RunFilter, Store, database_url
+from mddpg_cli.store import RunFilter, Store, read_frame
 from tests.conftest import tiny_config
 
 
@@ -53,8 +55,9 @@ def test_episode_rows_and_run_totals_are_written_together(db_url: str) -> None:
     store.flush_episodes()
     episodes = store.episodes(run_id)
     assert [(e.selected_agent, e.episode_return) for e in episodes] == [(1, -100.0), (0, -50.0)]
-    agents = store.agent_episodes(run_id)
-    assert [(a.episode, a.agent, a.episode_return) for a in agents][:3] == [
+    agents = read_frame(store, "agents", [run_id]).sort_values(["episode", "agent"])
+    rows = agents[["episode", "agent", "episode_return"]].itertuples(index=False, name=None)
+    assert list(rows)[:3] == [
         (0, 0, -300.0),
         (0, 1, -100.0),
         (0, 2, -200.0),

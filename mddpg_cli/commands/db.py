@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption
-from mddpg_cli.store import SCHEMA_REVISION, schema_of, upgrade_database
+from mddpg_cli.database import SCHEMA_REVISION, schema_of, upgrade_database
 
 HELP = (
     "The run database's schema: which revision it has, and upgrading one written by an "

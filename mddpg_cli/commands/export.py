@@ -22,8 +22,9 @@ from mddpg_cli.commands.options import (
 )
 from mddpg_cli.commands.select import select_runs
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.models import TABLES
 from mddpg_cli.outputs import check_output_file
-from mddpg_cli.store import TABLES, Store, read_frame
+from mddpg_cli.store import Store, read_frame
 
 TableName = StrEnum("TableName", {k: k for k in TABLES})  # type: ignore[misc]
 RUN_COLUMNS = ["run_id", "env_id", "algo", "seed", "group_name", "name"]

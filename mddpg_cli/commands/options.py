@@ -11,7 +11,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from mddpg_cli.axes import X_AXES
+from mddpg_cli.axes import CLOCKS
 from mddpg_cli.config import Algo
 
 DEFAULT_DB = "runs.db"
@@ -32,7 +32,7 @@ DbOption = Annotated[
 def beside_db(db: str, name: str) -> Path:
     """Where a file a command writes by default goes: beside the database file (in the
     working directory for a server URL), not wherever the command happens to run."""
-    from mddpg_cli.store import database_url, sqlite_file
+    from mddpg_cli.database import database_url, sqlite_file
 
     file = sqlite_file(database_url(db))
     return (file.parent if file is not None else Path(".")) / name
@@ -68,4 +68,4 @@ AlgoOption = Annotated[
 ]
 
 
-XAxis = StrEnum("XAxis", {k: k for k in X_AXES})  # type: ignore[misc]
+XAxis = StrEnum("XAxis", {k: k for k in CLOCKS})  # type: ignore[misc]

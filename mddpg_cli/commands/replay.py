@@ -19,8 +19,9 @@ from rich.progress import (
 
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.models import Policy, RunRow
 from mddpg_cli.outputs import check_output_file
-from mddpg_cli.store import Policy, RunRow, Store
+from mddpg_cli.store import Store
 
 if TYPE_CHECKING:
     from mddpg_cli.playback import ReplayProgress, VideoOptions

@@ -13,7 +13,8 @@ from rich.table import Table
 from mddpg_cli.commands.formats import FormatOption, OutputFormat, number, print_records
 from mddpg_cli.commands.options import ALGO_METAVAR, ALGOS, DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.store import RUN_STATUSES, RunFilter, RunRow, Store
+from mddpg_cli.models import RUN_STATUSES, RunRow
+from mddpg_cli.store import RunFilter, Store
 from mddpg_cli.tables import Column, fitted_table
 
 # The fields of a run in JSON and CSV, named as in the database (and in `mddpg export`).

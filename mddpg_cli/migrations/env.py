@@ -5,7 +5,7 @@ from __future__ import annotations
 from alembic import context
 
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.store import Base
+from mddpg_cli.models import Base
 
 connection = context.config.attributes.get("connection")
 if connection is None:

@@ -1,0 +1,290 @@
+"""The run database file and schema: URLs, checks of an SQLite file before SQLite touches
+it, engines, the schema revision (refused unless current) and `mddpg db upgrade`.
+
+SQLite by default (foreign keys on, WAL, a busy timeout, set by a connect listener on the
+store's engine); any SQLAlchemy URL works. The schema is versioned by Alembic
+(`mddpg_cli/migrations`): a new database is made by running every migration, an older one
+is refused until `mddpg db upgrade` has migrated it (after a backup copy of an SQLite file).
+Opening never creates a file unless asked (`create=True`: train, compare), and never writes
+to a file that is not an SQLite database: it is checked before SQLite touches it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sqlite3
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import create_engine, event, inspect, make_url, text
+from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.exc import ArgumentError, DatabaseError, OperationalError, SQLAlchemyError
+from sqlalchemy.pool import NullPool
+
+from mddpg_cli import migrations
+from mddpg_cli.errors import MddpgError
+
+# The newest migration in mddpg_cli/migrations/versions (a test keeps the two equal).
+SCHEMA_REVISION = "2"
+SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def database_url(target: str) -> str:
+    """A path becomes an SQLite URL; anything with `://` is taken as a SQLAlchemy URL."""
+    if "://" in target:
+        return target
+    if not target.strip():
+        raise MddpgError("--db is empty; give a file path such as runs.db or a SQLAlchemy URL.")
+    path = Path(target).expanduser()
+    if path.is_dir():
+        raise MddpgError(f"--db {target} is a directory; give a file path such as {path}/runs.db.")
+    if not path.parent.exists():
+        raise MddpgError(
+            f"the directory of --db {target} does not exist; create {path.parent} first."
+        )
+    return f"sqlite:///{path.resolve()}"
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The file behind an SQLite URL (also `sqlite:///file:PATH?uri=true`); None for a
+    server or an in-memory database."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite" or not parsed.database:
+        return None
+    name = parsed.database
+    if name.startswith("file:"):  # an SQLite URI filename
+        name = name.removeprefix("file:").split("?")[0]
+        name = name.removeprefix("//localhost").removeprefix("//")  # file:///abs -> /abs
+        if parsed.query.get("mode") == "memory":
+            return None
+    return None if name == ":memory:" else Path(name).expanduser()
+
+
+def open_database(target: str, *, create: bool) -> tuple[str, Engine]:
+    """The URL of `target` and an engine on it (SQLite: with our pragmas), its file and
+    schema revision checked first; `create=True` makes a new database where none is,
+    `create=False` refuses a missing file or an empty database."""
+    url, plain, _ = _checked_engine(target, create=create)
+    try:
+        _prepare(plain, target, create)
+    finally:
+        plain.dispose()
+    engine = _engine(url, target)
+    if engine.dialect.name == "sqlite":
+        event.listen(engine, "connect", _on_sqlite_connect)
+    return url, engine
+
+
+def _engine(url: str, target: str, **options: Any) -> Engine:
+    try:
+        return create_engine(url, **options)
+    except (ArgumentError, SQLAlchemyError, ImportError) as exc:
+        raise MddpgError(
+            f"cannot use --db {target}: {exc}; give a path or a valid SQLAlchemy URL."
+        ) from None
+
+
+def _on_sqlite_connect(dbapi_connection: Any, _record: Any) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA foreign_keys=ON")
+    cursor.execute("PRAGMA busy_timeout=30000")
+    cursor.execute("PRAGMA journal_mode=WAL")
+    cursor.execute("PRAGMA synchronous=NORMAL")
+    cursor.close()
+
+
+def _prepare(plain: Engine, target: str, create: bool) -> None:
+    """Check the revision; a database without tables gets every migration, if asked."""
+    try:
+        with plain.connect() as con:
+            schema = _read_schema(con, target)
+        if schema.revision is None and create:
+            with plain.begin() as con:
+                migrations.upgrade(con)
+        elif schema.revision is None:
+            raise MddpgError(
+                f"--db {target} is an empty database without runs; check the path, "
+                "or train into it first."
+            )
+        elif schema.revision != SCHEMA_REVISION:
+            _refuse_revision(schema, target)
+    except (DatabaseError, sqlite3.DatabaseError) as exc:  # OperationalError included
+        raise _cannot_open(target, exc) from None
+
+
+def _checked_engine(target: str, *, create: bool) -> tuple[str, Engine, Path | None]:
+    """The URL, a plain engine and the SQLite file (if any) of `target`, checked."""
+    url = database_url(target)
+    try:
+        file = sqlite_file(url)
+    except ArgumentError as exc:
+        raise MddpgError(
+            f"cannot use --db {target}: {exc}; give a path or a valid SQLAlchemy URL."
+        ) from None
+    if file is not None:
+        _check_sqlite_file(file, target, create=create)
+    return url, _plain_engine(url, target), file
+
+
+def _check_sqlite_file(path: Path, target: str, *, create: bool) -> None:
+    """Refuse, before SQLite can create or touch it, a missing file (unless `create`) and
+    a file that is not an SQLite database (SQLite would turn it into one, or fail later)."""
+    if not path.exists():
+        if create:
+            return
+        raise MddpgError(
+            f"no database at --db {target} (no such file); check the path with "
+            f"`ls {path.parent}`; only `mddpg train` and `mddpg compare` create one."
+        )
+    if path.is_dir():
+        raise MddpgError(f"--db {target} is a directory; give a file path such as {path}/runs.db.")
+    with open(path, "rb") as f:
+        header = f.read(len(SQLITE_HEADER))
+    if header and header != SQLITE_HEADER:  # an empty file is an empty SQLite database
+        raise MddpgError(
+            f"cannot open --db {target}: it is not an SQLite database and was left as it "
+            "was; point --db at an mddpg database or a new file."
+        )
+
+
+def _plain_engine(url: str, target: str) -> Engine:
+    """An engine without our pragmas and without a pool, to read the schema revision (the
+    WAL pragma would rewrite a refused file's header) and to run migrations (a migration
+    that rebuilds a table must not cascade deletes through foreign keys)."""
+    engine = _engine(url, target, poolclass=NullPool)
+    if engine.dialect.name == "sqlite":
+        event.listen(engine, "connect", _sqlite_transactional)
+        event.listen(engine, "begin", lambda con: con.exec_driver_sql("BEGIN"))
+    return engine
+
+
+def _sqlite_transactional(dbapi_connection: Any, _record: Any) -> None:
+    # pysqlite runs DDL outside transactions; let SQLAlchemy's BEGIN cover migrations too.
+    dbapi_connection.isolation_level = None
+
+
+@dataclass(frozen=True)
+class Schema:
+    """Which schema revision a database has; None for a database without tables."""
+
+    revision: str | None
+    stamped: bool  # False: written by the first release (no alembic_version table yet)
+
+
+def schema_of(target: str) -> Schema:
+    """The schema revision of an existing database, read without writing anything."""
+    _, engine, _ = _checked_engine(target, create=False)
+    try:
+        with engine.connect() as con:
+            return _read_schema(con, target)
+    except (DatabaseError, sqlite3.DatabaseError) as exc:
+        raise _cannot_open(target, exc) from None
+    finally:
+        engine.dispose()
+
+
+def _read_schema(con: Connection, target: str) -> Schema:
+    tables = set(inspect(con).get_table_names())
+    if not tables:
+        return Schema(None, stamped=False)
+    if "alembic_version" in tables:
+        versions = list(con.execute(text("SELECT version_num FROM alembic_version")).scalars())
+        if len(versions) == 1:
+            return Schema(str(versions[0]), stamped=True)
+        raise MddpgError(
+            f"--db {target} records {len(versions)} schema revisions instead of one; "
+            "its alembic_version table is damaged."
+        )
+    if {"meta", "runs"} <= tables:
+        version = con.execute(text("SELECT value FROM meta WHERE key = 'schema_version'")).scalar()
+        if version == "1":
+            return Schema("1", stamped=False)
+        raise MddpgError(
+            f"{target} has schema version {version}, which no mddpg release wrote; "
+            "use a new --db file."
+        )
+    raise MddpgError(
+        f"--db {target} is a database of something else (tables: "
+        f"{', '.join(sorted(tables)[:5])}); point --db at an mddpg database or a new file."
+    )
+
+
+def _refuse_revision(schema: Schema, target: str) -> None:
+    """An open database must be at head: older ones are upgraded on request only."""
+    if schema.revision is not None and not migrations.known(schema.revision):
+        raise MddpgError(
+            f"--db {target} has schema revision {schema.revision}, newer than this mddpg "
+            f"knows (up to {SCHEMA_REVISION}); install a newer mddpg to read it."
+        )
+    raise MddpgError(
+        f"--db {target} has schema revision {schema.revision} and this mddpg needs "
+        f"{SCHEMA_REVISION}; run `mddpg db upgrade --db {target}` (it keeps a backup)."
+    )
+
+
+def _cannot_open(target: str, exc: BaseException) -> MddpgError:
+    if isinstance(exc, OperationalError):
+        return MddpgError(f"cannot open --db {target} ({_short(exc)}).")
+    return MddpgError(
+        f"cannot open --db {target} as a run database ({_short(exc)}); "
+        "point --db at an mddpg database or a new file."
+    )
+
+
+@dataclass(frozen=True)
+class Upgrade:
+    before: str
+    after: str
+    backup: Path | None  # the copy of an SQLite file made first
+
+
+def upgrade_database(target: str) -> Upgrade:
+    """Migrate an existing database to this mddpg's revision, in one transaction; an
+    SQLite file is copied beside itself first."""
+    _, engine, file = _checked_engine(target, create=False)
+    try:
+        with engine.connect() as con:
+            schema = _read_schema(con, target)
+        if schema.revision is None:
+            raise MddpgError(
+                f"--db {target} has no mddpg tables, so nothing to upgrade; check the path."
+            )
+        if schema.revision == SCHEMA_REVISION:
+            return Upgrade(schema.revision, schema.revision, None)
+        if not migrations.known(schema.revision):
+            _refuse_revision(schema, target)
+        backup = _backup(file, schema.revision) if file is not None else None
+        try:
+            with engine.begin() as con:
+                migrations.upgrade(con, stamp=None if schema.stamped else schema.revision)
+        except (SQLAlchemyError, sqlite3.Error) as exc:
+            kept = f"; a copy from before is {backup}" if backup is not None else ""
+            raise MddpgError(
+                f"upgrading --db {target} failed ({_short(exc)}); it was left at revision "
+                f"{schema.revision}{kept}."
+            ) from None
+    except (DatabaseError, sqlite3.DatabaseError) as exc:
+        raise _cannot_open(target, exc) from None
+    finally:
+        engine.dispose()
+    return Upgrade(schema.revision, SCHEMA_REVISION, backup)
+
+
+def _backup(file: Path, revision: str) -> Path:
+    """A consistent copy (SQLite's backup API, which also takes what is still in the WAL)."""
+    copy = file.with_name(f"{file.name}.rev{revision}-{time.strftime('%Y%m%d-%H%M%S')}.bak")
+    source = sqlite3.connect(file)
+    try:
+        destination = sqlite3.connect(copy)
+        with contextlib.closing(destination):
+            source.backup(destination)
+    finally:
+        source.close()
+    return copy
+
+
+def _short(exc: BaseException) -> str:
+    text = str(getattr(exc, "orig", exc) or exc)
+    return text.splitlines()[0] if text else type(exc).__name__

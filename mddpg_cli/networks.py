@@ -149,13 +149,9 @@ class StackedMLP:
         for s in self.slots:
             s.view(params, members)[first : first + count].copy_(s.view(values, count))
 
-    def rows(self, params: Tensor) -> Tensor:
-        """`[E, P]`: member e's parameters in order (its one-member layout) in row e."""
-        members = self.members(params)
-        return torch.cat([s.view(params, members).reshape(members, -1) for s in self.slots], dim=1)
-
     def from_rows(self, rows: Tensor) -> Tensor:
-        """The buffer of the members given as rows `[E, P]` (inverse of `rows`)."""
+        """The buffer of the members given as rows `[E, P]`: row e is member e's
+        parameters in order (its one-member layout)."""
         members = rows.shape[0]
         return (
             torch.cat([rows[:, s.start : s.start + s.size].reshape(-1) for s in self.slots])

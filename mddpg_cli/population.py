@@ -185,10 +185,6 @@ class Population:
     def tensors(self) -> dict[str, Tensor]:
         return {name: getattr(self, name) for name in AGENT_TENSORS}
 
-    def load(self, tensors: dict[str, Tensor]) -> None:
-        for name in AGENT_TENSORS:
-            getattr(self, name).copy_(tensors[name])
-
     def net_of(self, name: str) -> StackedMLP | None:
         """The network whose parameter buffer `name` is (None for the Adam step counts)."""
         if name == "adam_step":
@@ -237,19 +233,28 @@ class Population:
         with torch.no_grad():
             return self.actor_net(params, rows)[:, 0]
 
-    def update(self, batch: Batch, live: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def update(
+        self, batch: Batch, live: Tensor | None = None, *, gathered: bool = False
+    ) -> tuple[Tensor, Tensor]:
         """One DDPG step for the agents in `live` (all when None) on their own batches.
 
-        `batch` holds one mini-batch per agent of the population `[E, B, ...]`, or one
-        per live agent `[L, B, ...]`. With E rows every agent is computed and only the
-        live ones step (cheapest where per-operation overhead dominates: small networks,
-        most agents live); with L rows the live agents' networks are gathered first, so
-        the cost follows their number. Returns the live agents' critic and actor losses
-        `[L]` (detached, no host sync). Agents outside `live` keep every tensor bit for
-        bit.
+        Two modes. By default `batch` holds one mini-batch per agent of the population
+        `[E, B, ...]`: every agent is computed and only the live ones step (cheapest
+        where per-operation overhead dominates: small networks, most agents live). With
+        `gathered`, it holds one per live agent `[L, B, ...]` and the live agents'
+        networks are gathered first, so the cost follows their number. Returns the live
+        agents' critic and actor losses `[L]` (detached, no host sync). Agents outside
+        `live` keep every tensor bit for bit.
         """
+        if gathered and live is None:
+            raise ValueError("a gathered update needs the live agents")
+        rows_expected = self.agents if live is None or not gathered else live.numel()
+        if batch.obs.shape[0] != rows_expected:
+            raise ValueError(
+                f"the batch has {batch.obs.shape[0]} mini-batches; this update needs "
+                f"{rows_expected}"
+            )
         nets = [self.actor, self.critic, self.actor_target, self.critic_target]
-        gathered = live is not None and batch.obs.shape[0] != self.agents
         if not gathered:
             grads = (self.actor_grad, self.critic_grad)
             views = self._all_agents

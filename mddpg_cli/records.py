@@ -6,7 +6,7 @@ implements the sink. Neither side knows the other.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -66,3 +66,50 @@ class MetricsSink(Protocol):
     def end(self, status: str, message: str | None) -> None:
         """The run ended: finished, diverged, or interrupted (checkpointed on request)."""
         ...
+
+
+class NullSink:
+    """A `MetricsSink` that keeps nothing: for timing or probing training alone."""
+
+    def episode(self, record: EpisodeRecord) -> None:
+        pass
+
+    def evaluation(self, record: EvalRecord) -> None:
+        pass
+
+    def policy(self, snapshot: PolicySnapshot) -> None:
+        pass
+
+    def checkpoint(self, state: dict[str, Any]) -> None:
+        pass
+
+    def end(self, status: str, message: str | None) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class Progress:
+    """A training run's progress, reported every 100 agent steps and at its end."""
+
+    env_steps: int
+    budget: int
+    episodes: int
+    last_return: float | None
+    sigma: float | None
+    steps_per_s: float
+
+
+@dataclass
+class TrainResult:
+    """How a training session of a run ended."""
+
+    status: str  # finished, stopped (checkpointed on request) or diverged
+    message: str | None
+    env_steps: int
+    agent_steps: int
+    episodes: int
+    wall_s: float
+    final_eval: float | None
+    best_eval: float | None
+    evals: list[float] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per Stopwatch lap name

@@ -21,10 +21,13 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from mddpg_cli.checkpoints import restore
 from mddpg_cli.config import TrainConfig, build_config
 from mddpg_cli.errors import DivergedError, MddpgError
+from mddpg_cli.records import Progress, TrainResult
+from mddpg_cli.run import Run
 from mddpg_cli.store import Store
-from mddpg_cli.trainer import Pack, Progress, Run, TrainResult
+from mddpg_cli.trainer import Pack
 
 OnStart = Callable[[int, Run], None]
 
@@ -156,7 +159,7 @@ def resume_pack(
         for row, run, config in zip(rows, pack.runs, configs, strict=True):
             state = store.load_checkpoint(row)
             if state is not None:
-                run.load_state_dict(state)
+                restore(run, state)
             store.rewind(row.id, state["counters"] if state else None, run.best_snapshot)
             if config.steps != row.budget:
                 store.set_budget(row.id, config.to_dict())

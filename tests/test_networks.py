@@ -30,9 +30,9 @@ def test_stack_of_three_equals_three_separate_networks() -> None:
     params = stack.init(3, torch.Generator().manual_seed(0))
     x = torch.randn(3, 8, 5)
     together = stack(params, x)
-    rows = stack.rows(params)
     for e in range(3):
-        torch.testing.assert_close(together[e], mlp_from_stack(stack, rows[e])(x[e]))
+        own = mlp_from_stack(stack, stack.select(params, [e]))
+        torch.testing.assert_close(together[e], own(x[e]))
 
 
 def test_critic_without_layer_norm_has_no_norm_parameters() -> None:
@@ -56,20 +56,25 @@ def test_final_layer_starts_small_and_hidden_layers_like_nn_linear() -> None:
     assert float(first.weight.view(params, 1).abs().max()) > 0.3  # not the small final range
 
 
+def _rows(stack: StackedMLP, params: Tensor) -> Tensor:
+    """`[E, P]`: row e is member e's parameters as a one-member buffer."""
+    return torch.stack([stack.select(params, [e]) for e in range(stack.members(params))])
+
+
 def test_members_are_drawn_independently() -> None:
-    rows = _actor().rows(_actor().init(2, torch.Generator().manual_seed(0)))
+    rows = _rows(_actor(), _actor().init(2, torch.Generator().manual_seed(0)))
     assert not torch.equal(rows[0], rows[1])
 
 
 def test_selecting_repeating_and_rows_round_trip() -> None:
     stack = _actor()
     params = stack.init(3, torch.Generator().manual_seed(0))
-    rows = stack.rows(params)
+    rows = _rows(stack, params)
     assert torch.equal(stack.from_rows(rows), params)
-    assert torch.equal(stack.rows(stack.select(params, [2, 0])), rows[[2, 0]])
-    assert torch.equal(stack.rows(stack.repeat(stack.select(params, [1]), 3)), rows[[1, 1, 1]])
+    assert torch.equal(_rows(stack, stack.select(params, [2, 0])), rows[[2, 0]])
+    assert torch.equal(_rows(stack, stack.repeat(stack.select(params, [1]), 3)), rows[[1, 1, 1]])
     stack.broadcast(params, 2)
-    assert torch.equal(stack.rows(params), rows[[2, 2, 2]])
+    assert torch.equal(_rows(stack, params), rows[[2, 2, 2]])
 
 
 def _gradient_row(stack: StackedMLP, module: nn.Sequential) -> Tensor:
@@ -100,7 +105,7 @@ def test_backward_equals_autograd_through_nn_linear_layers(threads: int, layer_n
         input_grad=(slice(64, None), slice(2, None)),
     )
     assert dx is not None
-    rows = stack.rows(params)
+    rows = _rows(stack, params)
     for e in range(3):
         module = mlp_from_stack(stack, rows[e])
         xe = x[e].clone().requires_grad_(True)
@@ -111,5 +116,5 @@ def test_backward_equals_autograd_through_nn_linear_layers(threads: int, layer_n
         )
         (ye[64:] * upstream[e, 64:]).sum().backward(inputs=[xe])
         assert xe.grad is not None
-        torch.testing.assert_close(stack.rows(grads)[e], _gradient_row(stack, module))
+        torch.testing.assert_close(_rows(stack, grads)[e], _gradient_row(stack, module))
         torch.testing.assert_close(dx[e], xe.grad[64:, 2:])

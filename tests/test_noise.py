@@ -40,11 +40,12 @@ def test_perturbation_noise_has_std_sigma() -> None:
 def test_each_agent_draws_its_own_perturbation_unless_shared() -> None:
     net = _actor()
     theta = net.repeat(net.init(1, torch.Generator().manual_seed(0)), 3)
-    own = net.rows(perturb(net, theta, 0.1, torch.Generator().manual_seed(1)))
-    shared = net.rows(perturb(net, theta, 0.1, torch.Generator().manual_seed(1), shared=True))
+    own_buffer = perturb(net, theta, 0.1, torch.Generator().manual_seed(1))
+    shared_buffer = perturb(net, theta, 0.1, torch.Generator().manual_seed(1), shared=True)
+    own, shared = ([net.select(b, [e]) for e in range(3)] for b in (own_buffer, shared_buffer))
     assert not torch.equal(own[0], own[1]) and not torch.equal(own[1], own[2])
     assert torch.equal(shared[0], shared[1]) and torch.equal(shared[1], shared[2])
-    assert not torch.equal(shared[0], net.rows(theta)[0])
+    assert not torch.equal(shared[0], net.select(theta, [0]))
 
 
 def test_distance_is_root_mean_square_action_difference() -> None:

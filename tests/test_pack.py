@@ -7,6 +7,7 @@ from typing import Any
 import pytest
 import torch
 
+from mddpg_cli.checkpoints import restore
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.trainer import Pack, StopRequested
 from tests.conftest import ListSink, solo, tiny_config
@@ -95,7 +96,7 @@ def test_a_stopped_pack_resumed_from_its_checkpoints_equals_one_never_stopped() 
     assert all(sink.ends[-1][0] == "interrupted" for sink in first)
     resumed = Pack(_configs())
     for run, sink in zip(resumed.runs, first, strict=True):
-        run.load_state_dict(sink.checkpoints[-1])
+        restore(run, sink.checkpoints[-1])
     second = [ListSink() for _ in MIXED]
     resumed.run(second)
     for a, b, ref in zip(first, second, reference, strict=True):
@@ -124,7 +125,7 @@ def test_a_run_resumed_in_another_pack_continues_as_in_its_own() -> None:
     # The two multi runs go on in a pack of their own, in the other order.
     alone = Pack([configs[3], configs[2]])
     for run, k in zip(alone.runs, (3, 2), strict=True):
-        run.load_state_dict(first[k].checkpoints[-1])
+        restore(run, first[k].checkpoints[-1])
     second = [ListSink(), ListSink()]
     alone.run(second)
     for sink, k in zip(second, (3, 2), strict=True):

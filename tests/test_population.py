@@ -107,7 +107,7 @@ def test_agents_outside_the_update_keep_parameters_targets_and_optimizer_state()
     pop.update(_batch(3, 0))  # give every agent non-zero Adam moments
     before = [pop.agent(e) for e in range(3)]
     live = torch.tensor([0, 2])
-    pop.update(_batch(2, 1), live)
+    pop.update(_batch(2, 1), live, gathered=True)
     after = [pop.agent(e) for e in range(3)]
     for name in AGENT_TENSORS:
         assert torch.equal(after[1][name], before[1][name]), name
@@ -122,7 +122,7 @@ def test_subset_update_equals_updating_those_agents_alone() -> None:
     solo = _population(1)
     solo.set_agent(0, pop.agent(2))
     batch = _batch(1, 5)
-    pop.update(batch, torch.tensor([2]))
+    pop.update(batch, torch.tensor([2]), gathered=True)
     solo.update(batch)
     _assert_same_agent(pop, 2, solo, 0)
 
@@ -131,7 +131,9 @@ def test_broadcast_copies_every_tensor_of_the_selected_agent_to_all() -> None:
     pop = _population(3)
     for step in range(2):
         pop.update(_batch(3, step))
-    pop.update(_batch(1, 9), torch.tensor([1]))  # agent 1 now differs from the others
+    pop.update(
+        _batch(1, 9), torch.tensor([1]), gathered=True
+    )  # agent 1 now differs from the others
     chosen = pop.agent(1)
     assert not torch.equal(chosen["critic"], pop.agent(0)["critic"])
     pop.broadcast(1)
@@ -179,7 +181,7 @@ def test_actor_loss_leaves_the_critic_untouched_when_critic_lr_is_tiny() -> None
 
 def test_agents_with_different_step_counts_update_like_independent_agents() -> None:
     together = _population(3)
-    together.update(_batch(1, 0), torch.tensor([1]))  # agent 1 is one Adam step ahead
+    together.update(_batch(1, 0), torch.tensor([1]), gathered=True)  # agent 1: one step ahead
     alone = _copy_agents(together)
     batch = _batch(3, 1)
     together.update(batch)

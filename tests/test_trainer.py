@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
-from mddpg_cli.trainer import Run
+from mddpg_cli.run import Run
 from tests.conftest import ListSink, solo
 
 
@@ -33,7 +34,7 @@ def test_budget_ending_inside_an_episode_ends_that_episode(sink: ListSink) -> No
 
 
 def test_distributor_is_the_agent_with_the_highest_return(sink: ListSink) -> None:
-    pack = solo(algo="multi", env="Pendulum-v1", steps=1200)
+    pack = solo(algo="multi", env="Pendulum-v1", steps=3000)  # 5 episodes of 600 steps
     selected: list[tuple[int, list[float], torch.Tensor]] = []
 
     class Watching(ListSink):
@@ -50,7 +51,8 @@ def test_distributor_is_the_agent_with_the_highest_return(sink: ListSink) -> Non
     pop = pack.population
     for name, value in pop.agent(0).items():
         assert all(torch.equal(value, pop.agent(e)[name]) for e in range(1, 3)), name
-    assert len({agent for agent, _, _ in selected}) > 1 or len(selected) < 3
+    assert len(selected) == 5
+    assert len({agent for agent, _, _ in selected}) > 1  # not always the first agent
 
 
 def test_each_agent_explores_with_its_own_behaviour(sink: ListSink) -> None:
@@ -135,19 +137,17 @@ def test_adapt_every_adapts_sigma_inside_episodes(sink: ListSink) -> None:
     assert pack.runs[0].sigma != 0.1
 
 
-def test_shared_perturbation_gives_every_agent_the_same_behaviour(sink: ListSink) -> None:
-    _train(
-        sink,
-        algo="multi",
-        env="Pendulum-v1",
-        steps=600,
-        shared_perturbation=True,
-        ou_sigma=1e-9,
-        learning_starts=10_000,
-    )
-    returns = sink.episodes[0].returns
-    # Same perturbed actor, no meaningful OU noise: only the start states differ.
-    assert len(set(returns)) == 3  # different env seeds
+@pytest.mark.parametrize("shared", [True, False])
+def test_shared_perturbation_gives_every_agent_the_same_perturbed_actor(shared: bool) -> None:
+    pack = solo(algo="multi", env="Pendulum-v1", steps=600, shared_perturbation=shared)
+    run = pack.runs[0]
+    run.start_episode()
+    net = pack.population.actor_net
+    acting = [net.select(pack.acting.current(), [e]) for e in run.members]
+    pack.close()
+    # One eps for all agents with the switch on, one eps_i per agent with it off.
+    assert [torch.equal(acting[0], other) for other in acting[1:]] == [shared, shared]
+    assert run.start_actor is not None and not torch.equal(acting[0], run.start_actor)
 
 
 def test_evaluations_run_at_the_first_episode_end_after_each_mark_and_at_the_end(

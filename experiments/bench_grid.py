@@ -35,7 +35,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_throughput import matmul_peak, sb3_ddpg, update_flops
+from bench_throughput import full_pack_probe, matmul_peak, sb3_ddpg, update_flops
 from machine import cpu
 
 ENVS = {  # env -> (hidden, obs, act)
@@ -141,45 +141,20 @@ def grid_seconds(variant: str, env: str, hidden: int, budget: int) -> float:
     return time_sb3(env, hidden, budget, jobs=2)
 
 
-MEMORY_PROBE = """
-import resource, sys
+GRID_PACK = """
 from mddpg_cli.runner import resolve
 from mddpg_cli.trainer import Pack
 configs = [resolve({"algo": a, "env": "HalfCheetah-v5", "seed": s, "steps": 210_000,
                     "eval_every": 0, "eval_episodes": 10, "threads": 1})
            for a in ("ddpg", "ddpg-param", "multi") for s in range(5)]
 pack = Pack(configs)
-b = pack.buffers
-for t in (b.obs, b.act, b.rew, b.next_obs, b.terminated):
-    t.fill_(0.5)  # touch every page: every ring full, as at the end of the runs
-b.size[:] = b.capacity
-class Stop(Exception):
-    pass
-def stop(_k, p):
-    if p.env_steps >= 600:
-        raise Stop
-class Sink:
-    def episode(self, r): pass
-    def evaluation(self, r): pass
-    def policy(self, s): pass
-    def checkpoint(self, s): pass
-    def end(self, status, message): pass
-try:
-    pack.run([Sink() for _ in configs], progress=stop)
-except Stop:
-    pass
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+pack.buffers.size[:] = pack.buffers.capacity  # every ring full, as at the end of the runs
 """
 
 
 def pack_memory() -> float:
     """Peak resident MB of a 15-run HalfCheetah-v5 pack (256-256) with every ring full."""
-    import subprocess
-
-    out = subprocess.run(
-        [sys.executable, "-c", MEMORY_PROBE], capture_output=True, text=True, check=True
-    ).stdout.split()
-    return int(out[-1]) / 1e6
+    return full_pack_probe(GRID_PACK, 600)[-1] / 1e6
 
 
 def main() -> int:

@@ -192,45 +192,57 @@ def measure_in_child(job: list[Any]) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------- memory
-MEMORY_PROBE = """
-import resource, sys, time, torch
+FULL_PACK_PROBE = """
+import resource
+from mddpg_cli.records import NullSink
+{build}
+b = pack.buffers
+for t in (b.obs, b.act, b.rew, b.next_obs, b.terminated):
+    t.fill_(0.5)  # touch every page: every ring full
+class Stop(Exception):
+    pass
+def stop(_k, p):
+    if p.env_steps >= {steps}:
+        raise Stop
+try:
+    pack.run([NullSink() for _ in pack.configs], progress=stop)
+except Stop:
+    pass
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+"""
+
+
+def full_pack_probe(build: str, steps: int) -> list[int]:
+    """In a fresh process: run `build` (code that makes `pack`, and may print numbers of
+    its own first), fill every ring of the pack's buffers, train it for `steps` env steps
+    storing nothing, and print its peak resident bytes. Returns the numbers printed."""
+    out = subprocess.run(
+        [sys.executable, "-c", FULL_PACK_PROBE.format(build=build, steps=steps)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    return [int(word) for word in out]
+
+
+ONE_FULL_BUFFER = """
+import torch
 from mddpg_cli.buffer import ReplayBuffers
 from mddpg_cli.runner import resolve
 from mddpg_cli.trainer import Pack
 buffer = ReplayBuffers([1_000_000], 17, 6, torch.device("cpu"))
-size = sum(t.numel() * t.element_size() for t in (buffer.obs, buffer.act, buffer.rew,
-           buffer.next_obs, buffer.terminated))
+print(sum(t.numel() * t.element_size() for t in (buffer.obs, buffer.act, buffer.rew,
+          buffer.next_obs, buffer.terminated)))
 del buffer
 config = resolve({"algo": "multi", "env": "HalfCheetah-v5", "steps": 1_000_000,
                   "buffer_size": 1_000_000, "threads": 1, "eval_every": 0})
-pack = Pack([config])
-b = pack.buffers
-for t in (b.obs, b.act, b.rew, b.next_obs, b.terminated):
-    t.fill_(0.5)  # touch every page: the buffer full, as after 1M steps
-class Stop(Exception):
-    pass
-def stop(_k, p):
-    if p.env_steps >= 3000:
-        raise Stop
-class Sink:
-    def episode(self, r): pass
-    def evaluation(self, r): pass
-    def policy(self, s): pass
-    def checkpoint(self, s): pass
-    def end(self, status, message): pass
-try:
-    pack.run([Sink()], progress=stop)
-except Stop:
-    pass
-print(size, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+pack = Pack([config])  # its buffer full, as after 1M steps
 """
 
 
 def measure_memory() -> dict[str, float]:
-    out = subprocess.run(
-        [sys.executable, "-c", MEMORY_PROBE], capture_output=True, text=True, check=True
-    ).stdout.split()
-    return {"buffer_mb": int(out[-2]) / 1e6, "peak_rss_mb": int(out[-1]) / 1e6}
+    out = full_pack_probe(ONE_FULL_BUFFER, 3000)
+    return {"buffer_mb": out[-2] / 1e6, "peak_rss_mb": out[-1] / 1e6}
 
 
 # --------------------------------------------------------------------- main

@@ -1,9 +1,22 @@
-"""What `mddpg plot` can put on its axes: the three clocks and the stored series."""
+"""What a figure or a table can put on its axes: the clocks runs are compared on, and the
+stored series a figure plots against them."""
 
-X_AXES = {
-    "env_steps": ("env_steps", "environment steps (all agents)"),
-    "agent_steps": ("agent_steps", "steps per agent"),
-    "wall": ("wall_s", "wall time (s)"),
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Clock:
+    column: str  # of the episodes and evaluations tables
+    label: str  # a figure's axis label
+    words: str  # in text: "at 60,000 env steps"
+
+
+CLOCKS = {
+    "env_steps": Clock("env_steps", "environment steps (all agents)", "env steps"),
+    "agent_steps": Clock("agent_steps", "steps per agent", "agent steps"),
+    "wall": Clock("wall_s", "wall time (s)", "s of wall time"),
 }
 Y_AXES = {  # name -> (table, column, label)
     "eval": ("evals", "mean_return", "evaluation return (deterministic)"),

@@ -17,13 +17,15 @@ from rich.console import Console, Group, RenderableType
 from rich.text import Text
 
 from mddpg_cli import stats
+from mddpg_cli.axes import CLOCKS
+from mddpg_cli.curves import evaluated
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.scores import Row, shared_range, summarize
 from mddpg_cli.settings import score_range, threshold
-from mddpg_cli.store import RunFilter, Store, read_frame
+from mddpg_cli.store import RunFilter, Store
 from mddpg_cli.tables import Column, fitted_table
 
 CHALLENGER = "multi"
-CLOCKS = {"env_steps": "env steps", "agent_steps": "agent steps", "wall": "s of wall time"}
 ROUGH = "*"
 FIELDS = [
     "env_id",
@@ -83,7 +85,7 @@ class Report:
     x: str  # the clock the runs are compared on
     records: list[dict[str, Any]]  # one per env x method, keys FIELDS
     run_ids: list[int]
-    rows: list[stats.Row]
+    rows: list[Row]
     aggregate: list[Aggregate]
     methods: dict[int, str]  # run id -> the method it is a run of (the rows' "algo")
 
@@ -124,16 +126,15 @@ def compare_runs(
     """`methods` (run id -> the method it is a run of) compared per env and method, as
     `group_report` does; a study names its methods itself (multi-n5, ...)."""
     ids = list(methods)
-    run_frame = read_frame(store, "runs", ids)
-    run_frame["algo"] = run_frame["run_id"].map(methods)
-    evals = read_frame(store, "evals", ids)
-    finished = run_frame[run_frame["status"] == "finished"]
-    limits = {env: threshold(env) for env in run_frame["env_id"].unique()}
+    found = evaluated(store, ids)
+    finished = found.runs.assign(algo=found.runs["run_id"].map(methods))
+    envs = set(found.runs["env_id"]) | set(found.others["env_id"])
+    limits = {env: threshold(env) for env in envs}
     limits.update(thresholds or {})
-    spans = stats.shared_range(finished, evals, x)
+    spans = shared_range(finished, found.evals, x)
     _check_points(spans, x, at)
     points = {env: end if at is None else at for env, (_, end) in spans.items()}
-    rows = stats.summarize(finished, evals, limits, x, points)
+    rows = summarize(finished, found.evals, limits, x, points)
     if not rows:
         raise MddpgError(f"group {name!r} has no finished run with an evaluation yet.")
     records = []
@@ -162,13 +163,13 @@ def compare_runs(
             }
         )
     every = aggregate(rows, challenger)
-    return Report(name, len(finished), len(ids), x, records, ids, rows, every, methods)
+    return Report(name, found.finished, len(ids), x, records, ids, rows, every, methods)
 
 
 def _check_points(spans: dict[str, tuple[float, float]], x: str, at: float | None) -> None:
     """Refuse a point of the clock outside some run's evaluations (no extrapolation), and
     a clock on which some env's runs share no stretch at all."""
-    clock = CLOCKS[x]
+    clock = CLOCKS[x].words
     for env, (start, end) in spans.items():
         if start > end:
             raise MddpgError(
@@ -199,7 +200,7 @@ def _bound(value: float, up: bool) -> str:
 
 
 def _improvement(
-    rows: list[stats.Row], row: stats.Row, challenger: str = CHALLENGER
+    rows: list[Row], row: Row, challenger: str = CHALLENGER
 ) -> tuple[float | None, float | None, float | None, int]:
     """P(challenger > row's method) on row's env, its interval (None below MIN_SEEDS on
     either side), and the fewer seeds of the two."""
@@ -214,11 +215,11 @@ def _improvement(
     return p, low, high, seeds
 
 
-def _row(rows: list[stats.Row], env: str, algo: str) -> stats.Row | None:
+def _row(rows: list[Row], env: str, algo: str) -> Row | None:
     return next((r for r in rows if r.env == env and r.algo == algo), None)
 
 
-def aggregate(rows: list[stats.Row], challenger: str = CHALLENGER) -> list[Aggregate]:
+def aggregate(rows: list[Row], challenger: str = CHALLENGER) -> list[Aggregate]:
     """Per method, over the envs whose settings file gives a score range: the IQM of the
     normalized scores and P(multi > method), both with stratified bootstrap intervals
     (Agarwal et al., 2021). The IQM pools the runs, so an env weighs by its seeds (equal
@@ -267,7 +268,7 @@ def interval_cell(low: float | None, high: float | None, quality: str, digits: i
 def render(report: Report, console: Console) -> RenderableType:
     """One table per env (statistics down, methods across), the aggregate over envs when
     there is one, and the legend they need."""
-    clock = CLOCKS[report.x]
+    clock = CLOCKS[report.x].words
     parts: list[RenderableType] = [
         Text(
             f"group {report.group}: deterministic eval return over seeds at equal {clock} "

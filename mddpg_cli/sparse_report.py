@@ -58,8 +58,8 @@ by H is censored: its time is H. Per method and clock:
   two-sided permutation p-value of its difference from 0.5 (`stats.permutation_p_value`).
   Both are rank statistics of censored times: simple, and no log-rank test.
 
-`found_reward_figure` draws, per env and clock, the fraction of each method's seeds that
-have found the reward against the clock (a step function up to H).
+`figures.found_reward_figure` draws, per env and clock, the fraction of each method's
+seeds that have found the reward against the clock (a step function up to H).
 """
 
 from __future__ import annotations
@@ -67,26 +67,21 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from mddpg_cli import plots, stats
-from mddpg_cli.report import CLOCKS as CLOCK_WORDS
+from mddpg_cli import stats
+from mddpg_cli.axes import CLOCKS
+from mddpg_cli.curves import EnvGroup, evaluated, method_order
 from mddpg_cli.settings import compare_table
-from mddpg_cli.store import RunRow, Store, read_frame
+from mddpg_cli.store import Store, read_frame
+from mddpg_cli.study_file import CLOCKS as STUDY_CLOCKS
 
-if TYPE_CHECKING:  # study_report may import this module: no import cycle at run time
-    from mddpg_cli.study import Study
-    from mddpg_cli.study_report import EnvGroup
+if TYPE_CHECKING:
+    from mddpg_cli.study_file import Study
 
-CLOCKS = ("env_steps", "agent_steps")
 SLACK = 1e-9  # relative: what the stored floats' rounding may have moved a bound by
 # The columns a run's clock budget is read from: env steps are its budget, agent steps
 # its count at its end (a finished run has spent its budget).
@@ -98,18 +93,6 @@ def success_above(env_id: str) -> float | None:
     is above it reached the goal; None where the file or the key is missing."""
     value = compare_table(env_id).get("success_above")
     return float(value) if value is not None else None
-
-
-def groups_of_runs(store: Store, runs: Sequence[RunRow]) -> dict[str, EnvGroup]:
-    """Plain runs (not a study's) as the env groups the tables take: per env, each run's
-    method its algo."""
-    from mddpg_cli.study_report import EnvGroup
-
-    found: dict[str, EnvGroup] = {}
-    for run in runs:
-        g = found.setdefault(run.env_id, EnvGroup(run.env_id, store, run.group_name or "", {}))
-        g.methods[run.id] = run.algo
-    return found
 
 
 # ------------------------------------------------------------- the final evaluation
@@ -224,7 +207,7 @@ def _first_rewards(store: Store, run_ids: list[int], above: float) -> dict[int, 
     out: dict[int, dict[str, float]] = {r: {} for r in run_ids}
     for run_id, episode in first.items():
         row = at.loc[(run_id, episode)]
-        out[int(run_id)] = {clock: float(row[clock]) for clock in CLOCKS}
+        out[int(run_id)] = {c: float(row[CLOCKS[c].column]) for c in STUDY_CLOCKS}
     return out
 
 
@@ -250,15 +233,12 @@ class _Method:
 
 
 def _methods(g: EnvGroup, above: float, clocks: Sequence[str]) -> dict[str, _Method]:
-    ids = list(g.methods)
-    runs = read_frame(g.store, "runs", ids)
-    runs = runs[runs["env_id"] == g.env].assign(method=runs["run_id"].map(g.methods))
-    evals = read_frame(g.store, "evals", ids).sort_values(["run_id", "idx"])
-    finals = evals.groupby("run_id").tail(1).set_index("run_id")
-    finished = (runs["status"] == "finished") & runs["run_id"].isin(finals.index)
-    done, unfinished = runs[finished].sort_values("seed"), runs[~finished]
-    if done.empty:
+    found = evaluated(g.store, list(g.methods), g.env)
+    if found.runs.empty:
         return {}
+    done = found.runs.assign(method=found.runs["run_id"].map(g.methods))
+    unfinished = found.others["run_id"].map(g.methods)  # the method of each run left out
+    finals = found.finals()
     firsts = _first_rewards(g.store, [int(i) for i in done["run_id"]], above)
     horizon = {c: float(done[BUDGETS[c]].min()) for c in clocks}
     out = {}
@@ -279,7 +259,7 @@ def _methods(g: EnvGroup, above: float, clocks: Sequence[str]) -> dict[str, _Met
             times[clock] = np.minimum(np.array(at, dtype=float), h)
         out[str(method)] = _Method(
             tuple(int(s) for s in mine["seed"]),
-            int((unfinished["method"] == method).sum()),
+            int((unfinished == method).sum()),
             verdicts,
             times,
             censored,
@@ -291,7 +271,7 @@ def _methods(g: EnvGroup, above: float, clocks: Sequence[str]) -> dict[str, _Met
 def sparse_rows(
     groups: Mapping[str, EnvGroup],
     challenger: str | None = None,
-    clocks: Sequence[str] = CLOCKS,
+    clocks: Sequence[str] = STUDY_CLOCKS,
 ) -> list[SparseRow]:
     """One row per sparse env (one with success_above) and method with a finished run;
     the comparisons against `challenger` (none without one)."""
@@ -341,10 +321,6 @@ def sparse_rows(
 
 
 # ------------------------------------------------------------ report.md and report.json
-def _order(study: Study) -> list[str]:
-    return [*study.baselines, study.challenger]
-
-
 def _p(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f}"
 
@@ -375,7 +351,7 @@ def sparse_lines(study: Study, groups: Mapping[str, EnvGroup]) -> list[str]:
         f"is among the middle ones); P({c} sooner): over all pairs of seeds, ties half; "
         "exact p: the two-sided exact permutation test of that P = 0.5.",
     ]
-    order = [m for m in _order(study) if any(r.method == m for r in rows)]
+    order = [m for m in method_order(study) if any(r.method == m for r in rows)]
     for env in dict.fromkeys(r.env for r in rows):
         mine = {r.method: r for r in rows if r.env == env}
         first = next(iter(mine.values()))
@@ -383,7 +359,7 @@ def sparse_lines(study: Study, groups: Mapping[str, EnvGroup]) -> list[str]:
             "method", "seeds", "success rate [95% CI]", "undecided", f"Fisher p vs {c}",
         ]  # fmt: skip
         for clock in study.clocks:
-            words, h = CLOCK_WORDS[clock], first.first_reward[clock].horizon
+            words, h = CLOCKS[clock].words, first.first_reward[clock].horizon
             head += [
                 f"found by {h:,.0f} {words}", f"median {words} to first reward",
                 f"P({c} sooner), {words}", "exact p",
@@ -449,68 +425,3 @@ def sparse_records(study: Study, groups: Mapping[str, EnvGroup]) -> list[dict[st
             }
         records.append(record)
     return records
-
-
-# ---------------------------------------------------------------------------- figure
-def _colour(method: str, k: int) -> str:
-    if method in plots.METHODS:
-        return plots.METHODS[method][0]
-    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    return str(cycle[k % len(cycle)])
-
-
-def found_reward_figure(
-    groups: Mapping[str, EnvGroup],
-    path: Path,
-    x: str | Sequence[str] = CLOCKS,
-    order: Sequence[str] | None = None,
-) -> bool:
-    """Per sparse env (a column) and clock in `x` (a row): the fraction of each method's
-    seeds that have found the reward by then, a step function up to the horizon, saved
-    to `path` (PNG); False, and nothing written, without a sparse env. `order`: the
-    methods' order in the legend (study_report's: baselines, then the challenger)."""
-    clocks = (x,) if isinstance(x, str) else tuple(x)
-    rows = sparse_rows(groups, None, clocks)
-    envs = list(dict.fromkeys(r.env for r in rows))
-    if not envs:
-        return False
-    methods = list(dict.fromkeys([*(order or []), *(r.method for r in rows)]))
-    fig, axes = plt.subplots(
-        len(clocks), len(envs), figsize=(4.4 * len(envs), 3.4 * len(clocks)),
-        squeeze=False, layout="constrained",
-    )  # fmt: skip
-    for col, env in enumerate(envs):
-        mine = {r.method: r for r in rows if r.env == env}
-        for row, clock in enumerate(clocks):
-            ax = axes[row, col]
-            for k, method in enumerate(methods):
-                r = mine.get(method)
-                if r is None:
-                    continue
-                f = r.first_reward[clock]
-                hits = np.sort([t for t, c in zip(f.times, f.censored, strict=True) if not c])
-                steps = np.concatenate([[0.0], hits, [f.horizon]])
-                share = np.concatenate([[0.0], np.arange(1, hits.size + 1), [hits.size]])
-                ax.step(
-                    steps, share / len(r.seeds), where="post", color=_colour(method, k),
-                    lw=1.6, label=f"{method} ({f.found}/{len(r.seeds)})",
-                )  # fmt: skip
-            # a little past the horizon, so a find at the horizon itself shows
-            ax.set_xlim(0, next(iter(mine.values())).first_reward[clock].horizon * 1.03)
-            ax.set_ylim(-0.03, 1.03)
-            ax.set_title(env if row == 0 else "", fontsize=10)
-            ax.set_xlabel(
-                "environment steps (all agents)" if clock == "env_steps" else "agent steps"
-            )
-            ax.set_ylabel("share of seeds that found the reward")
-            ax.grid(alpha=0.3)
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
-            ax.legend(fontsize=7, loc="upper left")
-    fig.suptitle(
-        "Sparse rewards: share of seeds that found the reward\n"
-        "(a training episode of some agent returned above success_above)",
-        fontsize=9,
-    )
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True

@@ -1,4 +1,5 @@
-"""Statistics over seeds, read from the store through pandas.
+"""Statistics over seeds: the bootstrap intervals of the tables and of a figure's band,
+P(X > Y) and its exact tests, and the aggregates over envs.
 
 Definitions follow rliable (Agarwal et al., 2021) where it has one: the
 interquartile mean (IQM) of the runs' final scores, the probability of
@@ -12,7 +13,8 @@ with its probability: the limit of infinitely many resamples, which no rng seed 
 beyond, it is resampled, vectorized: `RESAMPLES` resamples drawn as index matrices a
 chunk at a time, the statistic computed for a whole chunk at once. Either way an
 interval's ends are stable in the second decimal (see `RESAMPLES`), where 2,000
-resamples let one end of P(X > Y) move by 0.12.
+resamples let one end of P(X > Y) move by 0.12. The interval of the mean comes point
+by point too (`mean_ci_columns`): a figure's band is the tables' interval at each x.
 
 Beside P(X > Y) there is its exact permutation test (`permutation_p_value`), and for
 success rates Fisher's exact test and the Wilson interval.
@@ -27,12 +29,10 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
 from typing import Literal
 
 import numpy as np
-import pandas as pd
 from numpy.typing import ArrayLike
 from scipy import stats as sps
 from scipy.special import gammaln
@@ -47,6 +47,8 @@ CONFIDENCE = 0.95
 # intervals (below) do not move: P(X > Y) of 5 vs 5 values is the same at every seed.
 RESAMPLES = 200_000
 CHUNK = 4000  # resamples drawn at once: bounds the index matrices' memory
+BLOCK = 32  # a curve's points bootstrapped at once: bounds their resamples' memory
+LAW_CELLS = 4096  # cells an exact law's values are binned into before its quantiles
 CELLS = 1_000_000  # pair comparisons held at once by P(X > Y) of a chunk
 # Up to these sizes the bootstrap distribution is counted exactly instead (the limit of
 # infinitely many resamples, no seed, no drift): a statistic of so few values takes few
@@ -60,7 +62,6 @@ EXACT_GRID = 20_000  # the mean of P(X > Y) over envs: points of its common grid
 # this (n + m up to 66 at even sides); beyond it the p-value is a Monte Carlo estimate.
 EXACT_SPLITS = 2**63 - 1
 PERMUTATIONS = 200_000  # Monte Carlo splits beyond EXACT_SPLITS
-X_COLUMNS = {"env_steps": "env_steps", "agent_steps": "agent_steps", "wall": "wall_s"}
 MIN_SEEDS = 3  # fewer seeds: no interval
 FEW_SEEDS = 5  # fewer seeds: a rough interval, marked as such
 
@@ -73,12 +74,21 @@ def interval_quality(seeds: int) -> Literal["none", "rough", "ok"]:
 
 
 # ------------------------------------------------------------- the vectorized bootstrap
-def _percentile_interval(values: np.ndarray) -> tuple[float, float]:
-    """The percentile bootstrap interval: the resampled statistic's central quantiles
-    (linear interpolation, as np.percentile in scipy.stats.bootstrap)."""
+def _percentile_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The percentile bootstrap interval of the resampled statistic `values` [...,
+    resamples]: its central quantiles (linear interpolation, as np.percentile in
+    scipy.stats.bootstrap)."""
     alpha = (1 - CONFIDENCE) / 2
-    low, high = np.quantile(values, [alpha, 1 - alpha])
-    return float(low), float(high)
+    low, high = np.quantile(values, [alpha, 1 - alpha], axis=-1)
+    return low, high
+
+
+def _draws(rng: np.random.Generator, sizes: Sequence[int]) -> Iterator[list[np.ndarray]]:
+    """RESAMPLES resamples of samples of `sizes`, a chunk at a time: per sample, the
+    indices drawn [chunk, size] (a resample per row)."""
+    for start in range(0, RESAMPLES, CHUNK):
+        rows = min(CHUNK, RESAMPLES - start)
+        yield [rng.integers(0, size, size=(rows, size)) for size in sizes]
 
 
 def _bootstrap(
@@ -92,12 +102,24 @@ def _bootstrap(
     the chunk's [chunk] values. The draws depend only on `seed` and the samples' sizes,
     so the same inputs give the same interval."""
     rng = np.random.default_rng(seed)
-    values = np.empty(RESAMPLES)
-    for start in range(0, RESAMPLES, CHUNK):
-        rows = min(CHUNK, RESAMPLES - start)
-        resampled = [a[rng.integers(0, a.size, size=(rows, a.size))] for a in samples]
-        values[start : start + rows] = statistic(resampled)
-    return _percentile_interval(values)
+    draws = _draws(rng, [a.size for a in samples])
+    values = np.concatenate(
+        [statistic([a[d] for a, d in zip(samples, chunk, strict=True)]) for chunk in draws]
+    )
+    low, high = _percentile_interval(values)
+    return float(low), float(high)
+
+
+def _drawn_counts(n: int, seed: int) -> np.ndarray:
+    """The RESAMPLES resamples of n values that `_bootstrap` draws with `seed`, as each
+    resample's draw count of each value [RESAMPLES, n] (floats, for a product)."""
+    rng = np.random.default_rng(seed)
+    chunks = []
+    for (draws,) in _draws(rng, [n]):
+        rows = draws.shape[0]
+        flat = (draws + n * np.arange(rows)[:, None]).ravel()
+        chunks.append(np.bincount(flat, minlength=rows * n).reshape(rows, n))
+    return np.concatenate(chunks).astype(float)
 
 
 def _iqm_rows(a: np.ndarray) -> np.ndarray:
@@ -123,15 +145,36 @@ def mean_ci(values: ArrayLike, seed: int = 0) -> tuple[float, float]:
     or all values are equal, where every resample has the same mean).
 
     Up to EXACT_VALUES values the bootstrap distribution is counted exactly (`seed`
-    unused); beyond, RESAMPLES resamples drawn with `seed`."""
+    unused); beyond, RESAMPLES resamples drawn with `seed`. It is `mean_ci_columns` of
+    one column, the interval a figure's band has where a curve's runs take `values`."""
+    low, high = mean_ci_columns(np.asarray(values, dtype=float)[:, None], seed)
+    return float(low[0]), float(high[0])
+
+
+def mean_ci_columns(values: ArrayLike, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """`mean_ci` of every column of `values` [values, columns] (a curve's runs at each
+    of its points), vectorized, BLOCK columns at a time.
+
+    Every column gets the same resamples as `mean_ci` of it alone, each resample's mean
+    a product of its draw counts with the values, so the same interval up to the last
+    bits of those means (BLAS may sum a block of columns in another order than one)."""
     values = np.asarray(values, dtype=float)
-    if values.size < 2 or np.all(values == values[0]):
-        m = float(values.mean())
-        return m, m
-    if values.size <= EXACT_VALUES:
-        counts, probabilities = _resample_counts(values.size)
-        return _law_interval(counts @ values / values.size, probabilities)
-    return _bootstrap([values], lambda s: s[0].mean(axis=1), seed)
+    n = values.shape[0]
+    by_column = np.ascontiguousarray(values.T)  # a column's values in a row
+    low, high = by_column.mean(axis=1), by_column.mean(axis=1)  # where no value differs
+    spread = np.flatnonzero((by_column != by_column[:, :1]).any(axis=1))  # [] below 2 values
+    if not spread.size:
+        return low, high
+    exact = n <= EXACT_VALUES
+    counts, probabilities = _resample_counts(n) if exact else (_drawn_counts(n, seed), None)
+    for start in range(0, len(spread), BLOCK):
+        block = spread[start : start + BLOCK]
+        means = by_column[block] @ counts.T / n  # [block, resamples]
+        if probabilities is not None:
+            low[block], high[block] = _law_intervals(means, probabilities)
+        else:
+            low[block], high[block] = _percentile_interval(means)
+    return low, high
 
 
 @functools.cache
@@ -145,6 +188,7 @@ def _resample_counts(n: int) -> tuple[np.ndarray, np.ndarray]:
     edges = np.concatenate([np.full((k, 1), -1), bars, np.full((k, 1), 2 * n - 1)], axis=1)
     counts = np.diff(edges, axis=1) - 1
     log_p = gammaln(n + 1) - gammaln(counts + 1).sum(axis=1) - n * math.log(n)
+    counts = counts.astype(float)  # for products with values (exact: small whole numbers)
     counts.flags.writeable = False  # cached: shared by every call
     probabilities = np.exp(log_p)
     probabilities.flags.writeable = False
@@ -178,7 +222,7 @@ def probability_of_improvement_ci(x: ArrayLike, y: ArrayLike, seed: int = 0) -> 
         return p, p
     if x.size * y.size <= EXACT_PAIRS:
         values, probabilities = _improvement_law(x, y)
-        return _law_interval(values, probabilities)
+        return _law_quantiles(values, probabilities)
     return _bootstrap([x, y], lambda s: _improvement_rows(s[0], s[1]), seed)
 
 
@@ -213,16 +257,35 @@ def _improvement_law(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.arange(top + 1) / top, probabilities
 
 
-def _law_interval(values: np.ndarray, probabilities: np.ndarray) -> tuple[float, float]:
-    """The percentile interval of a discrete distribution: for each quantile q, the least
+def _law_intervals(values: np.ndarray, probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The percentile interval of each row of `values` [rows, K], each a discrete
+    distribution of K outcomes with `probabilities` [K] (`_law_quantiles`)."""
+    ends = np.array([_law_quantiles(row, probabilities) for row in values])  # [rows, 2]
+    return ends[:, 0], ends[:, 1]
+
+
+def _law_quantiles(values: np.ndarray, probabilities: np.ndarray) -> tuple[float, float]:
+    """The percentile interval of one discrete distribution: for each quantile q, the least
     value whose CDF exceeds q, which is where the resampled quantile settles as the
-    resamples grow (the tolerance keeps a CDF that equals q in exact arithmetic below it)."""
-    order = np.argsort(values, kind="stable")
-    values, cdf = values[order], np.cumsum(probabilities[order])
+    resamples grow (the tolerance keeps a CDF that equals q in exact arithmetic below it).
+
+    Without sorting all K values: they fall into LAW_CELLS equal cells between their min
+    and max (in value order, ties in one cell); the cells' masses say which cell the CDF
+    passes q in, and only that cell's values are sorted."""
+    low, high = values.min(), values.max()
+    scale = LAW_CELLS / (high - low) if high > low else 0.0
+    cell = ((values - low) * scale).astype(np.intp)  # never falls as the value grows
+    below = np.cumsum(np.bincount(cell, probabilities))  # the CDF at each cell's top
     alpha = (1 - CONFIDENCE) / 2
-    ends = np.searchsorted(cdf, [alpha + 1e-12, 1 - alpha + 1e-12], side="right")
-    low, high = values[np.minimum(ends, values.size - 1)]
-    return float(low), float(high)
+    ends = []
+    for q in (alpha + 1e-12, 1 - alpha + 1e-12):
+        passing = min(int(np.count_nonzero(below <= q)), below.size - 1)
+        mine = np.flatnonzero(cell == passing)
+        order = np.argsort(values[mine], kind="stable")
+        cdf = (below[passing - 1] if passing else 0.0) + np.cumsum(probabilities[mine][order])
+        first = min(int(np.searchsorted(cdf, q, side="right")), mine.size - 1)
+        ends.append(float(values[mine[order[first]]]))
+    return ends[0], ends[1]
 
 
 # ------------------------------------------------------------ tests of a difference
@@ -302,124 +365,6 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
     return low, high
 
 
-def last_quarter_mean(y: np.ndarray) -> float:
-    """The mean of the last quarter of a run's evaluations (at least the last one): a
-    score less at the mercy of one evaluation than the final return. The same definition
-    as the tuning script's, kept identical."""
-    tail = y[-max(1, len(y) // 4) :]
-    return float(np.mean(tail))
-
-
-def area_under_curve(x: np.ndarray, y: np.ndarray) -> float:
-    """The curve's mean height over its x-range (trapezoids): the return averaged over training."""
-    if len(x) < 2:
-        return float(y[0]) if len(y) else math.nan
-    return float(np.trapezoid(y, x) / (x[-1] - x[0]))
-
-
-def steps_to_threshold(x: np.ndarray, y: np.ndarray, threshold: float) -> float | None:
-    """The first x at which y reaches the threshold, or None."""
-    hits = np.flatnonzero(np.asarray(y) >= threshold)
-    return float(x[hits[0]]) if hits.size else None
-
-
-def until(x: np.ndarray, y: np.ndarray, at: float) -> tuple[np.ndarray, np.ndarray]:
-    """The curve up to x = `at`, ending on its value there (linear between evaluations).
-
-    `at` must lie within the curve's range: a curve is never extrapolated."""
-    if not x[0] <= at <= x[-1]:
-        raise ValueError(f"{at} is outside the curve's range [{x[0]}, {x[-1]}]")
-    keep = x < at
-    return np.append(x[keep], at), np.append(y[keep], np.interp(at, x, y))
-
-
-def shared_range(
-    runs: pd.DataFrame, evals: pd.DataFrame, x: str = "env_steps"
-) -> dict[str, tuple[float, float]]:
-    """Per env, the stretch of the clock `x` that every run's evaluations cover: from the
-    latest first evaluation to the earliest last one (empty where start > end)."""
-    by_run = evals.groupby("run_id")[X_COLUMNS[x]]
-    ends = runs.assign(
-        first=runs["run_id"].map(by_run.min()), last=runs["run_id"].map(by_run.max())
-    ).dropna(subset=["first", "last"])
-    spans = ends.groupby("env_id").agg(start=("first", "max"), end=("last", "min"))
-    return {str(env): (float(r.start), float(r.end)) for env, r in spans.iterrows()}
-
-
-@dataclass(frozen=True)
-class Row:
-    env: str
-    algo: str
-    seeds: int
-    at: float  # where on the clock the runs are compared
-    scores: tuple[float, ...]  # each run's evaluation return at `at`, by seed
-    final_mean: float
-    ci_low: float | None  # None below MIN_SEEDS seeds
-    ci_high: float | None
-    iqm: float
-    auc: float
-    threshold: float | None
-    reached: int  # runs that reached the threshold
-    steps_to_threshold: float | None  # median over the runs that reached it
-
-
-def summarize(
-    runs: pd.DataFrame,
-    evals: pd.DataFrame,
-    thresholds: dict[str, float | None],
-    x: str,
-    at: dict[str, float],
-) -> list[Row]:
-    """One row per env x algo over its seeds, from the `runs` and `evals` frames.
-
-    Every run of an env is cut at the same point of the clock `x` (env steps, agent
-    steps or wall time): `at[env]`. Its score is its evaluation return there, its AUC
-    and steps to the threshold are over the curve up to there. Every run's evaluations
-    must cover that point (`shared_range`).
-    """
-    rows = []
-    column = X_COLUMNS[x]
-    evals = evals.sort_values(["run_id", column])
-    for (env, algo), group in runs.sort_values("seed").groupby(["env_id", "algo"], sort=True):
-        finals, aucs, hits = [], [], []
-        threshold = thresholds.get(str(env))
-        for run_id in group["run_id"]:
-            curve = evals[evals["run_id"] == run_id]
-            if curve.empty:
-                continue
-            x_all, y_all = curve[column].to_numpy(float), curve["mean_return"].to_numpy(float)
-            xs, ys = until(x_all, y_all, at[str(env)])
-            finals.append(ys[-1])
-            aucs.append(area_under_curve(xs, ys))
-            inside = x_all <= at[str(env)]
-            if threshold is not None:
-                hit = steps_to_threshold(x_all[inside], y_all[inside], threshold)
-                if hit is not None:
-                    hits.append(hit)
-        if not finals:
-            continue
-        final = np.array(finals)
-        low, high = mean_ci(final) if len(final) >= MIN_SEEDS else (None, None)
-        rows.append(
-            Row(
-                str(env),
-                str(algo),
-                len(final),
-                at[str(env)],
-                tuple(float(v) for v in final),
-                float(final.mean()),
-                low,
-                high,
-                iqm(final),
-                float(np.mean(aucs)),
-                threshold,
-                len(hits),
-                float(np.median(hits)) if hits else None,
-            )
-        )
-    return rows
-
-
 # ------------------------------------------- aggregates over envs (stratified bootstrap)
 def normalized(scores: np.ndarray, random_return: float, best_return: float) -> np.ndarray:
     """Scores on a scale where a random policy is 0 and the stated best return is 1."""
@@ -484,5 +429,5 @@ def aggregate_improvement(
             spread[:: grid // step] = probabilities  # doubled U = u at u * grid / step
             law = np.convolve(law, spread)
         values = np.arange(law.size) / (len(strata) * grid)
-        return (value, *_law_interval(values, law))
+        return (value, *_law_quantiles(values, law))
     return (value, *_stratified(strata, statistic, seed))

@@ -7,28 +7,26 @@ steps to the env's threshold, P(challenger > method) with its interval and the e
 permutation test's p-value, and the same P on a robust score (the mean of the last
 quarter of a run's evaluations). Over envs with a score range, the aggregate (IQM of
 normalized scores and P), with per-env normalized scores beside it and a note where
-the pooled IQM trims one env's runs away. Figures: Figure 4 at each clock (with the
-study's reference points), sigma and d, and the frame strip of one env.
+the pooled IQM trims one env's runs away. Figures (figures.py): Figure 4 at each clock
+(with the study's reference points), sigma and d, found rewards, and the frame strip of
+one env.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
-from mddpg_cli import playback, plots, sparse_report, stats, variance
+from mddpg_cli import figures, playback, scores, sparse_report, stats, variance
+from mddpg_cli.axes import CLOCKS
+from mddpg_cli.curves import EnvGroup, evaluated, method_order
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.models import Policy
 from mddpg_cli.report import (
-    CLOCKS,
     ROUGH,
     ROUGH_WHY,
     Aggregate,
@@ -38,8 +36,9 @@ from mddpg_cli.report import (
     compare_runs,
 )
 from mddpg_cli.settings import score_range
-from mddpg_cli.store import Policy, RunFilter, Store, read_frame
-from mddpg_cli.study import Study, method_of_runs, read_tuned
+from mddpg_cli.store import RunFilter, Store
+from mddpg_cli.study import method_of_runs, read_tuned
+from mddpg_cli.study_file import Study
 
 VIEWS = {
     "env_steps": "equal total env steps: every method at the same env steps, up to the budget",
@@ -48,15 +47,6 @@ VIEWS = {
         "the other methods' env steps"
     ),
 }
-FRAMES = 6
-
-
-@dataclass
-class EnvGroup:
-    env: str
-    store: Store
-    group: str
-    methods: dict[int, str]  # run id -> study method
 
 
 def groups(study: Study, db: str | None = None) -> dict[str, EnvGroup]:
@@ -104,18 +94,16 @@ def _p_text(p: float | None, low: float | None, high: float | None) -> str:
 def last_quarter_scores(store: Store, report: Report) -> dict[tuple[str, str], list[float]]:
     """(env, method) -> each finished run's mean evaluation return over the last quarter
     of its evaluations up to the report's point of its clock, by seed."""
-    runs = read_frame(store, "runs", report.run_ids)
-    runs = runs[runs["status"] == "finished"].sort_values("seed")
-    evals = read_frame(store, "evals", report.run_ids)
-    column = stats.X_COLUMNS[report.x]
+    found = evaluated(store, report.run_ids)
+    column = CLOCKS[report.x].column
     at = {r.env: r.at for r in report.rows}
     out: dict[tuple[str, str], list[float]] = {}
-    for run_id, env in zip(runs["run_id"], runs["env_id"], strict=True):
-        curve = evals[evals["run_id"] == run_id].sort_values(column)
+    for run_id, env in zip(found.runs["run_id"], found.runs["env_id"], strict=True):
+        curve = found.evals[found.evals["run_id"] == run_id].sort_values(column)
         inside = curve[curve[column] <= at.get(env, -1)]["mean_return"].to_numpy(float)
         if inside.size:
             key = (env, report.methods[int(run_id)])
-            out.setdefault(key, []).append(stats.last_quarter_mean(inside))
+            out.setdefault(key, []).append(scores.last_quarter_mean(inside))
     return out
 
 
@@ -162,15 +150,11 @@ def build(study: Study, found: dict[str, EnvGroup]) -> dict[str, dict[str, Repor
     return reports
 
 
-def _order(study: Study) -> list[str]:
-    return [*study.baselines, study.challenger]
-
-
 def env_table(study: Study, report: Report, env: str) -> list[str]:
     records = {r["algo"]: r for r in report.records if r["env_id"] == env}
     first = next(iter(records.values()))
     limit = first["threshold"]
-    clock = CLOCKS[report.x]
+    clock = CLOCKS[report.x].words
     to = f"{clock} to {limit:g}" if limit is not None else f"{clock} to threshold"
     c = study.challenger
     lines = [
@@ -178,7 +162,7 @@ def env_table(study: Study, report: Report, env: str) -> list[str]:
         f"| exact p | last-quarter mean | P({c} > method), last quarter | exact p | verdict |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
-    for method in _order(study):
+    for method in method_order(study):
         r = records.get(method)
         if r is None:
             continue
@@ -257,7 +241,7 @@ def aggregate_lines(study: Study, result: list[Aggregate], reports: Any, clock: 
         "|---|---:|---:|---:|---:|---|" + "---:|" * len(envs),
     ]
     found = {a.algo: a for a in result}
-    for method in _order(study):
+    for method in method_order(study):
         a = found.get(method)
         if a is None:
             continue
@@ -286,7 +270,7 @@ def summary(
 ) -> list[str]:
     """One line per env and clock: each method's final mean, P(challenger > each baseline)."""
     c = study.challenger
-    order = _order(study)
+    order = method_order(study)
     head = ["env", "view, at", *order, *(f"P({c} > {b})" for b in study.baselines)]
     lines = [_row(head), "|---|---|" + "---:|" * (len(order) + len(study.baselines))]
     for env, by_view in reports.items():
@@ -297,7 +281,7 @@ def summary(
                 _p_text(r["p_improvement"], r["p_ci_low"], r["p_ci_high"]) if r else "-"
                 for r in (mine.get(b) for b in study.baselines)
             ]
-            at = f"{CLOCKS[view]}, {report.records[0]['at']:,.0f}"
+            at = f"{CLOCKS[view].words}, {report.records[0]['at']:,.0f}"
             lines.append(_row([env, at, *cells, *probabilities]))
     for view, every in aggregates.items():
         if not every:
@@ -310,7 +294,7 @@ def summary(
         ]
         envs = max(a.envs for a in every)
         name = f"all {envs} envs (IQM of normalized scores)"
-        lines.append(_row([name, CLOCKS[view], *cells, *probabilities]))
+        lines.append(_row([name, CLOCKS[view].words, *cells, *probabilities]))
     return lines
 
 
@@ -364,7 +348,8 @@ def markdown(
         for env, by_view in reports.items():
             report = by_view[view]
             at = report.records[0]["at"]
-            md += [f"### {env} at {at:,.0f} {CLOCKS[view]}", "", *env_table(study, report, env), ""]
+            head = f"### {env} at {at:,.0f} {CLOCKS[view].words}"
+            md += [head, "", *env_table(study, report, env), ""]
             records += report.records
         md += [
             "### All envs: normalized score (0: a random policy, 1: the stated best return)",
@@ -379,115 +364,13 @@ def markdown(
     return "\n".join(md) + "\n", records
 
 
-# ---------------------------------------------------------------------------- figures
-def figure4(study: Study, found: dict[str, EnvGroup], reports: Any, x: str, path: Path) -> None:
-    all_lines = []
-    for g in found.values():
-        all_lines += plots.lines(g.store, list(g.methods), y="eval", x=x)
-    ref = study.report.reference
-    marks: dict[str, tuple[float, float]] = {}
-    label = "reference point"
-    if ref is not None:
-        if x == "agent_steps":
-            marks, label = dict(ref.points), ref.label
-        else:
-            marks = {env: (ref.agents * a, y) for env, (a, y) in ref.points.items()}
-            label = (
-                f"{ref.label}, at {ref.agents}x its agent steps" if ref.agents != 1 else ref.label
-            )
-    title = (
-        "Figure 4 at equal agent steps (the paper's x-axis)"
-        if x == "agent_steps"
-        else "Figure 4 at equal total env steps"
-    )
-    fig = plots.draw(all_lines, x=x, title=title, marks=marks or None, mark_label=label)
-    for ax, env in zip(fig.axes, dict.fromkeys(line.env_id for line in all_lines), strict=False):
-        at = reports[env][x].records[0]["at"]
-        ax.set_xlim(0, max(at, marks.get(env, (0.0, 0.0))[0]) * 1.04)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def sigma_figure(found: dict[str, EnvGroup], path: Path) -> bool:
-    """sigma and d against delta for the parameter-noise runs; False if there are none."""
-    envs = [
-        env for env, g in found.items()
-        if any(r.config.get("algo") in plots.PARAMETER_NOISE for r in _runs(g))
-    ]  # fmt: skip
-    if not envs:
-        return False
-    fig, axes = plt.subplots(
-        2, len(envs), figsize=(max(4.2 * len(envs), 6.4), 6.4), squeeze=False,
-        layout="constrained",
-    )  # fmt: skip
-    for col, env in enumerate(envs):
-        g = found[env]
-        runs = [r for r in _runs(g) if r.algo in plots.PARAMETER_NOISE]
-        ids = [r.id for r in runs]
-        deltas = {r.algo: float(r.config["delta"]) for r in runs}  # tuned per method
-        one_delta = len(set(deltas.values())) == 1
-        for row, y in enumerate(("sigma", "distance")):
-            ax = axes[row, col]
-            drawn = plots.lines(g.store, ids, y=y, x="env_steps", window=5)
-            styles = plots.line_styles(drawn)  # a method's lines of other settings differ
-            for line in drawn:
-                colour, style = styles[line.label]
-                ax.plot(line.x, line.mean, color=colour, ls=style, lw=1.4, label=line.label)
-                if line.low is not None and line.high is not None:
-                    ax.fill_between(line.x, line.low, line.high, color=colour, alpha=0.2, lw=0)
-            if y == "distance" and one_delta:
-                delta = next(iter(deltas.values()))
-                ax.axhline(delta, color="black", ls="--", lw=1.0, label=f"delta = {delta:g}")
-            elif y == "distance":  # each method's own target, in its colour
-                for algo, delta in deltas.items():
-                    colour = plots.METHODS.get(algo, (plots.OTHER_COLOUR, ""))[0]
-                    ax.axhline(delta, color=colour, ls="--", lw=1.0, label=f"delta = {delta:g}")
-            ax.set_title(env if row == 0 else "")
-            ax.set_xlabel("environment steps (all agents)")
-            ax.set_ylabel("sigma (parameter noise std)" if y == "sigma" else "distance d")
-            ax.grid(alpha=0.3)
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
-            if col == 0 or (y == "distance" and not one_delta):
-                ax.legend(fontsize=7)
-    fig.suptitle(
-        "Adaptive parameter noise: sigma, and d against its target delta\n"
-        "(mean over seeds, 95% band, 5-episode average)",
-        fontsize=10,
-    )
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
-
-
-def _runs(g: EnvGroup) -> list[Any]:
-    return [r for r in g.store.runs(RunFilter(group=g.group)) if r.id in g.methods]
-
-
-def frame_strip(study: Study, g: EnvGroup, path: Path) -> None:
-    """The first study seed of every method: its final policy's first eval episode."""
-    rows = []
-    seed = study.seeds[0]
-    by_method = {g.methods[r.id]: r for r in _runs(g) if r.seed == seed}
-    for method in [m for m in _order(study) if m in by_method]:
-        run = by_method[method]
-        policy = g.store.policy(run.id, "final")
-        length = playback.replay(policy, run.env_id, episodes=1, seed=0).lengths[0]
-        played = playback.replay(
-            policy, run.env_id, episodes=1, seed=0, stills=playback.still_steps(length, FRAMES)
-        )
-        rows.append((f"{method}\nreturn {played.returns[0]:,.0f}", played.stills))
-    title = f"{g.env}, seed {seed} of each method: the final policy's episode (reset seed 0)"
-    fig = playback.strip_figure(rows, title)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
+# ------------------------------------------------------------------- replays
 def on_its_back(study: Study, g: EnvGroup) -> list[str]:
     """HalfCheetah: the share of each run's final-policy episode (reset seed 0) spent
     upside down (the torso pitched past 90 degrees: qpos[2] has a negative cosine); the
     paper says the OU agent flips on its back while the others run."""
     shares: dict[str, list[tuple[int, float]]] = {}
-    for run in sorted(_runs(g), key=lambda r: r.seed):
+    for run in sorted(g.run_rows(), key=lambda r: r.seed):
         share = _share_upside_down(g.store.policy(run.id, "final"), run.env_id)
         shares.setdefault(g.methods[run.id], []).append((run.seed, share))
     seeds = sorted({seed for runs in shares.values() for seed, _ in runs})
@@ -501,7 +384,7 @@ def on_its_back(study: Study, g: EnvGroup) -> list[str]:
         f"| method | {' | '.join(f'seed {s}' for s in seeds)} | runs mostly on its back |",
         f"|---|{'---:|' * len(seeds)}---:|",
     ]
-    for method in [m for m in _order(study) if m in shares]:
+    for method in [m for m in method_order(study) if m in shares]:
         by_seed = dict(shares[method])
         cells = [f"{by_seed[s]:.0%}" if s in by_seed else "-" for s in seeds]
         mostly = sum(share > 0.5 for _, share in shares[method])
@@ -542,17 +425,18 @@ def write(
     files[1].write_text(json.dumps(records, indent=1) + "\n")
     for clock in study.clocks:
         path = out / f"figure4_{clock}.png"
-        figure4(study, found, reports, clock, path)
+        at = {env: by_clock[clock].records[0]["at"] for env, by_clock in reports.items()}
+        figures.figure4(study, found, at, clock, path)
         files.append(path)
-    if sigma_figure(found, out / "sigma.png"):
+    if figures.sigma_figure(found, out / "sigma.png"):
         files.append(out / "sigma.png")
-    order = [*study.baselines, study.challenger]
-    if sparse_report.found_reward_figure(found, out / "found_reward.png", study.clocks, order):
+    order = method_order(study)
+    if figures.found_reward_figure(found, out / "found_reward.png", study.clocks, order):
         files.append(out / "found_reward.png")
     if frames and strip_env is not None and strip_env in found:
-        from mddpg_cli.study import short
+        from mddpg_cli.study_file import short
 
         path = out / f"{short(strip_env)}_frames.png"
-        frame_strip(study, found[strip_env], path)
+        figures.frame_strip(study, found[strip_env], path)
         files.append(path)
     return text, records, files

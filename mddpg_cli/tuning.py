@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from mddpg_cli.grid import raise_interrupt
-from mddpg_cli.study import Param, Study, jobs_for, plan, short
+from mddpg_cli.study import jobs_for, plan
+from mddpg_cli.study_file import Param, Study, short
 
 POLL_S = 1.0
 
@@ -47,7 +48,6 @@ class TrialResult:
     group: str
     state: str  # complete, pruned or failed
     score: float | None
-    reused: bool  # read from runs already in the tuning database
 
 
 def trial_group(env: str, method: str, values: dict[str, Any]) -> str:
@@ -97,7 +97,7 @@ def _suggest(trial: Any, param: Param, field_type: Any) -> Any:
 
 
 def _score(values: list[float], kind: str) -> float:
-    from mddpg_cli.stats import last_quarter_mean
+    from mddpg_cli.scores import last_quarter_mean
 
     y = np.asarray(values, float)
     return float(y[-1]) if kind == "final" else last_quarter_mean(y)
@@ -140,7 +140,8 @@ def tune(
     import optuna
 
     from mddpg_cli.config import field_type
-    from mddpg_cli.store import Store, database_url
+    from mddpg_cli.database import database_url
+    from mddpg_cli.store import Store
 
     tuning = study.tune
     assert tuning is not None
@@ -187,9 +188,7 @@ def tune(
                     values = settings_of(params, dict(frozen.params))
                     group = trial_group(env, method, values)
                     state = frozen.state.name.lower()
-                    results.append(
-                        TrialResult(env, method, values, group, state, frozen.value, True)
-                    )
+                    results.append(TrialResult(env, method, values, group, state, frozen.value))
                     taken.append(dict(frozen.params))
                 elif frozen.state == optuna.trial.TrialState.WAITING:  # enqueued, not asked
                     taken.append(dict(frozen.system_attrs.get("fixed_params", {})))
@@ -217,7 +216,7 @@ def tune(
             deferred.append((env, method, opt, trial, reported))  # the same settings: wait
             return None
         laid = plan(store, None, jobs)  # a run with the trial's settings, in any group
-        result = TrialResult(env, method, values, group, "complete", None, not laid.todo)
+        result = TrialResult(env, method, values, group, "complete", None)
         if not laid.todo:  # every seed of the trial is in the database already
             runs = [run for _, run in laid.kept]
             if any(r.status == "pruned" for r in runs):

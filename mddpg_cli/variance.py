@@ -6,7 +6,7 @@ Every quantity is over the *finished* runs with an evaluation of each env's grou
 A run's evaluation returns y_1, ..., y_m are its evaluations' mean returns in order.
 
 Scores of a run: final = y_m; last quarter = the mean of its last max(1, m // 4)
-evaluations (`stats.last_quarter_mean`, the study report's robust score).
+evaluations (`scores.last_quarter_mean`, the study report's robust score).
 
 Spread over a method's seeds, of each score: std = the sample standard deviation
 (ddof 1; none below 2 seeds) and IQR = the 75th minus the 25th percentile (numpy's
@@ -48,12 +48,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mddpg_cli import stats
+from mddpg_cli.curves import EnvGroup, evaluated, method_order
+from mddpg_cli.scores import last_quarter_mean
 from mddpg_cli.settings import score_range, threshold
-from mddpg_cli.store import read_frame
 
-if TYPE_CHECKING:  # study_report may import this module: no import cycle at run time
-    from mddpg_cli.study import Study
-    from mddpg_cli.study_report import EnvGroup
+if TYPE_CHECKING:
+    from mddpg_cli.study_file import Study
 
 RESAMPLES = 50_000
 SEED = 0
@@ -154,15 +154,11 @@ class VarianceRow:
 
 def _runs(g: EnvGroup) -> dict[str, list[tuple[int, np.ndarray]]]:
     """method -> (seed, evaluation returns in order) of its finished runs, by seed."""
-    ids = list(g.methods)
-    runs = read_frame(g.store, "runs", ids)
-    runs = runs[(runs["status"] == "finished") & (runs["env_id"] == g.env)].sort_values("seed")
-    evals = read_frame(g.store, "evals", ids).sort_values(["run_id", "idx"])
-    curves = {int(k): v["mean_return"].to_numpy(float) for k, v in evals.groupby("run_id")}
+    found = evaluated(g.store, list(g.methods), g.env)
+    curves = found.curves()
     out: dict[str, list[tuple[int, np.ndarray]]] = {}
-    for run_id, seed in zip(runs["run_id"], runs["seed"], strict=True):
-        if int(run_id) in curves:
-            out.setdefault(g.methods[int(run_id)], []).append((int(seed), curves[int(run_id)]))
+    for run_id, seed in zip(found.runs["run_id"], found.runs["seed"], strict=True):
+        out.setdefault(g.methods[int(run_id)], []).append((int(seed), curves[int(run_id)]))
     return out
 
 
@@ -182,7 +178,7 @@ def variance_rows(
         scores = {
             method: {
                 "final": np.array([y[-1] for _, y in runs]),
-                "last_quarter": np.array([stats.last_quarter_mean(y) for _, y in runs]),
+                "last_quarter": np.array([last_quarter_mean(y) for _, y in runs]),
             }
             for method, runs in by_method.items()
         }
@@ -262,7 +258,7 @@ def variance_lines(study: Study, groups: Mapping[str, EnvGroup]) -> list[str]:
         "run first reaches the threshold, the share of its later evaluations below "
         "random + 0.5 (best so far - random), random the env's random_return (0 if none).",
     ]
-    order = [m for m in [*study.baselines, c] if any(r.method == m for r in rows)]
+    order = [m for m in method_order(study) if any(r.method == m for r in rows)]
     for env in dict.fromkeys(r.env for r in rows):
         mine = {r.method: r for r in rows if r.env == env}
         first = next(iter(mine.values()))

@@ -195,7 +195,7 @@ def test_statistics_follow_their_definitions() -> None:
 def test_a_curve_is_cut_at_a_point_of_its_clock_and_never_extrapolated() -> None:
     import numpy as np
 
-    from mddpg_cli.stats import until
+    from mddpg_cli.scores import until
 
     x, y = np.array([0.0, 10.0, 20.0]), np.array([0.0, 10.0, 30.0])
     cut_x, cut_y = until(x, y, 15.0)
@@ -229,7 +229,7 @@ def test_aggregates_over_envs_normalize_and_use_a_stratified_bootstrap() -> None
 
 def test_the_report_aggregates_envs_with_a_score_range_at_3_seeds_or_more() -> None:
     from mddpg_cli.report import aggregate
-    from mddpg_cli.stats import Row
+    from mddpg_cli.scores import Row
 
     def row(env: str, algo: str, scores: list[float]) -> Row:
         return Row(env, algo, len(scores), 1.0, tuple(scores), 0, None, None, 0, 0, None, 0, None)
@@ -613,12 +613,12 @@ def test_the_live_progress_table_fits_the_terminal_and_never_cuts_an_env_id(
 ) -> None:
     from rich.console import Console
 
-    from mddpg_cli.commands.compare import _progress_table
+    from mddpg_cli.commands.grid_run import progress_table
     from mddpg_cli.store import Store
 
     db, group, _ = grid_db
     console = Console(width=width, record=True, file=open(os.devnull, "w"))  # noqa: SIM115
-    console.print(_progress_table(Store(str(db), create=False), group, 14, console))
+    console.print(progress_table(Store(str(db), create=False), group, 14, console))
     text = console.export_text()
     assert "InvertedPendulum-v5" in text and "Pendulum-v1" in text and "…" not in text
     assert "2 waiting" in text and max(len(line) for line in text.splitlines()) <= width

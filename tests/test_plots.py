@@ -15,9 +15,11 @@ from matplotlib.figure import Figure
 from matplotlib.transforms import Bbox
 from typer.testing import CliRunner
 
-from mddpg_cli import plots
+from mddpg_cli import curves, plots, stats
 from mddpg_cli.cli import app
-from mddpg_cli.plots import DELTA_COLOUR, METHODS, THRESHOLD_COLOUR, smooth
+from mddpg_cli.curves import METHODS, smooth
+from mddpg_cli.plots import COLOURS, DELTA_COLOUR, THRESHOLD_COLOUR
+from mddpg_cli.report import compare_runs
 from mddpg_cli.settings import threshold
 from mddpg_cli.store import RunFilter, Store
 from tests.conftest import TINY_CLI
@@ -56,10 +58,10 @@ def test_group_figure_has_a_panel_per_env_and_a_line_per_method(
     height, width = pixels.shape[:2]
     assert width > 1.5 * height  # two panels side by side
     assert (pixels < 0.95).any(axis=-1).mean() > 0.03  # not blank
-    for colour, _ in METHODS.values():
+    for colour in COLOURS.values():
         assert _has_colour(pixels, colour), colour
     left, right = pixels[:, : width // 2], pixels[:, width // 2 :]
-    assert _has_colour(left, METHODS["multi"][0]) and _has_colour(right, METHODS["multi"][0])
+    assert _has_colour(left, COLOURS["multi"]) and _has_colour(right, COLOURS["multi"])
 
 
 @pytest.mark.parametrize("y", ["train", "sigma", "distance", "critic_loss", "actor_loss"])
@@ -107,7 +109,7 @@ def test_a_single_multi_run_draws_every_agent_as_a_thin_line(
     )
     assert result.exit_code == 0, result.output
     pixels = _pixels(out)
-    assert _has_colour(pixels, METHODS["multi"][0])
+    assert _has_colour(pixels, COLOURS["multi"])
     assert _has_colour(pixels, "#444444", tolerance=0.25)  # the per-agent lines
 
 
@@ -172,13 +174,14 @@ def test_export_refuses_an_unknown_suffix(grid_db: tuple[Path, str, Any]) -> Non
 # ------------------------------------------------- lines that do not mislead
 @pytest.fixture(scope="module")
 def settings_db(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, int]]:
-    """Tiny real ddpg runs on Pendulum-v1: two seeds at ou_sigma 0.2, one at 0.5 with the
+    """Tiny real ddpg runs on Pendulum-v1: three seeds at ou_sigma 0.2, one at 0.5 with the
     same seed as the first, and a short run (one evaluation, at 200 steps) at 0.2."""
     db = tmp_path_factory.mktemp("settings") / "runs.db"
     runs = {
         "a": ["--seed", "0", "--ou-sigma", "0.2", "--steps", "600", "--eval-every", "200"],
         "b": ["--seed", "0", "--ou-sigma", "0.5", "--steps", "600", "--eval-every", "200"],
         "c": ["--seed", "1", "--ou-sigma", "0.2", "--steps", "600", "--eval-every", "200"],
+        "d": ["--seed", "3", "--ou-sigma", "0.2", "--steps", "600", "--eval-every", "200"],
         "short": ["--seed", "2", "--ou-sigma", "0.2", "--steps", "200", "--eval-every", "0"],
     }
     ids = {}
@@ -202,8 +205,10 @@ def _evals(db: Path, run_id: int, x: str = "env_steps") -> tuple[np.ndarray, np.
     return np.array([r[0] for r in rows], float), np.array([r[1] for r in rows], float)
 
 
-def _figure(db: Path, ids: list[int], out: Path, **kwargs: Any) -> Figure:
-    fig = plots.figure(Store(str(db)), ids, **kwargs)
+def _figure(
+    db: Path, ids: list[int], out: Path, y: str = "eval", title: str | None = None
+) -> Figure:
+    fig = plots.draw(curves.lines(Store(str(db)), ids, y=y), y=y, title=title)
     plots.write(fig, out)
     return fig
 
@@ -212,7 +217,7 @@ def test_same_seed_runs_with_different_ou_sigma_are_two_lines(
     settings_db: tuple[Path, dict[str, int]],
 ) -> None:
     db, ids = settings_db
-    lines = plots.lines(Store(str(db)), [ids["a"], ids["b"]])
+    lines = curves.lines(Store(str(db)), [ids["a"], ids["b"]])
     assert [line.label for line in lines] == [
         "DDPG (OU action noise), ou_sigma=0.2",
         "DDPG (OU action noise), ou_sigma=0.5",
@@ -235,12 +240,12 @@ def test_lines_of_one_method_differ_in_style_and_the_legend_names_them(
         for ln in both.axes[0].get_lines()
         if ln.get_linestyle() != "None" and ln.get_color() != THRESHOLD_COLOUR
     ]
-    assert {ln.get_color() for ln in drawn} == {METHODS["ddpg"][0]}
+    assert {ln.get_color() for ln in drawn} == {COLOURS["ddpg"]}
     assert len({ln.get_linestyle() for ln in drawn}) == 2
     texts = [t.get_text() for t in both.legends[0].get_texts()]
     assert any("ou_sigma=0.2" in t for t in texts) and any("ou_sigma=0.5" in t for t in texts)
     # Two lines draw clearly more of the method's colour inside the panel than one.
-    blue = METHODS["ddpg"][0]
+    blue = COLOURS["ddpg"]
     panel_both = _crop(_pixels(tmp_path / "both.png"), both.axes[0].get_position())
     panel_one = _crop(_pixels(tmp_path / "one.png"), one.axes[0].get_position())
     assert _colour_count(panel_both, blue) > 1.3 * _colour_count(panel_one, blue) > 0
@@ -256,7 +261,7 @@ def test_the_cli_plots_same_seed_runs_as_two_lines(
     )
     assert result.exit_code == 0, result.output
     assert result.stdout.strip() == str(out) and f"writing figure {out}" in result.stderr
-    assert _has_colour(_pixels(out), METHODS["ddpg"][0])
+    assert _has_colour(_pixels(out), COLOURS["ddpg"])
 
 
 def test_by_chooses_the_keys_and_labels_lines_by_them(
@@ -264,7 +269,7 @@ def test_by_chooses_the_keys_and_labels_lines_by_them(
 ) -> None:
     db, ids = settings_db
     chosen = [ids["a"], ids["b"], ids["c"]]
-    lines = plots.lines(Store(str(db)), chosen, by=plots.grouping_keys(["ou_sigma,hidden"]))
+    lines = curves.lines(Store(str(db)), chosen, by=curves.grouping_keys(["ou_sigma,hidden"]))
     assert [line.label for line in lines] == [
         "DDPG (OU action noise), ou_sigma=0.2, hidden=32",
         "DDPG (OU action noise), ou_sigma=0.5, hidden=32",
@@ -310,7 +315,7 @@ def test_by_an_unknown_or_fixed_key_is_one_line(
 
 def test_a_short_run_never_extends_its_line(settings_db: tuple[Path, dict[str, int]]) -> None:
     db, ids = settings_db
-    (line,) = plots.lines(Store(str(db)), [ids["a"], ids["c"], ids["short"]])
+    (line,) = curves.lines(Store(str(db)), [ids["a"], ids["c"], ids["short"]])
     assert line.run_ids == tuple(sorted([ids["a"], ids["c"], ids["short"]]))
     (short_x,), (short_y,) = _evals(db, ids["short"])
     (xa, ya), (xc, yc) = _evals(db, ids["a"]), _evals(db, ids["c"])
@@ -323,6 +328,44 @@ def test_a_short_run_never_extends_its_line(settings_db: tuple[Path, dict[str, i
     # a band only where 3 runs have data: two seeds' bootstrap is no 95% interval
     assert line.low is not None and line.high is not None
     assert not np.isnan(line.low[at_short]).any() and np.isnan(line.low[~at_short]).all()
+
+
+def test_the_band_at_each_point_is_the_interval_of_the_runs_with_data_there() -> None:
+    x = np.arange(0.0, 1000.0, 100.0)
+    rng = np.random.default_rng(0)
+    per_run = [(x, rng.normal(size=x.size)) for _ in range(3)] + [(x[:5], rng.normal(size=5))]
+    grid, _, runs, low, high = curves._mean_over_runs(per_run)
+    assert low is not None and high is not None
+    for i, at in enumerate(grid):
+        there = [np.interp(at, rx, ry) for rx, ry in per_run if rx[0] <= at <= rx[-1]]
+        assert runs[i] == len(there) in (3, 4)
+        assert (low[i], high[i]) == pytest.approx(stats.mean_ci(there), rel=1e-12)
+
+
+def test_a_line_s_band_is_the_compare_table_s_interval_where_the_table_compares(
+    settings_db: tuple[Path, dict[str, int]],
+) -> None:
+    db, ids = settings_db
+    store = Store(str(db))
+    chosen = [ids["a"], ids["c"], ids["d"]]
+    (record,) = compare_runs(store, "sigma 0.2", dict.fromkeys(chosen, "ddpg")).records
+    (line,) = curves.lines(store, chosen)
+    assert line.low is not None and line.high is not None
+    (at,) = np.flatnonzero(line.x == record["at"])
+    assert line.runs[at] == record["seeds"] == 3
+    assert line.mean[at] == pytest.approx(record["final_mean"], rel=1e-12)
+    band = (line.low[at], line.high[at])
+    assert band == pytest.approx((record["ci_low"], record["ci_high"]), rel=1e-12)
+
+
+def test_plots_draws_what_it_is_given_and_reads_no_store_or_settings_file() -> None:
+    import ast
+
+    tree = ast.parse(Path(plots.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    readers = {"mddpg_cli.store", "mddpg_cli.database", "mddpg_cli.models", "mddpg_cli.settings"}
+    assert "mddpg_cli.curves" in imported and not imported & readers
 
 
 def test_a_run_stops_counting_after_its_last_evaluation_on_any_clock(
@@ -340,7 +383,7 @@ def test_a_run_stops_counting_after_its_last_evaluation_on_any_clock(
         con.execute(
             "update evaluations set wall_s = ? where run_id = ?", (wall_short, ids["short"])
         )
-    (line,) = plots.lines(Store(str(db)), [ids["a"], ids["short"]], x="wall")
+    (line,) = curves.lines(Store(str(db)), [ids["a"], ids["short"]], x="wall")
     past = line.x > wall_short
     assert past.any() and line.x.max() == wall_a[-1]
     np.testing.assert_array_equal(line.runs[past], 1)
@@ -351,7 +394,7 @@ def test_a_run_with_one_evaluation_is_marked(
     settings_db: tuple[Path, dict[str, int]], tmp_path: Path
 ) -> None:
     db, ids = settings_db
-    (line,) = plots.lines(Store(str(db)), [ids["short"]])
+    (line,) = curves.lines(Store(str(db)), [ids["short"]])
     (x,), (y,) = _evals(db, ids["short"])
     assert line.single == ((ids["short"], x, y),)
     fig = _figure(db, [ids["short"]], tmp_path / "one.png")
@@ -361,7 +404,7 @@ def test_a_run_with_one_evaluation_is_marked(
     assert [(ln.get_xdata()[0], ln.get_ydata()[0]) for ln in markers] == [(x, y)]
     # The marker shows in the panel: enough of the method's colour for a diamond, not a dot.
     panel = _crop(_pixels(tmp_path / "one.png"), fig.axes[0].get_position())
-    assert _colour_count(panel, METHODS["ddpg"][0], tolerance=0.1) > 40
+    assert _colour_count(panel, COLOURS["ddpg"], tolerance=0.1) > 40
 
 
 def test_runs_with_many_evaluations_are_not_marked(
@@ -387,9 +430,9 @@ def test_the_figure_has_one_legend_outside_every_panel(
     for ax in fig.axes:
         assert not legend.overlaps(ax.get_position()), ax.get_title()
     texts = [t.get_text() for t in fig.legends[0].get_texts()]
-    assert sum(METHODS["multi"][1] in t for t in texts) == 1  # once, not once per panel
+    assert sum(METHODS["multi"] in t for t in texts) == 1  # once, not once per panel
     pixels = _crop(_pixels(out), legend)
-    for colour, _ in METHODS.values():
+    for colour in COLOURS.values():
         assert _colour_count(pixels, colour) > 20, colour  # the handles, below the panels
 
 
@@ -408,12 +451,12 @@ def test_a_long_title_is_wrapped_inside_the_figure(
     assert 0 <= box.x0 < box.x1 <= 1 and box.y1 <= 1  # inside the figure
 
 
-def _pendulum_lines(grid_db: tuple[Path, str, Any], y: str = "eval") -> list[plots.Line]:
+def _pendulum_lines(grid_db: tuple[Path, str, Any], y: str = "eval") -> list[curves.Line]:
     """The drawn lines of the grid's Pendulum-v1 runs, one per method."""
     db, group, _ = grid_db
     store = Store(str(db))
     runs = store.runs(RunFilter(group=group, env_id="Pendulum-v1"))
-    return plots.lines(store, [r.id for r in runs], y=y)
+    return curves.lines(store, [r.id for r in runs], y=y)
 
 
 def test_a_legend_too_wide_for_two_columns_takes_one(
@@ -576,7 +619,7 @@ def test_an_episode_the_budget_cut_off_is_left_out_of_training_return_curves(
     store = Store(str(db))
     (run,) = store.runs(RunFilter())
     assert [e.complete for e in store.episodes(run.id)] == [True, True, False]  # 200, 200, 100
-    (train,) = plots.lines(store, [run.id], y="train")
+    (train,) = curves.lines(store, [run.id], y="train")
     assert train.x.tolist() == [200.0, 400.0]  # the 100-step stub is no return to plot
-    (loss,) = plots.lines(store, [run.id], y="critic_loss")
+    (loss,) = curves.lines(store, [run.id], y="critic_loss")
     assert loss.x.tolist() == [200.0, 400.0, 500.0]  # other series keep it

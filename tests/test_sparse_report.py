@@ -17,21 +17,20 @@ import pytest
 
 from mddpg_cli import stats
 from mddpg_cli import study as studies
+from mddpg_cli.curves import EnvGroup, groups_of_runs
+from mddpg_cli.figures import found_reward_figure
 from mddpg_cli.records import EpisodeRecord, EvalRecord
 from mddpg_cli.runner import execute_pack
 from mddpg_cli.sparse_report import (
     SparseRow,
     final_success,
-    found_reward_figure,
-    groups_of_runs,
     sparse_lines,
     sparse_records,
     sparse_rows,
     success_above,
     success_bounds,
 )
-from mddpg_cli.store import Store
-from mddpg_cli.study_report import EnvGroup
+from mddpg_cli.store import Store, read_frame
 from tests.conftest import tiny_config
 
 SPARSE = "mddpg/SparsePendulum-v1"  # success_above = 0: an upright step pays 1
@@ -293,7 +292,8 @@ def test_real_runs_first_rewards_are_their_first_rewarded_episodes_in_the_store(
         first = rows[run.algo].first_reward["env_steps"]
         k = rows[run.algo].seeds.index(run.seed)
         steps = {e.index: e.env_steps for e in store.episodes(run.id)}
-        hits = [a.episode for a in store.agent_episodes(run.id) if a.episode_return > 0]
+        agents = read_frame(store, "agents", [run.id])
+        hits = agents.loc[agents["episode_return"] > 0, "episode"].tolist()
         assert first.times[k] == (steps[min(hits)] if hits else 800)
         assert first.censored[k] == (not hits)
         final = store.evaluations(run.id)[-1]

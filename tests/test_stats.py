@@ -12,12 +12,12 @@ import pytest
 from scipy import stats as sps
 
 from mddpg_cli import stats
+from mddpg_cli.scores import last_quarter_mean
 from mddpg_cli.stats import (
     aggregate_improvement,
     aggregate_iqm,
     exact_split_count,
     fisher_exact_p,
-    last_quarter_mean,
     mean_ci,
     permutation_p_value,
     probability_of_improvement,
@@ -137,6 +137,21 @@ def test_a_resampled_mean_interval_is_stable_across_resampling_seeds() -> None:
 def test_the_mean_interval_of_one_value_or_equal_values_is_the_point() -> None:
     assert mean_ci([7.0]) == (7.0, 7.0)
     assert mean_ci([2.5, 2.5, 2.5, 2.5]) == (2.5, 2.5)
+
+
+@pytest.mark.parametrize("seeds", [3, 10, 12])  # counted exactly, and resampled
+def test_a_curve_s_interval_at_each_point_is_the_mean_interval_of_its_values_there(
+    seeds: int,
+) -> None:
+    curves = np.random.default_rng(seeds).normal(-140.0, 20.0, (seeds, 40))  # [seeds, points]
+    curves[:, 5] = 1000.0  # every seed at a return cap: no spread, the point itself
+    curves[: seeds // 2, 6] = 1000.0  # half the seeds at the cap: ties across resamples
+    assert stats.BLOCK < 40  # more points than one block
+    low, high = stats.mean_ci_columns(curves)
+    for point in range(40):
+        alone = mean_ci(curves[:, point])
+        assert (low[point], high[point]) == pytest.approx(alone, rel=1e-12, abs=1e-9), point
+    assert low[5] == high[5] == 1000.0
 
 
 # ---------------------------------------------------------------- aggregates over envs

@@ -15,11 +15,10 @@ import numpy as np
 import pytest
 
 from mddpg_cli import study as studies
+from mddpg_cli.curves import EnvGroup, groups_of_runs
 from mddpg_cli.records import EvalRecord
 from mddpg_cli.runner import execute_pack
-from mddpg_cli.sparse_report import groups_of_runs
 from mddpg_cli.store import Store
-from mddpg_cli.study_report import EnvGroup
 from mddpg_cli.variance import (
     RESAMPLES,
     VarianceRow,

@@ -53,14 +53,16 @@ def plot(
 ) -> None:
     """Write the Figure-4 plot: one panel per env, one line per method and setting, the mean
     over seeds with a 95% band."""
-    from mddpg_cli import plots  # matplotlib and scipy load only when plotting
+    from mddpg_cli import curves, plots  # matplotlib and scipy load only when plotting
 
     if smooth < 1:
         raise MddpgError(f"--smooth must be at least 1, got {smooth}.")
-    keys = plots.grouping_keys(by) if by else None
+    keys = curves.grouping_keys(by) if by else None
     plots.check_output(out)
     store = Store(db, create=False)
     ids = select_runs(store, run_ids, group=group, env=env, algo=algo)
-    fig = plots.figure(store, ids, y=str(y.value), x=str(x.value), window=smooth, by=keys)
+    y_axis, clock = str(y.value), str(x.value)
+    drawn = curves.lines(store, ids, y=y_axis, x=clock, window=smooth, by=keys)
+    fig = plots.draw(drawn, y=y_axis, x=clock)
     announce_figure(out)
     typer.echo(str(plots.write(fig, out)))

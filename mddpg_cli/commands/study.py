@@ -9,13 +9,13 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 
-from mddpg_cli.commands.compare import (
+from mddpg_cli.commands.grid_run import (
     Backend,
-    _check_envs,
-    _cores,
-    _pack_size,
-    _parse_sets,
-    _print_plan,
+    check_envs,
+    cores,
+    parse_sets,
+    print_plan,
+    runs_per_pack,
     train_packs,
 )
 from mddpg_cli.commands.options import stdout_console
@@ -89,10 +89,10 @@ def tune(
     if study.tune is None:
         raise MddpgError(f"{file}: has no [tune] table; add one to tune (see docs/study-file.md).")
     chosen_envs = _envs(study, envs)
-    _check_envs(chosen_envs, [])  # the cells are checked by `load`
+    check_envs(chosen_envs, [])  # the cells are checked by `load`
     if parallel is not None and parallel < 1:
         raise MddpgError(f"--parallel must be at least 1, got {parallel}.")
-    workers = parallel or study.tune.parallel or _cores()
+    workers = parallel or study.tune.parallel or cores()
     err = Console(stderr=True)
     err.print(
         f"study {study.name}: tuning {', '.join(chosen_envs)} on seeds "
@@ -162,11 +162,12 @@ def run(
     ones resumed, missing ones started."""
     from mddpg_cli import grid
     from mddpg_cli import study as studies
-    from mddpg_cli.store import Store, database_url
+    from mddpg_cli.database import database_url
+    from mddpg_cli.store import Store
 
     study = _load(file)
     chosen_envs = _envs(study, envs)
-    extra = _parse_sets(overrides or [])
+    extra = parse_sets(overrides or [])
     if "per_algo" in extra:
         raise MddpgError(
             "--set ALGO.KEY=VALUE is compare's; in a study, set it in the method's entry."
@@ -183,9 +184,9 @@ def run(
         )
     if jobs is not None and jobs < 1:
         raise MddpgError(f"--jobs must be at least 1, got {jobs}.")
-    pack_size = _pack_size(pack)
-    workers = jobs or study.jobs or _cores()
-    _check_envs(chosen_envs, [])  # the cells are checked by `load`
+    pack_size = runs_per_pack(pack)
+    workers = jobs or study.jobs or cores()
+    check_envs(chosen_envs, [])  # the cells are checked by `load`
     tuned = studies.read_tuned(study)
     err = Console(stderr=True)
     for env in chosen_envs:
@@ -211,7 +212,7 @@ def run(
         if dry_run:
             stdout_console().print(head)
             if packs:  # each pack, and the time from the rates of finished runs in its db
-                _print_plan(packs, store, workers)
+                print_plan(packs, store, workers)
             continue
         err.print(head)
         if not laid.todo:

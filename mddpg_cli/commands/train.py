@@ -15,14 +15,14 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from mddpg_cli.commands.compare import _parse_sets
+from mddpg_cli.commands.grid_run import parse_sets
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.config import FIELDS, field_type
 from mddpg_cli.errors import MddpgError
 
 if TYPE_CHECKING:
-    from mddpg_cli.trainer import Progress as Progress_
-    from mddpg_cli.trainer import TrainResult
+    from mddpg_cli.records import Progress as Progress_
+    from mddpg_cli.records import TrainResult
 
 HELP = (
     "Train one run: --algo ddpg | ddpg-param | multi on --env ENV_ID for --steps total "
@@ -167,7 +167,7 @@ def command() -> Any:
         db = kwargs.pop("db")
         name = kwargs.pop("name")
         resume = kwargs.pop("resume")
-        sets = _parse_sets(kwargs.pop("overrides") or [], grid=False)
+        sets = parse_sets(kwargs.pop("overrides") or [], grid=False)
         typed = {k for k in kwargs if _given(ctx, k)}
         settings = {k: kwargs[k] for k in typed if k in FIELDS}
         for key in sets.keys() & settings.keys():

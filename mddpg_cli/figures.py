@@ -1,0 +1,190 @@
+"""The study report's figures: Figure 4 at a clock with the study's reference points,
+sigma and d against delta, the share of seeds that found a sparse reward, and the frame
+strip of final policies. Each reads its data (curves, sparse_report, playback) and
+draws it with the styles of plots.py."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from mddpg_cli import curves, playback, plots
+from mddpg_cli.curves import EnvGroup, method_order
+from mddpg_cli.sparse_report import sparse_rows
+from mddpg_cli.study_file import CLOCKS
+
+if TYPE_CHECKING:
+    from mddpg_cli.study_file import Study
+
+FRAMES = 6  # stills of each final policy's episode in the frame strip
+
+
+def figure4(
+    study: Study, found: Mapping[str, EnvGroup], at: Mapping[str, float], x: str, path: Path
+) -> None:
+    """Figure 4 on the clock `x`, each env's panel up to `at[env]` (its table's point)."""
+    all_lines = []
+    for g in found.values():
+        all_lines += curves.lines(g.store, list(g.methods), y="eval", x=x)
+    ref = study.report.reference
+    marks: dict[str, tuple[float, float]] = {}
+    label = "reference point"
+    if ref is not None:
+        if x == "agent_steps":
+            marks, label = dict(ref.points), ref.label
+        else:
+            marks = {env: (ref.agents * a, y) for env, (a, y) in ref.points.items()}
+            label = (
+                f"{ref.label}, at {ref.agents}x its agent steps" if ref.agents != 1 else ref.label
+            )
+    title = (
+        "Figure 4 at equal agent steps (the paper's x-axis)"
+        if x == "agent_steps"
+        else "Figure 4 at equal total env steps"
+    )
+    fig = plots.draw(all_lines, x=x, title=title, marks=marks or None, mark_label=label)
+    for ax, env in zip(fig.axes, dict.fromkeys(line.env_id for line in all_lines), strict=False):
+        ax.set_xlim(0, max(at[env], marks.get(env, (0.0, 0.0))[0]) * 1.04)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def sigma_figure(found: Mapping[str, EnvGroup], path: Path) -> bool:
+    """sigma and d against delta for the parameter-noise runs; False if there are none."""
+    envs = [
+        env for env, g in found.items()
+        if any(r.config.get("algo") in curves.PARAMETER_NOISE for r in g.run_rows())
+    ]  # fmt: skip
+    if not envs:
+        return False
+    fig, axes = plt.subplots(
+        2, len(envs), figsize=(max(4.2 * len(envs), 6.4), 6.4), squeeze=False,
+        layout="constrained",
+    )  # fmt: skip
+    for col, env in enumerate(envs):
+        g = found[env]
+        runs = [r for r in g.run_rows() if r.algo in curves.PARAMETER_NOISE]
+        ids = [r.id for r in runs]
+        deltas = {r.algo: float(r.config["delta"]) for r in runs}  # tuned per method
+        one_delta = len(set(deltas.values())) == 1
+        for row, y in enumerate(("sigma", "distance")):
+            ax = axes[row, col]
+            drawn = curves.lines(g.store, ids, y=y, x="env_steps", window=5)
+            styles = plots.line_styles(drawn)  # a method's lines of other settings differ
+            for line in drawn:
+                colour, style = styles[line.label]
+                ax.plot(line.x, line.mean, color=colour, ls=style, lw=1.4, label=line.label)
+                if line.low is not None and line.high is not None:
+                    ax.fill_between(line.x, line.low, line.high, color=colour, alpha=0.2, lw=0)
+            if y == "distance" and one_delta:
+                delta = next(iter(deltas.values()))
+                ax.axhline(delta, color="black", ls="--", lw=1.0, label=f"delta = {delta:g}")
+            elif y == "distance":  # each method's own target, in its colour
+                for algo, delta in deltas.items():
+                    colour = plots.method_colour(algo)
+                    ax.axhline(delta, color=colour, ls="--", lw=1.0, label=f"delta = {delta:g}")
+            ax.set_title(env if row == 0 else "")
+            ax.set_xlabel("environment steps (all agents)")
+            ax.set_ylabel("sigma (parameter noise std)" if y == "sigma" else "distance d")
+            ax.grid(alpha=0.3)
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
+            if col == 0 or (y == "distance" and not one_delta):
+                ax.legend(fontsize=7)
+    fig.suptitle(
+        "Adaptive parameter noise: sigma, and d against its target delta\n"
+        "(mean over seeds, 95% band, 5-episode average)",
+        fontsize=10,
+    )
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def frame_strip(study: Study, g: EnvGroup, path: Path) -> None:
+    """The first study seed of every method: its final policy's first eval episode."""
+    rows = []
+    seed = study.seeds[0]
+    by_method = {g.methods[r.id]: r for r in g.run_rows() if r.seed == seed}
+    for method in [m for m in method_order(study) if m in by_method]:
+        run = by_method[method]
+        policy = g.store.policy(run.id, "final")
+        length = playback.replay(policy, run.env_id, episodes=1, seed=0).lengths[0]
+        played = playback.replay(
+            policy, run.env_id, episodes=1, seed=0, stills=playback.still_steps(length, FRAMES)
+        )
+        rows.append((f"{method}\nreturn {played.returns[0]:,.0f}", played.stills))
+    title = f"{g.env}, seed {seed} of each method: the final policy's episode (reset seed 0)"
+    fig = playback.strip_figure(rows, title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _colour(method: str, k: int) -> str:
+    if method in plots.COLOURS:
+        return plots.COLOURS[method]
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    return str(cycle[k % len(cycle)])
+
+
+def found_reward_figure(
+    groups: Mapping[str, EnvGroup],
+    path: Path,
+    x: str | Sequence[str] = CLOCKS,
+    order: Sequence[str] | None = None,
+) -> bool:
+    """Per sparse env (a column) and clock in `x` (a row): the fraction of each method's
+    seeds that have found the reward by then, a step function up to the horizon, saved
+    to `path` (PNG); False, and nothing written, without a sparse env. `order`: the
+    methods' order in the legend (study_report's: baselines, then the challenger)."""
+    clocks = (x,) if isinstance(x, str) else tuple(x)
+    rows = sparse_rows(groups, None, clocks)
+    envs = list(dict.fromkeys(r.env for r in rows))
+    if not envs:
+        return False
+    methods = list(dict.fromkeys([*(order or []), *(r.method for r in rows)]))
+    fig, axes = plt.subplots(
+        len(clocks), len(envs), figsize=(4.4 * len(envs), 3.4 * len(clocks)),
+        squeeze=False, layout="constrained",
+    )  # fmt: skip
+    for col, env in enumerate(envs):
+        mine = {r.method: r for r in rows if r.env == env}
+        for row, clock in enumerate(clocks):
+            ax = axes[row, col]
+            for k, method in enumerate(methods):
+                r = mine.get(method)
+                if r is None:
+                    continue
+                f = r.first_reward[clock]
+                hits = np.sort([t for t, c in zip(f.times, f.censored, strict=True) if not c])
+                steps = np.concatenate([[0.0], hits, [f.horizon]])
+                share = np.concatenate([[0.0], np.arange(1, hits.size + 1), [hits.size]])
+                ax.step(
+                    steps, share / len(r.seeds), where="post", color=_colour(method, k),
+                    lw=1.6, label=f"{method} ({f.found}/{len(r.seeds)})",
+                )  # fmt: skip
+            # a little past the horizon, so a find at the horizon itself shows
+            ax.set_xlim(0, next(iter(mine.values())).first_reward[clock].horizon * 1.03)
+            ax.set_ylim(-0.03, 1.03)
+            ax.set_title(env if row == 0 else "", fontsize=10)
+            ax.set_xlabel(
+                "environment steps (all agents)" if clock == "env_steps" else "agent steps"
+            )
+            ax.set_ylabel("share of seeds that found the reward")
+            ax.grid(alpha=0.3)
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
+            ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle(
+        "Sparse rewards: share of seeds that found the reward\n"
+        "(a training episode of some agent returned above success_above)",
+        fontsize=9,
+    )
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True

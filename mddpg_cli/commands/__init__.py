@@ -1,0 +1,1 @@
+"""The `mddpg` subcommands, one module each (Typer functions that parse, call and print)."""

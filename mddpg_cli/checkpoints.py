@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.records import PolicySnapshot
 
 if TYPE_CHECKING:
     from sqlalchemy.engine import Engine
@@ -125,8 +126,6 @@ def capture(run: Run) -> dict[str, Any]:
 
 def restore(run: Run, state: dict[str, Any]) -> None:
     """Put `run` back where `capture` found it (a fresh run of a fresh pack)."""
-    from mddpg_cli.records import PolicySnapshot
-
     if state.get("format") != CHECKPOINT_FORMAT:
         raise MddpgError(
             "the checkpoint was written by another mddpg version; it cannot "

@@ -21,6 +21,8 @@ from mddpg_cli.sparse_report import sparse_rows
 from mddpg_cli.study_file import CLOCKS
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from mddpg_cli.study_file import Study
 
 FRAMES = 6  # stills of each final policy's episode in the frame strip
@@ -52,8 +54,7 @@ def figure4(
     fig = plots.draw(all_lines, x=x, title=title, marks=marks or None, mark_label=label)
     for ax, env in zip(fig.axes, dict.fromkeys(line.env_id for line in all_lines), strict=False):
         ax.set_xlim(0, max(at[env], marks.get(env, (0.0, 0.0))[0]) * 1.04)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def sigma_figure(found: Mapping[str, EnvGroup], path: Path) -> bool:
@@ -102,8 +103,7 @@ def sigma_figure(found: Mapping[str, EnvGroup], path: Path) -> bool:
         "(mean over seeds, 95% band, 5-episode average)",
         fontsize=10,
     )
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return True
 
 
@@ -122,6 +122,11 @@ def frame_strip(study: Study, g: EnvGroup, path: Path) -> None:
         rows.append((f"{method}\nreturn {played.returns[0]:,.0f}", played.stills))
     title = f"{g.env}, seed {seed} of each method: the final policy's episode (reset seed 0)"
     fig = playback.strip_figure(rows, title)
+    _save(fig, path)
+
+
+def _save(fig: Figure, path: Path) -> None:
+    """Every study figure at one resolution; the figure is closed after."""
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -185,6 +190,5 @@ def found_reward_figure(
         "(a training episode of some agent returned above success_above)",
         fontsize=9,
     )
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return True

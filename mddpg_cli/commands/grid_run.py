@@ -139,8 +139,10 @@ def print_plan(packs: list[Any], store: Store | None, jobs: int | None) -> None:
     out = stdout_console()
     seconds: list[float] = []
     unknown = set()
+    hidden: set[int] = set()
     for k, pack in enumerate(packs):
         configs = [resolve(job.settings) for job in pack]
+        hidden |= {config.hidden for config in configs}
         times = []
         for config in configs:
             measured = rates.get((config.env, config.algo, config.hidden))
@@ -162,7 +164,6 @@ def print_plan(packs: list[Any], store: Store | None, jobs: int | None) -> None:
     total = sum(len(p) for p in packs)
     from mddpg_cli.grid import PACK_UP_TO_HIDDEN
 
-    hidden = {c.hidden for p in packs for c in map(_config, p)}
     wide = sorted(h for h in hidden if h > PACK_UP_TO_HIDDEN)
     if wide and all(len(p) == 1 for p in packs):
         out.print(
@@ -179,12 +180,6 @@ def print_plan(packs: list[Any], store: Store | None, jobs: int | None) -> None:
             f"{total} run(s) in {len(packs)} pack(s), {len(workers)} at once: about "
             f"{max(workers) / 60:.0f} min, from the rates of finished runs in the database"
         )
-
-
-def _config(job: Any) -> Any:
-    from mddpg_cli.runner import resolve
-
-    return resolve(job.settings)
 
 
 def runs_per_pack(text: str) -> int | None:

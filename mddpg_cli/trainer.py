@@ -220,14 +220,7 @@ class Pack:
         """Train every run to its budget (or until stopped). A run that diverges ends
         `diverged` and the others go on. Raises `StopRequested` once every run that
         was training has stopped after `request_stop`."""
-        for k, (run, sink) in enumerate(zip(self.runs, sinks, strict=True)):
-            run.sink = sink
-            if progress is not None:
-                run.progress = lambda p, k=k: progress(k, p)
-            if run.env_steps >= run.config.steps:
-                run.status = "finished"
-            elif run.training:
-                self._start_episode(run)
+        self.begin(sinks, progress)
         while any(run.training for run in self.runs):
             self.step()
         self.clock.lap("other")
@@ -236,6 +229,22 @@ class Pack:
                 "stopped at env step " + ", ".join(str(run.env_steps) for run in self.runs)
             )
         return [run.result() for run in self.runs]
+
+    def begin(
+        self,
+        sinks: list[MetricsSink],
+        progress: Callable[[int, Progress], None] | None = None,
+    ) -> None:
+        """Give each run its sink and start its first episode (a run at its budget is
+        finished); `step` then trains them."""
+        for k, (run, sink) in enumerate(zip(self.runs, sinks, strict=True)):
+            run.sink = sink
+            if progress is not None:
+                run.progress = lambda p, k=k: progress(k, p)
+            if run.env_steps >= run.config.steps:
+                run.status = "finished"
+            elif run.training:
+                self._start_episode(run)
 
     def step(self) -> None:
         """Lines 6-12 for every run at once, then the episode ends that are due."""

@@ -99,15 +99,31 @@ def test_dry_run_prints_the_packs_and_an_estimate_and_creates_nothing(
 ) -> None:
     db, _, _ = grid_db
     args = ["compare", "--envs", "Pendulum-v1", "--seeds", "3", "--steps", "900", "--dry-run"]
-    unknown = runner.invoke(app, [*args, "--db", str(tmp_path / "new.db"), "--set", "hidden=32"])
-    assert unknown.exit_code == 0, unknown.output
-    assert unknown.stdout.count("pack ") == 2 and "no estimate" in unknown.stdout
+    fresh = runner.invoke(app, [*args, "--db", str(tmp_path / "new.db"), "--set", "hidden=32"])
+    assert fresh.exit_code == 0, fresh.output
+    plan = fresh.stdout.splitlines()
+    assert sum(line.startswith("pack ") for line in plan) == 2
+    assert "estimate: under a minute" in fresh.stdout
+    assert "rates measured over 0.2 s of training per pack shape)" in fresh.stdout
     assert not (tmp_path / "new.db").exists()
     known = runner.invoke(app, [*args, "--db", str(db), *GRID_ARGS[8:]])  # the grid's --set
     assert known.exit_code == 0, known.output
-    assert "900 env steps each" in known.stdout and "min, from the rates" in known.stdout
+    assert "900 env steps each" in known.stdout
+    assert "to 2 finished pack(s) of its shapes in the database" in known.stdout
     with sqlite3.connect(db) as con:
         assert con.execute("select count(*) from runs").fetchone()[0] == 12  # nothing new
+
+
+def test_a_grid_of_hours_says_so_before_it_starts(tmp_path: Path) -> None:
+    args = ["compare", "--envs", "HalfCheetah-v5", "--seeds", "5", "--steps", "1000000"]
+    result = runner.invoke(app, [*args, "--dry-run", "--db", str(tmp_path / "new.db")])
+    assert result.exit_code == 0, result.output
+    assert "hours (several hours) for 15 pack(s), 2 at once" in result.stdout.replace("\n", " ")
+
+
+def test_the_grid_prints_its_estimate_when_it_starts(grid_db: tuple[Path, str, Any]) -> None:
+    _, _, result = grid_db
+    assert "estimate: under a minute for 4 pack(s), 2 at once" in result.stderr
 
 
 def test_the_plan_says_when_auto_does_not_pack_wide_networks(tmp_path: Path) -> None:
@@ -116,7 +132,8 @@ def test_the_plan_says_when_auto_does_not_pack_wide_networks(tmp_path: Path) -> 
     assert wide.exit_code == 0, wide.output
     assert "one process per run: networks 256 wide do not pack" in wide.stdout
     narrow = runner.invoke(app, [*args, "--db", str(tmp_path / "new.db"), "--set", "hidden=64"])
-    assert "do not pack" not in narrow.stdout and narrow.stdout.count("pack ") == 2
+    assert "do not pack" not in narrow.stdout
+    assert sum(line.startswith("pack ") for line in narrow.stdout.splitlines()) == 2
     helped = runner.invoke(app, ["compare", "--help"], env={"COLUMNS": "200"})
     assert "wider ones, such as the default 256, run one process per run" in helped.stdout
 

@@ -15,6 +15,8 @@ from mddpg_cli.commands.grid_run import (
     Backend,
     check_envs,
     cores,
+    estimate_line,
+    grid_estimate,
     parse_sets,
     print_plan,
     runs_per_pack,
@@ -231,6 +233,7 @@ def compare(
         + (f"; {kept} kept, {resumed} resumed" if resume else "")
         + f") in {len(packs)} pack(s), {workers} at once, {backend.value} backend -> {db}"
     )
+    err.print(estimate_line(grid_estimate(packs, store, workers), workers, len(packs)))
     errors = train_packs(
         store, url, group, packs, len(job_list) + kept, workers, backend, address, err
     )

@@ -15,6 +15,7 @@ from rich.table import Table
 
 from mddpg_cli.commands.options import stdout_console
 from mddpg_cli.config import Algo
+from mddpg_cli.cost import Estimate, duration
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import Store
 from mddpg_cli.tables import Column, fitted_table
@@ -121,65 +122,85 @@ def parse_sets(items: list[str], *, grid: bool = True) -> dict[str, Any]:
     return values
 
 
-def print_plan(packs: list[Any], store: Store | None, jobs: int | None) -> None:
-    """`--dry-run`: every pack with its runs and budgets, and the time it should take.
-
-    A run's rate is the median env steps/s of the finished runs in the database with its
-    env, method and network width; a pack takes as long as its slowest run, and the
-    packs go to the workers longest first."""
-    import statistics
-
+def grid_estimate(packs: list[Any], store: Store | None, workers: int) -> Estimate:
+    """What the packs will take on `workers` processes (see `cost`): measured for a
+    couple of seconds per pack shape (less for a small grid), and scaled to the finished
+    packs of the same env and shapes in `store`."""
+    from mddpg_cli import cost
     from mddpg_cli.runner import resolve
 
-    rates: dict[tuple[str, str, int], list[float]] = {}
-    for run in store.runs() if store is not None else []:
-        if run.status == "finished" and run.wall_s > 0:
-            key = (run.env_id, run.algo, int(run.config.get("hidden", 0)))
-            rates.setdefault(key, []).append(run.env_steps / run.wall_s)
+    configs = [[resolve(job.settings) for job in pack] for pack in packs]
+    done = [
+        [
+            (row.checkpoint_env_steps or 0) if store and (row := _row(store, job)) else 0
+            for job in pack
+        ]
+        for pack in packs
+    ]
+    # At most about 2% of the grid's time at 1 ms per agent env step, within 0.2-2 s.
+    budget = sum(c.steps for pack in configs for c in pack) * 1e-3 / max(workers, 1)
+    seconds = min(cost.MEASURE_SECONDS, max(0.2, 0.02 * budget))
+    return cost.estimate(configs, workers, store, done, seconds=round(seconds, 1))
+
+
+def _row(store: Store, job: Any) -> Any:
+    return store.get_run(job.resume_id) if job.resume_id is not None else None
+
+
+def estimate_line(estimate: Estimate, workers: int, packs: int) -> str:
+    """The grid's time in one line, with where its rates came from and whether other
+    processes share the cores now."""
+    import os
+
+    from mddpg_cli.cost import duration
+
+    by_source: dict[str, list[str]] = {}
+    for env, source in estimate.sources.items():
+        by_source.setdefault(source, []).append(env)
+    said = [
+        source if len(by_source) == 1 else f"{', '.join(envs)}: {source}"
+        for source, envs in by_source.items()
+    ]
+    line = (
+        f"estimate: {duration(estimate.seconds)} for {packs} pack(s), "
+        f"{min(workers, packs)} at once ({'; '.join(said)})"
+    )
+    busy = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    if busy >= 1.0:
+        line += (
+            f"; the machine is busy now (load {busy:.1f} on {cores()} cores): while that "
+            "lasts the grid runs slower"
+        )
+    return line
+
+
+def print_plan(packs: list[Any], store: Store | None, jobs: int | None) -> None:
+    """`--dry-run`: every pack with its runs and budgets and the time it should take,
+    then the grid's time on its workers."""
+    from mddpg_cli.grid import PACK_UP_TO_HIDDEN
+    from mddpg_cli.runner import resolve
+
     out = stdout_console()
-    seconds: list[float] = []
-    unknown = set()
+    workers = jobs or cores()
+    found = grid_estimate(packs, store, workers)
     hidden: set[int] = set()
-    for k, pack in enumerate(packs):
+    for k, (pack, seconds) in enumerate(zip(packs, found.packs, strict=True)):
         configs = [resolve(job.settings) for job in pack]
         hidden |= {config.hidden for config in configs}
-        times = []
-        for config in configs:
-            measured = rates.get((config.env, config.algo, config.hidden))
-            if measured:
-                times.append(config.steps / statistics.median(measured))
-            else:
-                unknown.add(f"{config.env} {config.algo} at hidden {config.hidden}")
         cells = ", ".join(f"{job.method or job.algo} seed {job.seed}" for job in pack)
         steps = sorted({c.steps for c in configs})
         out.print(
             f"pack {k + 1}: {pack[0].env}, {len(pack)} run(s) ({cells}), "
-            f"{'/'.join(map(str, steps))} env steps each"
-            + (f", about {max(times) / 60:.0f} min" if len(times) == len(configs) else "")
+            f"{'/'.join(map(str, steps))} env steps each, {duration(seconds)}"
         )
-        seconds.append(max(times) if len(times) == len(configs) else float("nan"))
-    workers = [0.0] * (jobs or cores())
-    for t in sorted(seconds, reverse=True):
-        workers[workers.index(min(workers))] += t
-    total = sum(len(p) for p in packs)
-    from mddpg_cli.grid import PACK_UP_TO_HIDDEN
-
     wide = sorted(h for h in hidden if h > PACK_UP_TO_HIDDEN)
     if wide and all(len(p) == 1 for p in packs):
         out.print(
             f"one process per run: networks {'/'.join(map(str, wide))} wide do not pack "
             f"(--pack auto packs up to {PACK_UP_TO_HIDDEN} wide, where a batched update pays)"
         )
-    if unknown:
-        out.print(
-            f"{total} run(s) in {len(packs)} pack(s); no estimate: no finished run of "
-            f"{', '.join(sorted(unknown))} in the database to take the rate from"
-        )
-    else:
-        out.print(
-            f"{total} run(s) in {len(packs)} pack(s), {len(workers)} at once: about "
-            f"{max(workers) / 60:.0f} min, from the rates of finished runs in the database"
-        )
+    total = sum(len(p) for p in packs)
+    out.print(f"{total} run(s); " + estimate_line(found, workers, len(packs)))
 
 
 def runs_per_pack(text: str) -> int | None:

@@ -13,6 +13,8 @@ from mddpg_cli.commands.grid_run import (
     Backend,
     check_envs,
     cores,
+    estimate_line,
+    grid_estimate,
     parse_sets,
     print_plan,
     runs_per_pack,
@@ -217,6 +219,7 @@ def run(
         err.print(head)
         if not laid.todo:
             continue
+        err.print(estimate_line(grid_estimate(packs, store, workers), workers, len(packs)))
         if store is None and "://" not in path:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         store = store or Store(path)

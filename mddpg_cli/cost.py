@@ -1,0 +1,347 @@
+"""What a grid costs before it runs: a small model of each pack's wall time.
+
+A pack trains in loop steps. At each one every agent of a run that is not done takes
+one env step (with its act, noise and storage), and the agents of the runs whose buffer
+holds `learning_starts` do one batched update; evaluations add env steps of their own:
+
+    seconds = step         x agent env steps
+            + update       x batched updates
+            + agent_update x agents in those updates
+            + eval_step    x evaluation env steps
+
+The four rates depend on the env and on the shapes of the pack (width, batch size,
+LayerNorm, precision, device, threads) and the number of agents it batches. They are
+measured from a couple of seconds of real training steps of a pack like the one
+planned. Where the database holds finished packs of the same env and shapes, the rates
+are scaled so that they price those packs at the time those packs took: the stored
+runs know this machine's load and the evaluation episodes' real lengths. A pack then
+takes `Work . Rates`; the packs of a grid go to the workers longest first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mddpg_cli.config import TrainConfig
+
+# The settings a pack's speed depends on; two packs that share them share their rates.
+COST_KEYS = ("env", "hidden", "batch_size", "critic_layer_norm", "precision", "device", "threads")
+MEASURE_SECONDS = 2.0  # measured training per pack shape, at most
+
+
+@dataclass(frozen=True)
+class Member:
+    """One run of a pack as the model sees it."""
+
+    agents: int
+    steps: int  # the budget in env steps
+    done: int = 0  # env steps already done (an interrupted run that resumes)
+    learning_starts: int = 1000
+    eval_every: int = 0
+    eval_episodes: int = 1
+    eval_length: int = 1000  # steps of one evaluation episode: the env's time limit
+
+    @property
+    def loops(self) -> int:
+        """Loop steps until the budget: each one takes `agents` env steps."""
+        return math.ceil(max(self.steps - self.done, 0) / self.agents)
+
+    @property
+    def first_update(self) -> int:
+        """The first loop step that updates: the buffer holds `learning_starts` after it."""
+        return max(0, math.ceil((max(self.learning_starts, 1) - self.done) / self.agents) - 1)
+
+    def evaluations(self, loops: int) -> int:
+        """Evaluations in the first `loops` loop steps: one at each `eval_every` mark, and
+        one at the budget unless a mark falls on it."""
+        reached = min(self.steps, self.done + min(loops, self.loops) * self.agents)
+        if not self.eval_every:
+            return int(loops >= self.loops > 0)
+        count = reached // self.eval_every - self.done // self.eval_every
+        at_budget = loops >= self.loops > 0 and self.steps % self.eval_every != 0
+        return count + int(at_budget)
+
+
+@dataclass(frozen=True)
+class Work:
+    """What a pack does: the quantities the rates multiply."""
+
+    agent_steps: float
+    updates: float
+    agent_updates: float
+    eval_steps: float
+
+    def vector(self) -> np.ndarray:
+        return np.array([self.agent_steps, self.updates, self.agent_updates, self.eval_steps])
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Seconds per unit of `Work`, and where they come from (said to the user)."""
+
+    step: float
+    update: float
+    agent_update: float
+    eval_step: float
+    source: str
+
+    def vector(self) -> np.ndarray:
+        return np.array([self.step, self.update, self.agent_update, self.eval_step])
+
+    def seconds(self, work: Work) -> float:
+        return float(work.vector() @ self.vector())
+
+
+def member(config: TrainConfig, eval_length: int, done: int = 0) -> Member:
+    return Member(
+        agents=config.agents,
+        steps=config.steps,
+        done=done,
+        learning_starts=config.learning_starts,
+        eval_every=config.eval_every,
+        eval_episodes=config.eval_episodes,
+        eval_length=eval_length,
+    )
+
+
+def work(members: list[Member], loops: int | None = None) -> Work:
+    """The work of a pack's first `loops` loop steps (None: all of them).
+
+    The loop steps fall into stages between the steps where a run starts to update or
+    reaches its budget; within a stage the same agents step and update."""
+    end = max((m.loops for m in members), default=0)
+    stop = end if loops is None else min(loops, end)
+    marks = sorted({0, stop} | {min(b, stop) for m in members for b in (m.first_update, m.loops)})
+    steps = updates = agent_updates = 0.0
+    for lo, hi in itertools.pairwise(marks):
+        stepping = sum(m.agents for m in members if m.loops > lo)
+        learning = sum(m.agents for m in members if m.first_update <= lo < m.loops)
+        steps += (hi - lo) * stepping
+        if learning:
+            updates += hi - lo
+            agent_updates += (hi - lo) * learning
+    evals = sum(m.evaluations(stop) * m.eval_episodes * m.eval_length for m in members)
+    return Work(steps, updates, agent_updates, float(evals))
+
+
+def shape_key(config: TrainConfig) -> tuple[Any, ...]:
+    return tuple(getattr(config, name) for name in COST_KEYS)
+
+
+def eval_length(env_id: str) -> int:
+    """Steps of one evaluation episode at most: the env's own time limit."""
+    from mddpg_cli.envs import make_env
+
+    env, info = make_env(env_id)
+    env.close()
+    return info.max_episode_steps or 1000
+
+
+# ------------------------------------------------------------------ from the database
+def stored_packs(store: Any, config: TrainConfig, length: int) -> list[tuple[list[Member], float]]:
+    """The database's finished packs of `config`'s env and shapes: their runs as
+    `Member`s, and the pack's wall time (its last run's clock). A pack with a run that
+    did not finish, or that resumed (its clock went back at the restart), is left out."""
+    from mddpg_cli.runner import resolve
+
+    by_pack: dict[str, list[Any]] = {}
+    for row in store.runs():
+        if row.env_id == config.env and row.pack is not None:
+            by_pack.setdefault(row.pack, []).append(row)
+    found = []
+    for rows in by_pack.values():
+        if any(r.status != "finished" or r.wall_s <= 0 for r in rows):
+            continue
+        try:
+            configs = [resolve(dict(r.config)) for r in rows]
+        except Exception:  # settings this version no longer reads
+            continue
+        if any(shape_key(c) != shape_key(config) for c in configs):
+            continue
+        clocks = store.episode_clocks([r.id for r in rows])
+        walls = [[wall for _, wall in points] for points in clocks.values()]
+        if any(b < a for w in walls for a, b in itertools.pairwise(w)):
+            continue
+        found.append(([member(c, length) for c in configs], max(r.wall_s for r in rows)))
+    return found
+
+
+def scale_to(stored: list[tuple[list[Member], float]], rates: Rates) -> float:
+    """How much slower (> 1) or faster the stored packs ran than `rates` price them:
+    their wall times over the model's, summed."""
+    priced = sum(rates.seconds(work(members)) for members, _ in stored)
+    return sum(wall for _, wall in stored) / priced if priced > 0 else 1.0
+
+
+# ------------------------------------------------------------------ measured
+def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Measured:
+    """Rates from about `seconds` of real training steps of a pack like `configs`.
+
+    Every run updates from its first step (learning_starts 1), and the runs are ended
+    in the order their budgets end them, so each mix of stepping and updating agents
+    the pack goes through is timed. The pack's own stopwatch splits each stage's time
+    into stepping (act, env, storage, episode ends) and updating (sampling, update);
+    the runs' counters say how many agents stepped (on a terminating env an agent
+    whose episode is over waits for its run's others)."""
+    from mddpg_cli.records import NullSink
+    from mddpg_cli.trainer import Pack
+
+    def probe(c: TrainConfig) -> TrainConfig:
+        return dataclasses.replace(
+            c,
+            steps=10**9,
+            buffer_size=min(c.buffer_size, c.steps, 50_000),
+            learning_starts=1,
+            random_warmup=0,
+            eval_every=0,
+            eval_episodes=1,
+            checkpoint_every=0,
+            keep_checkpoint=False,
+        )
+
+    pack = Pack([probe(c) for c in configs])
+    loops_to_budget = [math.ceil(c.steps / c.agents) for c in configs]
+    ends = sorted(set(loops_to_budget))
+    stages: list[tuple[int, int, float, float]] = []  # agent steps, loops, step s, update s
+    try:
+        pack.begin([NullSink() for _ in configs])
+        for _ in range(3):  # warm up: first calls allocate
+            pack.step()
+        for k, end in enumerate(ends):
+            share = seconds / 2 if k == 0 else seconds / 2 / max(len(ends) - 1, 1)
+            before = dict(pack.clock.totals)
+            stepped = sum(r.env_steps for r in pack.runs)
+            started, loops = time.perf_counter(), 0
+            while loops < 5 or time.perf_counter() - started < share:
+                pack.step()
+                loops += 1
+            spent = {n: t - before.get(n, 0.0) for n, t in pack.clock.totals.items()}
+            updating = spent.get("sample", 0.0) + spent.get("update", 0.0)
+            stepping = sum(spent.values()) - updating
+            stepped = sum(r.env_steps for r in pack.runs) - stepped
+            stages.append((stepped, loops, stepping, updating))
+            for run, at in zip(pack.runs, loops_to_budget, strict=True):
+                if at == end and run.training:
+                    run.end("finished")
+            if not any(r.training for r in pack.runs):
+                break
+        env_time = pack.clock.totals.get("env", 0.0)
+        act_time = pack.clock.totals.get("act", 0.0)
+    finally:
+        pack.close()
+    agent_steps = sum(s[0] for s in stages)
+    loops_all = sum(s[1] for s in stages)
+    # The update line a + b * U through each stage's updating time per loop step, at
+    # the stage's mean number of agents that stepped (and so updated) per loop step.
+    points = [(s[0] / s[1], s[3] / s[1]) for s in stages]
+    update, agent_update = _line(points)
+    episodes = max(c.eval_episodes for c in configs)
+    rates = Rates(
+        step=sum(s[2] for s in stages) / agent_steps,
+        update=update,
+        agent_update=agent_update,
+        eval_step=env_time / agent_steps + act_time / loops_all / episodes,
+        source="measured",
+    )
+    return Measured(rates, min(p[0] for p in points), max(p[0] for p in points))
+
+
+@dataclass(frozen=True)
+class Measured:
+    """Rates measured on a pack, good for packs of the same shapes whose agents lie in
+    (or near) the range of agents the measured stages updated."""
+
+    rates: Rates
+    fewest: float
+    most: float
+
+    def covers(self, agents: int) -> bool:
+        return 0.7 * self.fewest <= agents <= 1.3 * self.most
+
+
+def _line(points: list[tuple[float, float]]) -> tuple[float, float]:
+    """Intercept and slope of y = a + b x (both >= 0) through `points`; through the
+    origin where the points have one x."""
+    xs = np.array([p[0] for p in points])
+    ys = np.array([p[1] for p in points])
+    if np.ptp(xs) > 0:
+        b, a = np.polyfit(xs, ys, 1)
+        if a >= 0 and b >= 0:
+            return float(a), float(b)
+    return 0.0, float((xs @ ys) / (xs @ xs))
+
+
+# ------------------------------------------------------------------ the plan
+@dataclass(frozen=True)
+class Estimate:
+    packs: list[float]  # seconds of each pack
+    seconds: float  # the grid on its workers, longest pack first
+    sources: dict[str, str]  # per env, where its rates came from
+
+
+def estimate(
+    packs: list[list[TrainConfig]],
+    workers: int,
+    store: Any | None = None,
+    done: list[list[int]] | None = None,
+    seconds: float = MEASURE_SECONDS,
+) -> Estimate:
+    """Each pack's seconds and the grid's. The rates are measured for `seconds` per pack
+    shape (env, shapes and the runs' agent counts); where `store` holds finished packs
+    of the same env and shapes, the rates are scaled so that they price those packs at
+    the time they took."""
+    lengths: dict[str, int] = {}
+    measured: dict[tuple[Any, ...], list[Measured]] = {}
+    scales: dict[tuple[Any, ...], tuple[float, int]] = {}
+    sources: dict[str, str] = {}
+    times = [0.0] * len(packs)
+    # The biggest packs first: their stages cover the smaller ones of the same shapes.
+    for k in sorted(range(len(packs)), key=lambda k: -sum(c.agents for c in packs[k])):
+        configs = packs[k]
+        c = configs[0]
+        length = lengths.setdefault(c.env, eval_length(c.env))
+        key = shape_key(c)
+        agents = sum(x.agents for x in configs)
+        known = [m for m in measured.setdefault(key, []) if m.covers(agents)]
+        if not known:
+            known = [measure(configs, seconds)]
+            measured[key] += known
+        rates = known[0].rates
+        if key not in scales:
+            stored = stored_packs(store, c, length) if store is not None else []
+            scales[key] = (scale_to(stored, rates), len(stored)) if stored else (1.0, 0)
+        scale, count = scales[key]
+        sources[c.env] = f"rates measured over {seconds:g} s of training per pack shape" + (
+            f", scaled by {scale:.2f} to {count} finished pack(s) of its shapes in the database"
+            if count
+            else ""
+        )
+        members = [member(x, length, done[k][j] if done else 0) for j, x in enumerate(configs)]
+        times[k] = scale * rates.seconds(work(members))
+    return Estimate(times, schedule(times, workers), sources)
+
+
+def schedule(times: list[float], workers: int) -> float:
+    """The wall time of packs on `workers` processes, each next pack (longest first) to
+    the worker that frees first."""
+    loads = [0.0] * max(1, min(workers, len(times)))
+    for t in sorted(times, reverse=True):
+        loads[loads.index(min(loads))] += t
+    return max(loads)
+
+
+def duration(seconds: float) -> str:
+    """A time as a person plans by it: minutes, or hours said plainly when it is hours."""
+    if seconds < 60:
+        return "under a minute"
+    if seconds < 90 * 60:
+        return f"about {seconds / 60:.0f} min"
+    hours = seconds / 3600
+    return f"about {hours:.1f} hours" + (" (several hours)" if hours >= 2 else "")

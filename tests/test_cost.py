@@ -1,0 +1,122 @@
+"""The cost model: what a pack does (counted exactly), the rates measured on real packs,
+the database's packs that scale them, and the words a plan is said in."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mddpg_cli import cost
+from mddpg_cli.config import TrainConfig
+from mddpg_cli.cost import Member, Rates, Work
+from mddpg_cli.records import NullSink
+from mddpg_cli.store import Store
+from mddpg_cli.trainer import Pack
+
+DDPG = Member(
+    agents=1, steps=100, learning_starts=10, eval_every=50, eval_episodes=2, eval_length=20
+)
+MULTI = Member(
+    agents=3, steps=90, learning_starts=9, eval_every=50, eval_episodes=2, eval_length=20
+)
+
+
+def test_a_pack_steps_until_its_longest_budget_and_updates_once_each_run_holds_its_start() -> None:
+    # ddpg: 100 loop steps, updating from the 10th (index 9); multi: 30 loop steps of 3
+    # agents, updating from the 3rd (index 2, when its buffer holds 9).
+    assert (DDPG.loops, DDPG.first_update, MULTI.loops, MULTI.first_update) == (100, 9, 30, 2)
+    # Stages [0, 2): 4 agents step, none update; [2, 9): 4 step, 3 update;
+    # [9, 30): 4 and 4; [30, 100): ddpg alone.
+    assert cost.work([DDPG, MULTI]) == Work(
+        agent_steps=2 * 4 + 7 * 4 + 21 * 4 + 70 * 1,  # = 190, both budgets
+        updates=7 + 21 + 70,
+        agent_updates=7 * 3 + 21 * 4 + 70 * 1,
+        # ddpg evaluates at 50 and 100 (the budget is a mark), multi at 50 and 90
+        eval_steps=(2 + 2) * 2 * 20,
+    )
+
+
+def test_the_work_so_far_grows_to_the_whole_pack() -> None:
+    assert cost.work([DDPG, MULTI], loops=2) == Work(8, 0, 0, 0)
+    # at loop 30 ddpg is at env step 30 (no mark yet), multi at its budget of 90
+    assert cost.work([DDPG, MULTI], loops=30).eval_steps == (0 + 2) * 2 * 20
+    assert cost.work([DDPG, MULTI], loops=10**6) == cost.work([DDPG, MULTI])
+
+
+def test_a_resumed_run_is_priced_for_what_is_left() -> None:
+    resumed = Member(agents=1, steps=100, done=60, learning_starts=10, eval_every=50)
+    assert (resumed.loops, resumed.first_update) == (40, 0)  # its buffer is restored
+    assert resumed.evaluations(40) == 1  # the mark at 100; the one at 50 is done
+    assert Member(agents=1, steps=100, eval_every=0).evaluations(100) == 1  # only the end
+
+
+def test_the_model_counts_the_loop_steps_a_real_pack_takes() -> None:
+    configs = [
+        TrainConfig(algo="ddpg", steps=100, hidden=16, batch_size=8, learning_starts=10),
+        TrainConfig(algo="multi", steps=90, hidden=16, batch_size=8, learning_starts=9),
+    ]
+    pack = Pack(configs)
+    pack.begin([NullSink(), NullSink()])
+    loops = 0
+    while any(run.training for run in pack.runs):
+        pack.step()
+        loops += 1
+    pack.close()
+    members = [cost.member(c.resolved(), 200) for c in configs]
+    assert loops == max(m.loops for m in members) == 100
+    assert cost.work(members).agent_steps == sum(run.env_steps for run in pack.runs) == 190
+
+
+def test_rates_measured_on_a_real_pack_cover_the_mixes_it_goes_through() -> None:
+    configs = [
+        TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved(),
+        TrainConfig(algo="multi", steps=600, hidden=16, batch_size=8).resolved(),
+    ]
+    measured = cost.measure(configs, seconds=0.2)
+    rates = measured.rates
+    assert all(math.isfinite(r) and r >= 0 for r in rates.vector())
+    assert rates.step > 0 and rates.update + rates.agent_update > 0 and rates.eval_step > 0
+    # All four agents until multi's 200 loop steps, then ddpg's one alone.
+    assert (measured.fewest, measured.most) == (1, 4)
+    assert measured.covers(3) and not measured.covers(8)
+    assert rates.seconds(cost.work([cost.member(c, 200) for c in configs])) > 0
+
+
+def test_packs_are_placed_on_the_workers_longest_first() -> None:
+    assert cost.schedule([3, 5, 3, 4], workers=2) == 8  # 5 + 3 and 4 + 3
+    assert cost.schedule([3, 5], workers=4) == 5
+    assert cost.schedule([], workers=2) == 0
+
+
+@pytest.mark.parametrize(
+    ("seconds", "said"),
+    [
+        (20, "under a minute"),
+        (12 * 60 + 10, "about 12 min"),
+        (100 * 60, "about 1.7 hours"),
+        (3.4 * 3600, "about 3.4 hours (several hours)"),
+    ],
+)
+def test_a_time_is_said_in_minutes_or_plainly_in_hours(seconds: float, said: str) -> None:
+    assert cost.duration(seconds) == said
+
+
+def test_finished_packs_in_the_database_scale_the_rates(grid_db: tuple[Path, str, Any]) -> None:
+    db, _, _ = grid_db
+    store = Store(str(db), create=False)
+    rows = [r for r in store.runs() if r.env_id == "Pendulum-v1"]
+    config = TrainConfig(**{**rows[0].config, "agents": 0}).resolved()
+    stored = cost.stored_packs(store, config, 200)
+    assert len(stored) == 2  # the grid's two Pendulum packs of three runs
+    packs = {r.pack for r in rows}
+    walls = sorted(max(r.wall_s for r in rows if r.pack == p) for p in packs)
+    assert sorted(wall for _, wall in stored) == walls
+    assert sum(m.agents for members, _ in stored for m in members) == 2 + 2 + 2 * 3
+    priced = Rates(1e-4, 0.0, 1e-4, 1e-5, source="test")
+    expected = sum(walls) / sum(priced.seconds(cost.work(m)) for m, _ in stored)
+    assert cost.scale_to(stored, priced) == pytest.approx(expected)
+    other = TrainConfig(**{**rows[0].config, "agents": 0, "batch_size": 7}).resolved()
+    assert cost.stored_packs(store, other, 200) == []  # other shapes: no match

@@ -289,12 +289,12 @@ class Estimate:
 def estimate(
     packs: list[list[TrainConfig]],
     workers: int,
-    store: Any | None = None,
+    stores: list[Any] | None = None,
     done: list[list[int]] | None = None,
     seconds: float = MEASURE_SECONDS,
 ) -> Estimate:
     """Each pack's seconds and the grid's. The rates are measured for `seconds` per pack
-    shape (env, shapes and the runs' agent counts); where `store` holds finished packs
+    shape (env, shapes and the runs' agent counts); where `stores` hold finished packs
     of the same env and shapes, the rates are scaled so that they price those packs at
     the time they took."""
     lengths: dict[str, int] = {}
@@ -315,7 +315,7 @@ def estimate(
             measured[key] += known
         rates = known[0].rates
         if key not in scales:
-            stored = stored_packs(store, c, length) if store is not None else []
+            stored = [p for store in stores or [] for p in stored_packs(store, c, length)]
             scales[key] = (scale_to(stored, rates), len(stored)) if stored else (1.0, 0)
         scale, count = scales[key]
         sources[c.env] = f"rates measured over {seconds:g} s of training per pack shape" + (

@@ -106,7 +106,10 @@ def test_a_small_study_is_tuned_run_and_reported_from_its_file(tmp_path: Path) -
     assert seeds == {100, 101, 102} and budgets == {300}  # held-out seeds, half the budget
     assert (tmp_path / "study-tuning.optuna.db").exists()  # Optuna's tables beside, not in
 
-    _invoke("study", "run", str(path))
+    ran = _invoke("study", "run", str(path))
+    # each env's estimate is scaled to the finished trials of its shapes in the tuning db
+    said = " ".join(ran.stderr.split())  # the console wraps at 80 columns
+    assert said.count("finished pack(s) of its shapes in the database") == 2, said
     for env, short in (("Pendulum-v1", "pendulum"), ("InvertedPendulum-v5", "inverted_pendulum")):
         rows = _query(
             tmp_path / f"{short}.db",

@@ -122,10 +122,12 @@ def parse_sets(items: list[str], *, grid: bool = True) -> dict[str, Any]:
     return values
 
 
-def grid_estimate(packs: list[Any], store: Store | None, workers: int) -> Estimate:
+def grid_estimate(
+    packs: list[Any], store: Store | None, workers: int, also: Store | None = None
+) -> Estimate:
     """What the packs will take on `workers` processes (see `cost`): measured for a
     couple of seconds per pack shape (less for a small grid), and scaled to the finished
-    packs of the same env and shapes in `store`."""
+    packs of the same env and shapes in `store` (and in `also`: a study's tuning db)."""
     from mddpg_cli import cost
     from mddpg_cli.runner import resolve
 
@@ -140,7 +142,8 @@ def grid_estimate(packs: list[Any], store: Store | None, workers: int) -> Estima
     # At most about 2% of the grid's time at 1 ms per agent env step, within 0.2-2 s.
     budget = sum(c.steps for pack in configs for c in pack) * 1e-3 / max(workers, 1)
     seconds = min(cost.MEASURE_SECONDS, max(0.2, 0.02 * budget))
-    return cost.estimate(configs, workers, store, done, seconds=round(seconds, 1))
+    stores = [s for s in (store, also) if s is not None]
+    return cost.estimate(configs, workers, stores, done, seconds=round(seconds, 1))
 
 
 def _row(store: Store, job: Any) -> Any:
@@ -174,7 +177,9 @@ def estimate_line(estimate: Estimate, workers: int, packs: int) -> str:
     return line
 
 
-def print_plan(packs: list[Any], store: Store | None, jobs: int | None) -> None:
+def print_plan(
+    packs: list[Any], store: Store | None, jobs: int | None, also: Store | None = None
+) -> None:
     """`--dry-run`: every pack with its runs and budgets and the time it should take,
     then the grid's time on its workers."""
     from mddpg_cli.grid import PACK_UP_TO_HIDDEN
@@ -182,7 +187,7 @@ def print_plan(packs: list[Any], store: Store | None, jobs: int | None) -> None:
 
     out = stdout_console()
     workers = jobs or cores()
-    found = grid_estimate(packs, store, workers)
+    found = grid_estimate(packs, store, workers, also)
     hidden: set[int] = set()
     for k, (pack, seconds) in enumerate(zip(packs, found.packs, strict=True)):
         configs = [resolve(job.settings) for job in pack]

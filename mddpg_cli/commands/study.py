@@ -191,6 +191,7 @@ def run(
     check_envs(chosen_envs, [])  # the cells are checked by `load`
     tuned = studies.read_tuned(study)
     err = Console(stderr=True)
+    tuning = _tuning_store(study)
     for env in chosen_envs:
         path = study.db_path(env, db)
         group = study.group_name(env)
@@ -214,12 +215,13 @@ def run(
         if dry_run:
             stdout_console().print(head)
             if packs:  # each pack, and the time from the rates of finished runs in its db
-                print_plan(packs, store, workers)
+                print_plan(packs, store, workers, tuning)
             continue
         err.print(head)
         if not laid.todo:
             continue
-        err.print(estimate_line(grid_estimate(packs, store, workers), workers, len(packs)))
+        found = grid_estimate(packs, store, workers, tuning)
+        err.print(estimate_line(found, workers, len(packs)))
         if store is None and "://" not in path:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         store = store or Store(path)
@@ -232,6 +234,16 @@ def run(
                 f"{len(errors)} run(s) of {group} failed; see `mddpg runs --db {path} "
                 f"--group {group}`."
             )
+
+
+def _tuning_store(study: Any) -> Any:
+    """The study's tuning database, where it exists: its finished trials scale the
+    estimate of the study's grid."""
+    from mddpg_cli.store import Store
+
+    if study.tune is None or not study.tune.db.exists():
+        return None
+    return Store(str(study.tune.db), create=False)
 
 
 def report(

@@ -51,6 +51,7 @@ def _f(
     )
 
 
+COMPILE_FROM = 20_000  # env steps from which `compile auto` compiles the update
 INT_MAX = 2**40  # no count needs more; keeps every integer inside a 64-bit SQL column
 
 
@@ -81,6 +82,13 @@ class TrainConfig:
         choices=("fp32", "bf16"),
     )
 
+    compile: str = _f(
+        "auto",
+        "Compile the update (forward, hand-written backward) with torch.compile: on, off, "
+        f"or auto (on for fp32 on the CPU with a budget of {COMPILE_FROM:,} env steps or "
+        "more, which earns back the first update's compile of several seconds).",
+        choices=("auto", "on", "off"),
+    )
     hidden: int = _f(
         256, "Units in each of the two hidden layers of actor and critic.", positive=True
     )
@@ -154,10 +162,18 @@ class TrainConfig:
     )
 
     def resolved(self) -> TrainConfig:
-        """The config with automatic values filled in (agents)."""
-        if self.agents == 0:
-            return dataclasses.replace(self, agents=3 if self.algo == Algo.MULTI else 1)
-        return self
+        """The config with automatic values filled in (agents, compile)."""
+        config = self
+        if config.agents == 0:
+            config = dataclasses.replace(config, agents=3 if config.algo == Algo.MULTI else 1)
+        if config.compile == "auto":
+            compiles = (
+                config.precision == "fp32"
+                and config.device in ("cpu", "auto")
+                and config.steps >= COMPILE_FROM
+            )
+            config = dataclasses.replace(config, compile="on" if compiles else "off")
+        return config
 
     @property
     def param_noise(self) -> bool:
@@ -217,6 +233,12 @@ def build_config(values: dict[str, Any], base: TrainConfig | None = None) -> Tra
     return config
 
 
+def stored_config(values: dict[str, Any]) -> TrainConfig:
+    """The resolved config of a stored run; a run stored before the `compile` setting
+    existed trained with the eager update, and continues so."""
+    return build_config({"compile": "off", **values}).resolved()
+
+
 def validate(config: TrainConfig) -> None:
     """Raise MddpgError naming the first setting that is out of range."""
     for name, f in FIELDS.items():
@@ -254,6 +276,8 @@ def validate(config: TrainConfig) -> None:
         raise MddpgError("--sigma-min is above --sigma-max; make the clamp range non-empty.")
     if config.gamma > 1.0 or config.tau > 1.0:
         raise MddpgError("--gamma and --tau must lie in (0, 1].")
+    if config.compile == "on" and config.precision != "fp32":
+        raise MddpgError("--compile on compiles the fp32 update; use --compile off with bf16.")
     if config.sigma0 < config.sigma_min or config.sigma0 > config.sigma_max:
         raise MddpgError("--sigma0 lies outside [--sigma-min, --sigma-max]; widen the clamp.")
 

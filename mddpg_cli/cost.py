@@ -32,7 +32,9 @@ import numpy as np
 from mddpg_cli.config import TrainConfig
 
 # The settings a pack's speed depends on; two packs that share them share their rates.
-COST_KEYS = ("env", "hidden", "batch_size", "critic_layer_norm", "precision", "device", "threads")
+COST_KEYS = (
+    "env", "hidden", "batch_size", "critic_layer_norm", "precision", "compile", "device", "threads"
+)  # fmt: skip
 MEASURE_SECONDS = 2.0  # measured training per pack shape, at most
 
 
@@ -149,7 +151,7 @@ def stored_packs(store: Any, config: TrainConfig, length: int) -> list[tuple[lis
     """The database's finished packs of `config`'s env and shapes: their runs as
     `Member`s, and the pack's wall time (its last run's clock). A pack with a run that
     did not finish, or that resumed (its clock went back at the restart), is left out."""
-    from mddpg_cli.runner import resolve
+    from mddpg_cli.config import stored_config
 
     by_pack: dict[str, list[Any]] = {}
     for row in store.runs():
@@ -160,7 +162,7 @@ def stored_packs(store: Any, config: TrainConfig, length: int) -> list[tuple[lis
         if any(r.status != "finished" or r.wall_s <= 0 for r in rows):
             continue
         try:
-            configs = [resolve(dict(r.config)) for r in rows]
+            configs = [stored_config(dict(r.config)) for r in rows]
         except Exception:  # settings this version no longer reads
             continue
         if any(shape_key(c) != shape_key(config) for c in configs):

@@ -342,5 +342,11 @@ def _per_member(x: Tensor, weight: Tensor) -> bool:
     """
     if x.device.type != "cpu" or x.dtype != torch.float32:
         return False
-    uneven = x.shape[0] % torch.get_num_threads() != 0
+    uneven = x.shape[0] % _threads() != 0
     return uneven and min(x.shape[1], *weight.shape[1:]) >= 64
+
+
+@torch.compiler.assume_constant_result
+def _threads() -> int:
+    """torch's CPU threads; a constant to the compiler (set once per process)."""
+    return torch.get_num_threads()

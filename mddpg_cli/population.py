@@ -19,8 +19,11 @@ textbook `nn.Linear` agent trained by autograd and `torch.optim.Adam`.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -109,8 +112,10 @@ class Population:
         generator: torch.Generator | None,
         device: torch.device,
         precision: torch.dtype = torch.float32,
+        compiled: bool = False,
     ) -> None:
         self.agents = agents
+        self.compiled = compiled
         self.hyper = hyper
         self.precision = precision  # of the hidden layers' matrix products in `update`
         self.actor_net = StackedMLP(
@@ -275,7 +280,43 @@ class Population:
                 + views[4:]
             )
         actor, critic, actor_target, critic_target, actor_grad, critic_grad = views
-        b, n = batch, batch.obs.shape[1]
+        gradients = (
+            compiled_gradients() if self.compiled and not gathered else Population._gradients
+        )
+        critic_loss, actor_loss = gradients(
+            self, actor, critic, actor_target, critic_target, actor_grad, critic_grad, batch
+        )
+        rows = list(range(self.agents)) if live is None else live.tolist()
+        if gathered:  # the live agents' gradients into their rows of the step buffers
+            assert live is not None
+            for net, full, part in (
+                (self.actor_net, self.actor_grad32, grads[0]),
+                (self.critic_net, self.critic_grad32, grads[1]),
+            ):
+                for s, v in zip(net.slots, net.split(part), strict=True):
+                    s.view(full, self.agents).index_copy_(0, live, v.float())
+        else:
+            if self.precision != torch.float32:
+                self.actor_grad32.copy_(self.actor_grad)
+                self.critic_grad32.copy_(self.critic_grad)
+            if live is not None:
+                critic_loss, actor_loss = critic_loss[live], actor_loss[live]
+        self._apply(rows)
+        return critic_loss, actor_loss
+
+    def _gradients(
+        self,
+        actor: list[Tensor],
+        critic: list[Tensor],
+        actor_target: list[Tensor],
+        critic_target: list[Tensor],
+        actor_grad: list[Tensor],
+        critic_grad: list[Tensor],
+        b: Batch,
+    ) -> tuple[Tensor, Tensor]:
+        """Eqs. (2) and (4) and their gradients, written into `actor_grad` and
+        `critic_grad` (per-layer views); returns each agent's critic and actor loss."""
+        n = b.obs.shape[1]
         y = self.td_target(actor_target, critic_target, b)  # [L, B, 1]
         pi_tape, q_tape = Tape(), Tape()
         pi = self.actor_net(actor, b.obs, pi_tape)  # [L, B, act]
@@ -302,23 +343,22 @@ class Population:
         )
         assert d_pi is not None
         self.actor_net.backward(actor, pi_tape, d_pi, actor_grad)
-        rows = list(range(self.agents)) if live is None else live.tolist()
-        if gathered:  # the live agents' gradients into their rows of the step buffers
-            assert live is not None
-            for net, full, part in (
-                (self.actor_net, self.actor_grad32, grads[0]),
-                (self.critic_net, self.critic_grad32, grads[1]),
-            ):
-                for s, v in zip(net.slots, net.split(part), strict=True):
-                    s.view(full, self.agents).index_copy_(0, live, v.float())
-        else:
-            if self.precision != torch.float32:
-                self.actor_grad32.copy_(self.actor_grad)
-                self.critic_grad32.copy_(self.critic_grad)
-            if live is not None:
-                critic_loss, actor_loss = critic_loss[live], actor_loss[live]
-        self._apply(rows)
         return critic_loss, actor_loss
+
+    def warm_up(self, batch_size: int) -> float:
+        """Compile the update for this population's shapes now (its first update would),
+        on a batch of zeros that only touches the gradient buffers; returns the seconds."""
+        import time
+
+        started = time.perf_counter()
+        e, obs, act = self.agents, self.actor_net.sizes[0], self.actor_net.sizes[-1]
+
+        def zeros(width: int) -> Tensor:
+            return torch.zeros(e, batch_size, width, device=self.actor.device)
+
+        batch = Batch(zeros(obs), zeros(act), zeros(1), zeros(obs), zeros(1))
+        compiled_gradients()(self, *self._all_agents, batch)
+        return time.perf_counter() - started
 
     def _layer_views(
         self, nets: Sequence[Tensor], grads: Sequence[Tensor]
@@ -357,3 +397,18 @@ class Population:
             steps = [self._step_views[e] for e in rows for _ in views[net][e]]
             adam(params, listed(net + "_grad32"), listed(net + "_m"), listed(net + "_v"), steps, lr)
             torch._foreach_lerp_(listed(net + "_target"), params, h.tau)
+
+
+@functools.cache
+def compiled_gradients() -> Callable[..., tuple[Tensor, Tensor]]:
+    """`Population._gradients` compiled by torch.compile (inductor fuses the element-wise
+    chains of LayerNorm, ReLU and the losses into the loops around the products), for
+    static shapes: each population size compiles once per process, and inductor's
+    on-disk cache (under ~/.cache/mddpg/inductor unless TORCHINDUCTOR_CACHE_DIR says
+    otherwise) makes the next process's compile short. The compiled kernels do not
+    depend on where an agent sits in the population: its bits are the same in any
+    population of two or more agents."""
+    os.environ.setdefault(
+        "TORCHINDUCTOR_CACHE_DIR", str(Path.home() / ".cache" / "mddpg" / "inductor")
+    )
+    return torch.compile(Population._gradients, dynamic=False)

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from mddpg_cli.checkpoints import restore
-from mddpg_cli.config import TrainConfig, build_config
+from mddpg_cli.config import TrainConfig, build_config, stored_config
 from mddpg_cli.errors import DivergedError, MddpgError
 from mddpg_cli.records import Progress, TrainResult
 from mddpg_cli.run import Run
@@ -127,7 +127,7 @@ def resume_pack(
                 f"run {row.id} is still running (pid {row.pid} on {row.host}); stop it "
                 "first, or wait."
             )
-        config = build_config(row.config).resolved()
+        config = stored_config(row.config)
         if steps is not None:
             if steps <= row.env_steps:
                 raise MddpgError(

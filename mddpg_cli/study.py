@@ -18,7 +18,9 @@ from mddpg_cli.study_file import Study, file_error, read
 
 # Settings that never change what a run learns or how it is measured: a stored run
 # matches a cell whatever these are.
-NOT_COMPARED = frozenset({"device", "threads", "checkpoint_every", "keep_checkpoint"})
+# Settings that change neither what a run learns nor how it is measured (the compiled
+# and the eager update compute the same step, to float rounding).
+NOT_COMPARED = frozenset({"device", "threads", "compile", "checkpoint_every", "keep_checkpoint"})
 
 
 def load(path: Path) -> Study:

@@ -70,6 +70,7 @@ PACK_KEYS = (
     "actor_lr",
     "critic_lr",
     "precision",
+    "compile",
     "device",
     "threads",
 )
@@ -181,7 +182,10 @@ class Pack:
             generator=None,  # each run draws its own distributor
             device=self.device,
             precision=PRECISIONS[c.precision],
+            compiled=c.compile == "on",
         )
+        # Compiled now, so the first update is timed like the others.
+        self.compile_s = self.population.warm_up(c.batch_size) if c.compile == "on" else 0.0
         self.buffers = ReplayBuffers(
             [min(x.buffer_size, x.steps) for x in configs], info.obs_dim, info.act_dim, self.device
         )
@@ -322,7 +326,9 @@ class Pack:
             # step only the live ones where that is cheaper (half or more live), and for a
             # single live agent: torch runs a batch of one matrix through other kernels,
             # so a lone agent would compute unlike in a batch.
-            gathered = updated.size >= 2 and 2 * updated.size < self.agents
+            # A compiled update always computes every agent: one compiled shape per pack.
+            few = updated.size >= 2 and 2 * updated.size < self.agents
+            gathered = few and not self.population.compiled
             if not gathered:
                 idx_all = self.no_batch.index_copy(0, live, idx_all)
         batch = self.buffers.gather(idx_all)

@@ -229,14 +229,14 @@ def run_train(
     `config_file` < `settings`.
     """
     from mddpg_cli import runner  # torch and gymnasium load only here
-    from mddpg_cli.config import build_config
+    from mddpg_cli.config import stored_config
     from mddpg_cli.settings import train_settings
     from mddpg_cli.store import Store
 
     sources = ""
     if resume is not None:
         stored = Store(db, create=False).get_run(resume).config
-        config = build_config({**stored, **settings}).resolved()  # settings: only --steps
+        config = stored_config({**stored, **settings})  # settings: only --steps
     else:
         chosen = train_settings(settings, config_file, env_settings=env_settings)
         config = runner.resolve(chosen.values)
@@ -267,6 +267,8 @@ def run_train(
             device += ", bf16 matmuls"
             if not native_bf16(trainer.pack.device):
                 device += " (this CPU has no bf16 units: expect them slower than fp32)"
+        if trainer.pack.compile_s:
+            device += f", update compiled in {trainer.pack.compile_s:.1f} s"
         err.print(
             f"run {run_id}: {verb}, {config.algo} on {config.env}{sources}, "
             f"{config.agents} agent(s), "
@@ -286,6 +288,8 @@ def run_train(
             sps=f"{p.steps_per_s:.0f}",
         )
 
+    if config.compile == "on":
+        err.print("compiling the update for this run's shapes (--compile off trains eager)...")
     try:
         if resume is not None:
             run_id, result = runner.resume(

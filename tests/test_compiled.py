@@ -1,0 +1,120 @@
+"""The compiled update (`compile on`) keeps the eager update's promises: it computes the
+same DDPG step to float tolerance, an agent's bits do not depend on its place or its
+population's size, the same pack twice gives the same bits, and a stopped pack resumed
+from its checkpoints is bit for bit the pack never stopped."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+import torch
+
+from mddpg_cli.buffer import Batch
+from mddpg_cli.checkpoints import restore
+from mddpg_cli.config import COMPILE_FROM, stored_config
+from mddpg_cli.population import Hyper, Population
+from mddpg_cli.trainer import Pack, StopRequested
+from tests.conftest import ListSink, tiny_config
+
+OBS, ACT, BATCH = 4, 1, 32
+
+
+def _population(agents: int, compiled: bool) -> Population:
+    return Population(
+        OBS, ACT, agents, hidden=16, critic_layer_norm=False, final_init=3e-3,
+        hyper=Hyper(0.99, 0.005, 1e-3, 1e-3), generator=torch.Generator().manual_seed(0),
+        device=torch.device("cpu"), compiled=compiled,
+    )  # fmt: skip
+
+
+def _batch(agents: int, seed: int) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        torch.randn(agents, BATCH, OBS, generator=g),
+        torch.rand(agents, BATCH, ACT, generator=g) * 2 - 1,
+        torch.randn(agents, BATCH, 1, generator=g),
+        torch.randn(agents, BATCH, OBS, generator=g),
+        (torch.rand(agents, BATCH, 1, generator=g) < 0.1).float(),
+    )
+
+
+def test_the_compiled_update_computes_the_eager_update() -> None:
+    eager, compiled = _population(3, False), _population(3, True)
+    for k in range(20):
+        losses = eager.update(_batch(3, k)), compiled.update(_batch(3, k))
+        torch.testing.assert_close(losses[0], losses[1], rtol=1e-4, atol=1e-6)
+    for name in ("actor", "critic", "actor_target", "critic_m", "critic_v"):
+        torch.testing.assert_close(getattr(eager, name), getattr(compiled, name))
+
+
+def test_a_compiled_agent_has_the_same_bits_in_any_population_of_two_or_more() -> None:
+    big, small = _population(5, True), _population(2, True)
+    for k in range(10):
+        batch = _batch(5, k)
+        big.update(batch)
+        small.update(Batch(*(t[3:5] for t in batch)))  # agents 3 and 4 of the big one
+    for e, f in ((3, 0), (4, 1)):
+        mine, theirs = big.agent(e), small.agent(f)
+        assert all(torch.equal(mine[n], theirs[n]) for n in mine), (e, f)
+
+
+def test_a_run_stored_before_the_setting_continues_eager() -> None:
+    stored = tiny_config(steps=COMPILE_FROM).to_dict()
+    del stored["compile"]
+    assert stored_config(stored).compile == "off"
+    assert stored_config({**stored, "compile": "on"}).compile == "on"
+
+
+def test_auto_compiles_long_fp32_cpu_runs_only() -> None:
+    assert tiny_config(steps=COMPILE_FROM).compile == "on"
+    assert tiny_config(steps=COMPILE_FROM - 1).compile == "off"
+    assert tiny_config(steps=COMPILE_FROM, precision="bf16").compile == "off"
+    assert tiny_config(steps=10, compile="on").compile == "on"
+
+
+MIXED = [
+    dict(algo="ddpg", seed=0, steps=700),
+    dict(algo="multi", seed=2, steps=900),
+    dict(algo="ddpg-param", seed=1, steps=800),
+]
+COMMON: dict[str, Any] = dict(
+    env="InvertedPendulum-v5", eval_every=300, checkpoint_every=300, compile="on"
+)
+
+
+def _configs() -> list[Any]:
+    return [tiny_config(**COMMON, **run) for run in MIXED]
+
+
+def _train(configs: list[Any]) -> list[ListSink]:
+    sinks = [ListSink() for _ in configs]
+    Pack(configs).run(sinks)
+    return sinks
+
+
+@pytest.mark.slow
+def test_a_compiled_pack_twice_and_stopped_and_resumed_gives_the_same_bits() -> None:
+    reference = _train(_configs())
+    again = _train(_configs())
+    assert [[r.returns for r in s.episodes] for s in again] == [
+        [r.returns for r in s.episodes] for s in reference
+    ]
+    stopping = Pack(_configs())
+    first = [ListSink() for _ in MIXED]
+
+    def stop_soon(_run: int, p: Any) -> None:
+        if p.env_steps >= 400:
+            stopping.request_stop()
+
+    with pytest.raises(StopRequested):
+        stopping.run(first, progress=stop_soon)
+    resumed = Pack(_configs())
+    for run, sink in zip(resumed.runs, first, strict=True):
+        restore(run, sink.checkpoints[-1])
+    second = [ListSink() for _ in MIXED]
+    resumed.run(second)
+    for a, b, ref in zip(first, second, reference, strict=True):
+        kept = a.checkpoints[-1]["counters"]["episodes"]
+        got = [r.returns for r in a.episodes[:kept] + b.episodes]
+        assert got == [r.returns for r in ref.episodes]

@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed-stamp
 # server the tests start on a loopback port.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 
-.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 sample paper paper-report paper-adapt tune bench bench-grid bench-install clean
+.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 sample paper paper-report paper-adapt tune bench bench-update bench-grid bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -88,9 +88,13 @@ paper-adapt: install
 # BENCH_ARGS, e.g. "--repeats 1 --envs HalfCheetah-v5", goes to the single-run script and
 # GRID_ARGS, e.g. "--timed 500 --envs Pendulum-v1", to the grid script (--help lists all).
 bench: bench-install
+	$(BIN)/python experiments/bench_update.py
 	$(BIN)/python experiments/bench_throughput.py $(BENCH_ARGS)
 	$(BIN)/python experiments/bench_grid.py $(GRID_ARGS)
 	$(BIN)/python experiments/bench_threads.py
+
+bench-update: install
+	$(BIN)/python experiments/bench_update.py
 
 bench-grid: bench-install
 	$(BIN)/python experiments/bench_grid.py $(GRID_ARGS)

@@ -116,6 +116,7 @@ def test_dry_run_prints_the_packs_and_an_estimate_and_creates_nothing(
 
 def test_a_grid_of_hours_says_so_before_it_starts(tmp_path: Path) -> None:
     args = ["compare", "--envs", "HalfCheetah-v5", "--seeds", "5", "--steps", "1000000"]
+    args += ["--set", "compile=off"]  # the wording is the point, not a compile
     result = runner.invoke(app, [*args, "--dry-run", "--db", str(tmp_path / "new.db")])
     assert result.exit_code == 0, result.output
     assert "hours (several hours) for 15 pack(s), 2 at once" in result.stdout.replace("\n", " ")

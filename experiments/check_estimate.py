@@ -19,7 +19,7 @@ from pathlib import Path
 from machine import cpu
 
 from mddpg_cli import cost
-from mddpg_cli.runner import resolve
+from mddpg_cli.config import stored_config
 from mddpg_cli.store import Store
 
 PAPER = Path(__file__).parent / "paper"
@@ -34,15 +34,15 @@ def main() -> None:
         store = Store(str(PAPER / f"{name}.db"), create=False)
         packs: dict[str, list] = {}
         for run in store.runs():
-            packs.setdefault(run.pack, []).append(run)
+            packs.setdefault(run.pack or f"run-{run.id}", []).append(run)
         sittings: dict[int, list[list]] = {}
         for runs in packs.values():
             sittings.setdefault(min(r.seed for r in runs), []).append(runs)
         for first, sitting in sorted(sittings.items()):
-            configs = [[resolve(dict(r.config)) for r in runs] for runs in sitting]
+            configs = [[stored_config(dict(r.config)) for r in runs] for runs in sitting]
             wall = max(r.wall_s for runs in sitting for r in runs)
             measured = cost.estimate(configs, workers=2).seconds
-            scaled = cost.estimate(configs, workers=2, store=tuning)
+            scaled = cost.estimate(configs, workers=2, stores=[tuning])
             seeds = f"{first}-{max(r.seed for runs in sitting for r in runs)}"
             row = {
                 "group": name,

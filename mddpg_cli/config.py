@@ -51,6 +51,12 @@ def _f(
     )
 
 
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
 COMPILE_FROM = 20_000  # env steps from which `compile auto` compiles the update
 INT_MAX = 2**40  # no count needs more; keeps every integer inside a 64-bit SQL column
 
@@ -169,8 +175,8 @@ class TrainConfig:
         if config.compile == "auto":
             compiles = (
                 config.precision == "fp32"
-                and config.device in ("cpu", "auto")
                 and config.steps >= COMPILE_FROM
+                and (config.device == "cpu" or (config.device == "auto" and not _cuda()))
             )
             config = dataclasses.replace(config, compile="on" if compiles else "off")
         return config

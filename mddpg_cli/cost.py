@@ -32,9 +32,9 @@ import numpy as np
 from mddpg_cli.config import TrainConfig
 
 # The settings a pack's speed depends on; two packs that share them share their rates.
-COST_KEYS = (
-    "env", "hidden", "batch_size", "critic_layer_norm", "precision", "compile", "device", "threads"
-)  # fmt: skip
+# Compile is not among them: the stored packs scale the rates as a factor of this
+# machine's speed, and each stored pack is priced at the rates of its own path.
+COST_KEYS = ("env", "hidden", "batch_size", "critic_layer_norm", "precision", "device", "threads")
 MEASURE_SECONDS = 2.0  # measured training per pack shape, at most
 
 
@@ -61,14 +61,21 @@ class Member:
         return max(0, math.ceil((max(self.learning_starts, 1) - self.done) / self.agents) - 1)
 
     def evaluations(self, loops: int) -> int:
-        """Evaluations in the first `loops` loop steps: one at each `eval_every` mark, and
-        one at the budget unless a mark falls on it."""
-        reached = min(self.steps, self.done + min(loops, self.loops) * self.agents)
+        """Evaluations in the first `loops` loop steps. A run evaluates at the first
+        episode end at or after each `eval_every` mark (at most once per episode end;
+        here every episode runs the env's full length), and at its budget, where the
+        final evaluation stands for any mark due."""
+        final = int(loops >= self.loops > 0)
         if not self.eval_every:
-            return int(loops >= self.loops > 0)
-        count = reached // self.eval_every - self.done // self.eval_every
-        at_budget = loops >= self.loops > 0 and self.steps % self.eval_every != 0
-        return count + int(at_budget)
+            return final
+        episode = self.agents * self.eval_length  # env steps of one of the run's episodes
+
+        def evaluating_ends(env_steps: int) -> int:  # before the budget, up to env_steps
+            ends = min(env_steps, self.steps - 1) // episode
+            return ends if episode >= self.eval_every else ends * episode // self.eval_every
+
+        reached = min(self.steps, self.done + min(loops, self.loops) * self.agents)
+        return evaluating_ends(reached) - evaluating_ends(self.done) + final
 
 
 @dataclass(frozen=True)
@@ -123,9 +130,12 @@ def work(members: list[Member], loops: int | None = None) -> Work:
     marks = sorted({0, stop} | {min(b, stop) for m in members for b in (m.first_update, m.loops)})
     steps = updates = agent_updates = 0.0
     for lo, hi in itertools.pairwise(marks):
-        stepping = sum(m.agents for m in members if m.loops > lo)
         learning = sum(m.agents for m in members if m.first_update <= lo < m.loops)
-        steps += (hi - lo) * stepping
+        steps += sum(  # the env steps they take (the budget may cut a loop step short)
+            min(m.done + hi * m.agents, m.steps) - (m.done + lo * m.agents)
+            for m in members
+            if m.loops > lo
+        )
         if learning:
             updates += hi - lo
             agent_updates += (hi - lo) * learning
@@ -147,16 +157,24 @@ def eval_length(env_id: str) -> int:
 
 
 # ------------------------------------------------------------------ from the database
-def stored_packs(store: Any, config: TrainConfig, length: int) -> list[tuple[list[Member], float]]:
-    """The database's finished packs of `config`'s env and shapes: their runs as
-    `Member`s, and the pack's wall time (its last run's clock). A pack with a run that
-    did not finish, or that resumed (its clock went back at the restart), is left out."""
+@dataclass(frozen=True)
+class StoredPack:
+    """A finished pack in a database: its runs' configs and the pack's wall time."""
+
+    configs: list[TrainConfig]
+    wall: float
+
+
+def stored_packs(store: Any, config: TrainConfig) -> list[StoredPack]:
+    """The database's finished packs of `config`'s env and shapes (a run trained alone
+    is a pack of one); the wall time is the pack's last run's clock (a resumed run's
+    clock adds its sessions)."""
     from mddpg_cli.config import stored_config
 
     by_pack: dict[str, list[Any]] = {}
     for row in store.runs():
-        if row.env_id == config.env and row.pack is not None:
-            by_pack.setdefault(row.pack, []).append(row)
+        if row.env_id == config.env:
+            by_pack.setdefault(row.pack or f"run-{row.id}", []).append(row)
     found = []
     for rows in by_pack.values():
         if any(r.status != "finished" or r.wall_s <= 0 for r in rows):
@@ -165,21 +183,9 @@ def stored_packs(store: Any, config: TrainConfig, length: int) -> list[tuple[lis
             configs = [stored_config(dict(r.config)) for r in rows]
         except Exception:  # settings this version no longer reads
             continue
-        if any(shape_key(c) != shape_key(config) for c in configs):
-            continue
-        clocks = store.episode_clocks([r.id for r in rows])
-        walls = [[wall for _, wall in points] for points in clocks.values()]
-        if any(b < a for w in walls for a, b in itertools.pairwise(w)):
-            continue
-        found.append(([member(c, length) for c in configs], max(r.wall_s for r in rows)))
+        if all(shape_key(c) == shape_key(config) for c in configs):
+            found.append(StoredPack(configs, max(r.wall_s for r in rows)))
     return found
-
-
-def scale_to(stored: list[tuple[list[Member], float]], rates: Rates) -> float:
-    """How much slower (> 1) or faster the stored packs ran than `rates` price them:
-    their wall times over the model's, summed."""
-    priced = sum(rates.seconds(work(members)) for members, _ in stored)
-    return sum(wall for _, wall in stored) / priced if priced > 0 else 1.0
 
 
 # ------------------------------------------------------------------ measured
@@ -269,14 +275,17 @@ class Measured:
 
 
 def _line(points: list[tuple[float, float]]) -> tuple[float, float]:
-    """Intercept and slope of y = a + b x (both >= 0) through `points`; through the
-    origin where the points have one x."""
+    """Intercept and slope of y = a + b x (both >= 0) through `points`: flat where the
+    slope comes out negative, through the origin where the points have one x or the
+    intercept comes out negative."""
     xs = np.array([p[0] for p in points])
     ys = np.array([p[1] for p in points])
     if np.ptp(xs) > 0:
         b, a = np.polyfit(xs, ys, 1)
         if a >= 0 and b >= 0:
             return float(a), float(b)
+        if b < 0:  # no cost per agent to be seen (a compiled pack computes them all)
+            return float(ys.mean()), 0.0
     return 0.0, float((xs @ ys) / (xs @ xs))
 
 
@@ -296,37 +305,53 @@ def estimate(
     seconds: float = MEASURE_SECONDS,
 ) -> Estimate:
     """Each pack's seconds and the grid's. The rates are measured for `seconds` per pack
-    shape (env, shapes and the runs' agent counts); where `stores` hold finished packs
-    of the same env and shapes, the rates are scaled so that they price those packs at
-    the time they took."""
+    shape (env, shapes, compiled or not, and about the number of agents); where
+    `stores` hold finished packs of the same env and shapes, the rates are scaled by
+    this machine's factor: the stored packs' wall times over their price at the rates
+    of their own path (measured the same way)."""
     lengths: dict[str, int] = {}
     measured: dict[tuple[Any, ...], list[Measured]] = {}
     scales: dict[tuple[Any, ...], tuple[float, int]] = {}
     sources: dict[str, str] = {}
     times = [0.0] * len(packs)
-    # The biggest packs first: their stages cover the smaller ones of the same shapes.
-    for k in sorted(range(len(packs)), key=lambda k: -sum(c.agents for c in packs[k])):
-        configs = packs[k]
-        c = configs[0]
-        length = lengths.setdefault(c.env, eval_length(c.env))
-        key = shape_key(c)
-        agents = sum(x.agents for x in configs)
+
+    def length(env: str) -> int:
+        if env not in lengths:
+            lengths[env] = eval_length(env)
+        return lengths[env]
+
+    def rates_for(configs: list[TrainConfig]) -> Rates:
+        key = (shape_key(configs[0]), configs[0].compile)
+        agents = sum(c.agents for c in configs)
         known = [m for m in measured.setdefault(key, []) if m.covers(agents)]
         if not known:
             known = [measure(configs, seconds)]
             measured[key] += known
-        rates = known[0].rates
+        return known[0].rates
+
+    def priced(configs: list[TrainConfig], rates: Rates, done: list[int] | None = None) -> float:
+        n = length(configs[0].env)
+        return rates.seconds(
+            work([member(c, n, done[j] if done else 0) for j, c in enumerate(configs)])
+        )
+
+    # The biggest packs first: their stages cover the smaller ones of the same shapes.
+    for k in sorted(range(len(packs)), key=lambda k: -sum(c.agents for c in packs[k])):
+        configs = packs[k]
+        c, rates = configs[0], rates_for(configs)
+        key = shape_key(c)
         if key not in scales:
-            stored = [p for store in stores or [] for p in stored_packs(store, c, length)]
-            scales[key] = (scale_to(stored, rates), len(stored)) if stored else (1.0, 0)
+            stored = [p for store in stores or [] for p in stored_packs(store, c)]
+            walls = sum(p.wall for p in stored)
+            price = sum(priced(p.configs, rates_for(p.configs)) for p in stored)
+            scales[key] = (walls / price, len(stored)) if stored and price > 0 else (1.0, 0)
         scale, count = scales[key]
         sources[c.env] = f"rates measured over {seconds:g} s of training per pack shape" + (
             f", scaled by {scale:.2f} to {count} finished pack(s) of its shapes in the database"
             if count
             else ""
         )
-        members = [member(x, length, done[k][j] if done else 0) for j, x in enumerate(configs)]
-        times[k] = scale * rates.seconds(work(members))
+        times[k] = scale * priced(configs, rates, done[k] if done else None)
     return Estimate(times, schedule(times, workers), sources)
 
 

@@ -348,5 +348,6 @@ def _per_member(x: Tensor, weight: Tensor) -> bool:
 
 @torch.compiler.assume_constant_result
 def _threads() -> int:
-    """torch's CPU threads; a constant to the compiler (set once per process)."""
+    """torch's CPU threads; a constant to the compiled update (a pack that sets other
+    threads compiles again)."""
     return torch.get_num_threads()

@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from mddpg_cli.buffer import Batch
+from mddpg_cli.errors import MddpgError
 from mddpg_cli.networks import StackedMLP, Tape
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
@@ -239,7 +240,12 @@ class Population:
             return self.actor_net(params, rows)[:, 0]
 
     def update(
-        self, batch: Batch, live: Tensor | None = None, *, gathered: bool = False
+        self,
+        batch: Batch,
+        live: Tensor | None = None,
+        *,
+        gathered: bool = False,
+        passengers: int = 0,
     ) -> tuple[Tensor, Tensor]:
         """One DDPG step for the agents in `live` (all when None) on their own batches.
 
@@ -247,9 +253,10 @@ class Population:
         `[E, B, ...]`: every agent is computed and only the live ones step (cheapest
         where per-operation overhead dominates: small networks, most agents live). With
         `gathered`, it holds one per live agent `[L, B, ...]` and the live agents'
-        networks are gathered first, so the cost follows their number. Returns the live
-        agents' critic and actor losses `[L]` (detached, no host sync). Agents outside
-        `live` keep every tensor bit for bit.
+        networks are gathered first, so the cost follows their number; its last
+        `passengers` agents are computed and do not step (they fill a compiled update up
+        to a size it has compiled). Returns the stepped agents' critic and actor losses
+        `[L]` (detached, no host sync). Agents outside them keep every tensor bit for bit.
         """
         if gathered and live is None:
             raise ValueError("a gathered update needs the live agents")
@@ -280,12 +287,14 @@ class Population:
                 + views[4:]
             )
         actor, critic, actor_target, critic_target, actor_grad, critic_grad = views
-        gradients = (
-            compiled_gradients() if self.compiled and not gathered else Population._gradients
-        )
+        gradients = compiled_gradients() if self.compiled else Population._gradients
         critic_loss, actor_loss = gradients(
             self, actor, critic, actor_target, critic_target, actor_grad, critic_grad, batch
         )
+        if passengers:
+            assert live is not None and gathered
+            live = live[:-passengers]
+            critic_loss, actor_loss = critic_loss[:-passengers], actor_loss[:-passengers]
         rows = list(range(self.agents)) if live is None else live.tolist()
         if gathered:  # the live agents' gradients into their rows of the step buffers
             assert live is not None
@@ -294,7 +303,7 @@ class Population:
                 (self.critic_net, self.critic_grad32, grads[1]),
             ):
                 for s, v in zip(net.slots, net.split(part), strict=True):
-                    s.view(full, self.agents).index_copy_(0, live, v.float())
+                    s.view(full, self.agents).index_copy_(0, live, v[: live.numel()].float())
         else:
             if self.precision != torch.float32:
                 self.actor_grad32.copy_(self.actor_grad)
@@ -357,7 +366,14 @@ class Population:
             return torch.zeros(e, batch_size, width, device=self.actor.device)
 
         batch = Batch(zeros(obs), zeros(act), zeros(1), zeros(obs), zeros(1))
-        compiled_gradients()(self, *self._all_agents, batch)
+        try:
+            compiled_gradients()(self, *self._all_agents, batch)
+        except Exception as exc:  # no C++ compiler, an unwritable cache, ...
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+            raise MddpgError(
+                f"could not compile the update ({type(exc).__name__}: {first}); train "
+                "with --compile off (or --set compile=off), the eager update"
+            ) from None
         return time.perf_counter() - started
 
     def _layer_views(
@@ -411,4 +427,8 @@ def compiled_gradients() -> Callable[..., tuple[Tensor, Tensor]]:
     os.environ.setdefault(
         "TORCHINDUCTOR_CACHE_DIR", str(Path.home() / ".cache" / "mddpg" / "inductor")
     )
+    # Each population size (and thread count) is a compile of its own; past the limit
+    # torch would run the eager code instead, silently: a process that plans a grid
+    # measures many sizes.
+    torch._dynamo.config.recompile_limit = 256
     return torch.compile(Population._gradients, dynamic=False)

@@ -17,9 +17,8 @@ from mddpg_cli.errors import MddpgError
 from mddpg_cli.study_file import Study, file_error, read
 
 # Settings that never change what a run learns or how it is measured: a stored run
-# matches a cell whatever these are.
-# Settings that change neither what a run learns nor how it is measured (the compiled
-# and the eager update compute the same step, to float rounding).
+# matches a cell whatever these are (the compiled and the eager update compute the same
+# step, to float rounding).
 NOT_COMPARED = frozenset({"device", "threads", "compile", "checkpoint_every", "keep_checkpoint"})
 
 

@@ -319,21 +319,37 @@ class Pack:
         )  # fmt: skip
         updated = np.concatenate([a.run.members.start + a.idx for a in learning])
         live: Tensor | None = None
-        gathered = False
+        gathered, passengers = False, 0
         if updated.size < self.agents:
+            if self.population.compiled:
+                # Compiled: gather the live agents into the next power of two (at least
+                # 2) below the population, filled up with agents that compute and do not
+                # step, so a pack compiles a few sizes; a compiled agent's bits are the
+                # same in any population of two or more.
+                size = max(2, 1 << (updated.size - 1).bit_length())
+                gathered = size < self.agents
+                if gathered and size > updated.size:
+                    idle = np.setdiff1d(np.arange(self.agents), updated)[: size - updated.size]
+                    passengers = idle.size
+                    idx_all = torch.cat([idx_all, self.no_batch[:passengers]])
+                    updated = np.concatenate([updated, idle])
+            else:
+                # Gather the live agents where few of them update. Compute every agent and
+                # step only the live ones where that is cheaper (half or more live), and
+                # for a single live agent: torch runs a batch of one matrix through other
+                # kernels, so a lone agent would compute unlike in a batch.
+                gathered = updated.size >= 2 and 2 * updated.size < self.agents
             live = torch.as_tensor(updated, device=self.device)
-            # Gather the live agents where few of them update. Compute every agent and
-            # step only the live ones where that is cheaper (half or more live), and for a
-            # single live agent: torch runs a batch of one matrix through other kernels,
-            # so a lone agent would compute unlike in a batch.
-            # A compiled update always computes every agent: one compiled shape per pack.
-            few = updated.size >= 2 and 2 * updated.size < self.agents
-            gathered = few and not self.population.compiled
             if not gathered:
                 idx_all = self.no_batch.index_copy(0, live, idx_all)
         batch = self.buffers.gather(idx_all)
         clock.lap("sample")
-        losses = torch.stack(self.population.update(batch, live, gathered=gathered))
+        losses = torch.stack(
+            self.population.update(batch, live, gathered=gathered, passengers=passengers)
+        )
+        if passengers:
+            assert live is not None
+            live = live[:-passengers]
         if live is None:
             self.loss_sums += losses
         else:

@@ -17,6 +17,8 @@ from mddpg_cli.trainer import Pack
 
 torch.set_num_threads(1)
 os.environ.setdefault("MUJOCO_GL", "egl")
+# A compiled update that ran out of recompiles would quietly run eager: fail instead.
+torch._dynamo.config.fail_on_recompile_limit_hit = True
 
 # Small networks and budgets: real envs, real updates, seconds per run.
 TINY: dict[str, Any] = {

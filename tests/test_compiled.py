@@ -59,6 +59,26 @@ def test_a_compiled_agent_has_the_same_bits_in_any_population_of_two_or_more() -
         assert all(torch.equal(mine[n], theirs[n]) for n in mine), (e, f)
 
 
+def test_gathered_agents_and_their_passengers_in_a_compiled_update() -> None:
+    """Agents 0 and 2 gathered with agent 3 as a passenger (computed, not stepped) step
+    as in an update of every agent; agents 1 and 3 keep every tensor."""
+    full, gathered = _population(4, True), _population(4, True)
+    batch = _batch(4, 0)
+    full.update(batch, torch.tensor([0, 2]))
+    before = [gathered.agent(e) for e in (1, 3)]
+    losses = gathered.update(
+        Batch(*(t[[0, 2, 3]] for t in batch)), torch.tensor([0, 2, 3]), gathered=True,
+        passengers=1,
+    )  # fmt: skip
+    assert losses[0].shape == (2,)
+    for e in (0, 2):
+        mine, theirs = gathered.agent(e), full.agent(e)
+        assert all(torch.equal(mine[n], theirs[n]) for n in mine), e
+    for e, kept in zip((1, 3), before, strict=True):
+        now = gathered.agent(e)
+        assert all(torch.equal(now[n], kept[n]) for n in now), e
+
+
 def test_a_run_stored_before_the_setting_continues_eager() -> None:
     stored = tiny_config(steps=COMPILE_FROM).to_dict()
     del stored["compile"]

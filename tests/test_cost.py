@@ -11,10 +11,11 @@ import pytest
 
 from mddpg_cli import cost
 from mddpg_cli.config import TrainConfig
-from mddpg_cli.cost import Member, Rates, Work
-from mddpg_cli.records import NullSink
+from mddpg_cli.cost import Member, Work
+from mddpg_cli.runner import execute
 from mddpg_cli.store import Store
 from mddpg_cli.trainer import Pack
+from tests.conftest import ListSink, tiny_config
 
 DDPG = Member(
     agents=1, steps=100, learning_starts=10, eval_every=50, eval_episodes=2, eval_length=20
@@ -53,21 +54,36 @@ def test_a_resumed_run_is_priced_for_what_is_left() -> None:
     assert Member(agents=1, steps=100, eval_every=0).evaluations(100) == 1  # only the end
 
 
-def test_the_model_counts_the_loop_steps_a_real_pack_takes() -> None:
+def test_a_run_evaluates_at_most_once_per_episode_end() -> None:
+    # 3 agents x 1,000-step episodes: an episode end every 3,000 env steps, so the marks
+    # every 1,000 give one evaluation per episode end, and the budget one more.
+    multi = Member(agents=3, steps=10_000, eval_every=1000, eval_length=1000)
+    assert multi.evaluations(multi.loops) == 3 + 1
+    # Pendulum's 200-step episodes, a mark every 300: evaluations at 400, 600 and at
+    # the budget of 1,000 (which stands for the mark at 900).
+    ddpg = Member(agents=1, steps=1000, eval_every=300, eval_length=200)
+    assert ddpg.evaluations(ddpg.loops) == 3
+
+
+def test_the_model_counts_what_a_real_pack_does() -> None:
     configs = [
-        TrainConfig(algo="ddpg", steps=100, hidden=16, batch_size=8, learning_starts=10),
-        TrainConfig(algo="multi", steps=90, hidden=16, batch_size=8, learning_starts=9),
-    ]
+        TrainConfig(algo="ddpg", steps=1000, hidden=16, batch_size=8, learning_starts=10,
+                    eval_every=300, eval_episodes=1),
+        TrainConfig(algo="multi", steps=900, hidden=16, batch_size=8, learning_starts=9,
+                    eval_every=300, eval_episodes=1),
+    ]  # fmt: skip
     pack = Pack(configs)
-    pack.begin([NullSink(), NullSink()])
+    sinks = [ListSink(), ListSink()]
+    pack.begin(sinks)
     loops = 0
     while any(run.training for run in pack.runs):
         pack.step()
         loops += 1
     pack.close()
-    members = [cost.member(c.resolved(), 200) for c in configs]
-    assert loops == max(m.loops for m in members) == 100
-    assert cost.work(members).agent_steps == sum(run.env_steps for run in pack.runs) == 190
+    members = [cost.member(c.resolved(), 200) for c in configs]  # Pendulum: 200 steps
+    assert loops == max(m.loops for m in members) == 1000
+    assert cost.work(members).agent_steps == sum(run.env_steps for run in pack.runs) == 1900
+    assert [m.evaluations(m.loops) for m in members] == [len(s.evaluations) for s in sinks]
 
 
 def test_rates_measured_on_a_real_pack_cover_the_mixes_it_goes_through() -> None:
@@ -104,19 +120,23 @@ def test_a_time_is_said_in_minutes_or_plainly_in_hours(seconds: float, said: str
     assert cost.duration(seconds) == said
 
 
-def test_finished_packs_in_the_database_scale_the_rates(grid_db: tuple[Path, str, Any]) -> None:
+def test_finished_packs_in_the_database_are_found_by_their_shapes(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
     db, _, _ = grid_db
     store = Store(str(db), create=False)
     rows = [r for r in store.runs() if r.env_id == "Pendulum-v1"]
     config = TrainConfig(**{**rows[0].config, "agents": 0}).resolved()
-    stored = cost.stored_packs(store, config, 200)
+    stored = cost.stored_packs(store, config)
     assert len(stored) == 2  # the grid's two Pendulum packs of three runs
     packs = {r.pack for r in rows}
     walls = sorted(max(r.wall_s for r in rows if r.pack == p) for p in packs)
-    assert sorted(wall for _, wall in stored) == walls
-    assert sum(m.agents for members, _ in stored for m in members) == 2 + 2 + 2 * 3
-    priced = Rates(1e-4, 0.0, 1e-4, 1e-5, source="test")
-    expected = sum(walls) / sum(priced.seconds(cost.work(m)) for m, _ in stored)
-    assert cost.scale_to(stored, priced) == pytest.approx(expected)
+    assert sorted(p.wall for p in stored) == walls
+    assert sum(c.agents for p in stored for c in p.configs) == 2 + 2 + 2 * 3
     other = TrainConfig(**{**rows[0].config, "agents": 0, "batch_size": 7}).resolved()
-    assert cost.stored_packs(store, other, 200) == []  # other shapes: no match
+    assert cost.stored_packs(store, other) == []  # other shapes: no match
+    # a run trained alone is a pack of one
+    alone = tmp_path / "alone.db"
+    execute(tiny_config(steps=300), str(alone))
+    (one,) = cost.stored_packs(Store(str(alone), create=False), tiny_config(steps=300))
+    assert len(one.configs) == 1 and one.wall > 0

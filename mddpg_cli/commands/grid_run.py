@@ -129,16 +129,19 @@ def grid_estimate(
     couple of seconds per pack shape (less for a small grid), and scaled to the finished
     packs of the same env and shapes in `store` (and in `also`: a study's tuning db)."""
     from mddpg_cli import cost
+    from mddpg_cli.config import stored_config
     from mddpg_cli.runner import resolve
 
-    configs = [[resolve(job.settings) for job in pack] for pack in packs]
-    done = [
+    rows = [[_row(store, job) for job in pack] for pack in packs]
+    # A resumed run continues on its stored settings (and its stored path).
+    configs = [
         [
-            (row.checkpoint_env_steps or 0) if store and (row := _row(store, job)) else 0
-            for job in pack
+            stored_config(row.config) if row else resolve(job.settings)
+            for job, row in zip(pack, r, strict=True)
         ]
-        for pack in packs
+        for pack, r in zip(packs, rows, strict=True)
     ]
+    done = [[(row.checkpoint_env_steps or 0) if row else 0 for row in r] for r in rows]
     # At most about 2% of the grid's time at 1 ms per agent env step, within 0.2-2 s.
     budget = sum(c.steps for pack in configs for c in pack) * 1e-3 / max(workers, 1)
     seconds = min(cost.MEASURE_SECONDS, max(0.2, 0.02 * budget))
@@ -146,8 +149,9 @@ def grid_estimate(
     return cost.estimate(configs, workers, stores, done, seconds=round(seconds, 1))
 
 
-def _row(store: Store, job: Any) -> Any:
-    return store.get_run(job.resume_id) if job.resume_id is not None else None
+def _row(store: Store | None, job: Any) -> Any:
+    """The stored run a job resumes, or None."""
+    return store.get_run(job.resume_id) if store and job.resume_id is not None else None
 
 
 def estimate_line(estimate: Estimate, workers: int, packs: int) -> str:

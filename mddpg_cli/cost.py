@@ -93,13 +93,12 @@ class Work:
 
 @dataclass(frozen=True)
 class Rates:
-    """Seconds per unit of `Work`, and where they come from (said to the user)."""
+    """Seconds per unit of `Work`."""
 
     step: float
     update: float
     agent_update: float
     eval_step: float
-    source: str
 
     def vector(self) -> np.ndarray:
         return np.array([self.step, self.update, self.agent_update, self.eval_step])
@@ -256,7 +255,6 @@ def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Mea
         update=update,
         agent_update=agent_update,
         eval_step=env_time / agent_steps + act_time / loops_all / episodes,
-        source="measured",
     )
     return Measured(rates, min(p[0] for p in points), max(p[0] for p in points))
 

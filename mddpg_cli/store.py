@@ -316,20 +316,6 @@ class Store:
                 )
             )
 
-    def episode_clocks(self, run_ids: list[int]) -> dict[int, list[tuple[int, float]]]:
-        """Each run's (env steps, wall s) at its episode ends, in order."""
-        clocks: dict[int, list[tuple[int, float]]] = {run_id: [] for run_id in run_ids}
-        with self.session() as session:
-            for start in range(0, len(run_ids), 500):
-                query = (
-                    select(Episode.run_id, Episode.env_steps, Episode.wall_s)
-                    .where(Episode.run_id.in_(run_ids[start : start + 500]))
-                    .order_by(Episode.run_id, Episode.index)
-                )
-                for run_id, env_steps, wall_s in session.execute(query):
-                    clocks[run_id].append((env_steps, wall_s))
-        return clocks
-
     def evaluations(self, run_id: int) -> list[Evaluation]:
         with self.session() as session:
             return list(

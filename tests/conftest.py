@@ -11,9 +11,10 @@ from typing import Any
 import pytest
 import torch
 
+from mddpg_cli.checkpoints import restore
 from mddpg_cli.config import TrainConfig, build_config
 from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
-from mddpg_cli.trainer import Pack
+from mddpg_cli.trainer import Pack, StopRequested
 
 torch.set_num_threads(1)
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -84,6 +85,32 @@ class ListSink:
 @pytest.fixture
 def sink() -> ListSink:
     return ListSink()
+
+
+def stopped_at(configs: list[TrainConfig], env_steps: int) -> list[ListSink]:
+    """Train `configs` as one pack and stop it once a run reports `env_steps` (each run
+    then ends its episode and saves a checkpoint); returns the runs' sinks."""
+    pack = Pack(configs)
+    sinks = [ListSink() for _ in configs]
+
+    def stop_soon(_run: int, p: Any) -> None:
+        if p.env_steps >= env_steps:
+            pack.request_stop()
+
+    with pytest.raises(StopRequested):
+        pack.run(sinks, progress=stop_soon)
+    return sinks
+
+
+def resumed(configs: list[TrainConfig], states: list[dict[str, Any]]) -> list[ListSink]:
+    """A new pack of `configs`, each run restored from its checkpoint `states`, trained
+    to its budget; returns the runs' sinks."""
+    pack = Pack(configs)
+    for run, state in zip(pack.runs, states, strict=True):
+        restore(run, state)
+    sinks = [ListSink() for _ in configs]
+    pack.run(sinks)
+    return sinks
 
 
 GRID_ARGS = [

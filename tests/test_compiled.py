@@ -11,11 +11,10 @@ import pytest
 import torch
 
 from mddpg_cli.buffer import Batch
-from mddpg_cli.checkpoints import restore
 from mddpg_cli.config import COMPILE_FROM, stored_config
 from mddpg_cli.population import Hyper, Population
-from mddpg_cli.trainer import Pack, StopRequested
-from tests.conftest import ListSink, tiny_config
+from mddpg_cli.trainer import Pack
+from tests.conftest import ListSink, resumed, stopped_at, tiny_config
 
 OBS, ACT, BATCH = 4, 1, 32
 
@@ -120,20 +119,8 @@ def test_a_compiled_pack_twice_and_stopped_and_resumed_gives_the_same_bits() -> 
     assert [[r.returns for r in s.episodes] for s in again] == [
         [r.returns for r in s.episodes] for s in reference
     ]
-    stopping = Pack(_configs())
-    first = [ListSink() for _ in MIXED]
-
-    def stop_soon(_run: int, p: Any) -> None:
-        if p.env_steps >= 400:
-            stopping.request_stop()
-
-    with pytest.raises(StopRequested):
-        stopping.run(first, progress=stop_soon)
-    resumed = Pack(_configs())
-    for run, sink in zip(resumed.runs, first, strict=True):
-        restore(run, sink.checkpoints[-1])
-    second = [ListSink() for _ in MIXED]
-    resumed.run(second)
+    first = stopped_at(_configs(), 400)
+    second = resumed(_configs(), [sink.checkpoints[-1] for sink in first])
     for a, b, ref in zip(first, second, reference, strict=True):
         kept = a.checkpoints[-1]["counters"]["episodes"]
         got = [r.returns for r in a.episodes[:kept] + b.episodes]

@@ -7,10 +7,9 @@ from typing import Any
 import pytest
 import torch
 
-from mddpg_cli.checkpoints import restore
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.trainer import Pack, StopRequested
-from tests.conftest import ListSink, solo, tiny_config
+from mddpg_cli.trainer import Pack
+from tests.conftest import ListSink, resumed, solo, stopped_at, tiny_config
 
 # All three methods, different seeds and budgets, on an env whose episodes end at
 # different times (InvertedPendulum terminates when the pole falls).
@@ -83,22 +82,9 @@ def test_a_run_in_a_pack_starts_exactly_as_it_would_alone() -> None:
 
 def test_a_stopped_pack_resumed_from_its_checkpoints_equals_one_never_stopped() -> None:
     _, reference = _train_pack(_configs())
-
-    stopping = Pack(_configs())
-    first = [ListSink() for _ in MIXED]
-
-    def stop_soon(_run: int, p: Any) -> None:
-        if p.env_steps >= 500:
-            stopping.request_stop()
-
-    with pytest.raises(StopRequested):
-        stopping.run(first, progress=stop_soon)
+    first = stopped_at(_configs(), 500)
     assert all(sink.ends[-1][0] == "interrupted" for sink in first)
-    resumed = Pack(_configs())
-    for run, sink in zip(resumed.runs, first, strict=True):
-        restore(run, sink.checkpoints[-1])
-    second = [ListSink() for _ in MIXED]
-    resumed.run(second)
+    second = resumed(_configs(), [sink.checkpoints[-1] for sink in first])
     for a, b, ref in zip(first, second, reference, strict=True):
         done = len(a.checkpoints[-1]["counters"]["eval_history"])
         evaluations = a.evaluations[:done] + b.evaluations
@@ -113,21 +99,9 @@ def test_a_run_resumed_in_another_pack_continues_as_in_its_own() -> None:
     """An agent's arithmetic does not depend on its place in the population."""
     configs = _configs()
     _, reference = _train_pack(configs)
-    stopping = Pack(configs)
-    first = [ListSink() for _ in configs]
-
-    def stop_soon(_run: int, p: Any) -> None:
-        if p.env_steps >= 500:
-            stopping.request_stop()
-
-    with pytest.raises(StopRequested):
-        stopping.run(first, progress=stop_soon)
+    first = stopped_at(configs, 500)
     # The two multi runs go on in a pack of their own, in the other order.
-    alone = Pack([configs[3], configs[2]])
-    for run, k in zip(alone.runs, (3, 2), strict=True):
-        restore(run, first[k].checkpoints[-1])
-    second = [ListSink(), ListSink()]
-    alone.run(second)
+    second = resumed([configs[3], configs[2]], [first[k].checkpoints[-1] for k in (3, 2)])
     for sink, k in zip(second, (3, 2), strict=True):
         kept = first[k].checkpoints[-1]["counters"]["episodes"]
         got = [r.returns for r in first[k].episodes[:kept] + sink.episodes]

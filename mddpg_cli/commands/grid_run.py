@@ -14,7 +14,7 @@ from rich.live import Live
 from rich.table import Table
 
 from mddpg_cli.commands.options import stdout_console
-from mddpg_cli.config import Algo
+from mddpg_cli.config import Algo, TrainConfig
 from mddpg_cli.cost import Estimate, duration
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import Store
@@ -128,25 +128,43 @@ def grid_estimate(
     """What the packs will take on `workers` processes (see `cost`): measured for a
     couple of seconds per pack shape (less for a small grid), and scaled to the finished
     packs of the same env and shapes in `store` (and in `also`: a study's tuning db)."""
-    from mddpg_cli import cost
+    return _estimate(*_planned(packs, store), [store, also], workers)
+
+
+def _planned(
+    packs: list[Any], store: Store | None
+) -> tuple[list[list[TrainConfig]], list[list[int]]]:
+    """Each pack's run configs, and the env steps each run has done: a resumed run
+    continues on its stored settings (and its stored path) from its checkpoint."""
     from mddpg_cli.config import stored_config
     from mddpg_cli.runner import resolve
 
-    rows = [[_row(store, job) for job in pack] for pack in packs]
-    # A resumed run continues on its stored settings (and its stored path).
-    configs = [
-        [
-            stored_config(row.config) if row else resolve(job.settings)
-            for job, row in zip(pack, r, strict=True)
-        ]
-        for pack, r in zip(packs, rows, strict=True)
-    ]
-    done = [[(row.checkpoint_env_steps or 0) if row else 0 for row in r] for r in rows]
+    configs, done = [], []
+    for pack in packs:
+        rows = [_row(store, job) for job in pack]
+        configs.append(
+            [
+                stored_config(row.config) if row else resolve(job.settings)
+                for job, row in zip(pack, rows, strict=True)
+            ]
+        )
+        done.append([(row.checkpoint_env_steps or 0) if row else 0 for row in rows])
+    return configs, done
+
+
+def _estimate(
+    configs: list[list[TrainConfig]],
+    done: list[list[int]],
+    stores: list[Store | None],
+    workers: int,
+) -> Estimate:
+    from mddpg_cli import cost
+
     # At most about 2% of the grid's time at 1 ms per agent env step, within 0.2-2 s.
     budget = sum(c.steps for pack in configs for c in pack) * 1e-3 / max(workers, 1)
     seconds = min(cost.MEASURE_SECONDS, max(0.2, 0.02 * budget))
-    stores = [s for s in (store, also) if s is not None]
-    return cost.estimate(configs, workers, stores, done, seconds=round(seconds, 1))
+    found = [s for s in stores if s is not None]
+    return cost.estimate(configs, workers, found, done, seconds=round(seconds, 1))
 
 
 def _row(store: Store | None, job: Any) -> Any:
@@ -158,8 +176,6 @@ def estimate_line(estimate: Estimate, workers: int, packs: int) -> str:
     """The grid's time in one line, with where its rates came from and whether other
     processes share the cores now."""
     import os
-
-    from mddpg_cli.cost import duration
 
     by_source: dict[str, list[str]] = {}
     for env, source in estimate.sources.items():
@@ -187,14 +203,13 @@ def print_plan(
     """`--dry-run`: every pack with its runs and budgets and the time it should take,
     then the grid's time on its workers."""
     from mddpg_cli.grid import PACK_UP_TO_HIDDEN
-    from mddpg_cli.runner import resolve
 
     out = stdout_console()
     workers = jobs or cores()
-    found = grid_estimate(packs, store, workers, also)
+    all_configs, done = _planned(packs, store)
+    found = _estimate(all_configs, done, [store, also], workers)
     hidden: set[int] = set()
-    for k, (pack, seconds) in enumerate(zip(packs, found.packs, strict=True)):
-        configs = [resolve(job.settings) for job in pack]
+    for k, (pack, configs, seconds) in enumerate(zip(packs, all_configs, found.packs, strict=True)):
         hidden |= {config.hidden for config in configs}
         cells = ", ".join(f"{job.method or job.algo} seed {job.seed}" for job in pack)
         steps = sorted({c.steps for c in configs})

@@ -18,6 +18,11 @@ one machine:
 - `sb3`: Stable-Baselines3 DDPG at the same settings, the 15 runs as 2 parallel 1-thread
   processes (ddpg-param and multi have no SB3 counterpart, so all 15 are SB3 DDPG).
 
+The mddpg variants run the compiled update (`--compile on`, which `compile auto` picks at
+real budgets; the timed grids are too short for auto to pick it); `-eager` after a
+variant's name runs it with `--compile off`, the update before compiling. The ratios are
+against `compare` (compiled, as compare runs it at real budgets) and `compare-eager`.
+
 Prints total env steps/s of each grid, the ratios, and the share of the machine's
 2-thread fp32 matmul rate the packed grid's updates reach; writes JSON (`--out`).
 """
@@ -48,8 +53,9 @@ SEEDS = 5
 BATCH, LEARNING_STARTS = 256, 1000
 
 
-def settings(env: str, hidden: int, steps: int) -> dict[str, Any]:
+def settings(env: str, hidden: int, steps: int, compiled: bool) -> dict[str, Any]:
     return {
+        "compile": "on" if compiled else "off",
         "hidden": hidden,
         "batch_size": BATCH,
         "learning_starts": LEARNING_STARTS,
@@ -61,7 +67,7 @@ def settings(env: str, hidden: int, steps: int) -> dict[str, Any]:
     }
 
 
-def grid_jobs(env: str, hidden: int, steps: int, threads: int) -> list[Any]:
+def grid_jobs(env: str, hidden: int, steps: int, threads: int, compiled: bool) -> list[Any]:
     from mddpg_cli.grid import Job
 
     return [
@@ -70,7 +76,7 @@ def grid_jobs(env: str, hidden: int, steps: int, threads: int) -> list[Any]:
             algo,
             seed,
             {
-                **settings(env, hidden, steps),
+                **settings(env, hidden, steps, compiled),
                 "algo": algo,
                 "env": env,
                 "seed": seed,
@@ -83,12 +89,12 @@ def grid_jobs(env: str, hidden: int, steps: int, threads: int) -> list[Any]:
 
 
 def time_compare(
-    env: str, hidden: int, steps: int, pack: int | None, jobs: int, threads: int
+    env: str, hidden: int, steps: int, pack: int | None, jobs: int, threads: int, compiled: bool
 ) -> float:
     """Wall seconds of the grid through compare's own local backend."""
     from mddpg_cli import grid
 
-    cells = grid_jobs(env, hidden, steps, threads)
+    cells = grid_jobs(env, hidden, steps, threads, compiled)
     # pack None: the runs dealt out to the workers as compare's --pack auto deals out
     # narrow networks (each pack a mix of all three methods), at any width.
     packs = (
@@ -132,12 +138,14 @@ def time_sb3(env: str, hidden: int, steps: int, jobs: int) -> float:
 
 def grid_seconds(variant: str, env: str, hidden: int, budget: int) -> float:
     """Wall seconds of the whole grid of one variant at `budget` env steps per run."""
-    if variant == "compare":
-        return time_compare(env, hidden, budget, pack=1, jobs=2, threads=1)
-    if variant == "packed":
-        return time_compare(env, hidden, budget, pack=None, jobs=2, threads=1)
-    if variant == "one-pack":
-        return time_compare(env, hidden, budget, pack=len(ALGOS) * SEEDS, jobs=1, threads=2)
+    name, compiled = variant.removesuffix("-eager"), not variant.endswith("-eager")
+    if name == "compare":
+        return time_compare(env, hidden, budget, 1, jobs=2, threads=1, compiled=compiled)
+    if name == "packed":
+        return time_compare(env, hidden, budget, None, jobs=2, threads=1, compiled=compiled)
+    if name == "one-pack":
+        runs = len(ALGOS) * SEEDS
+        return time_compare(env, hidden, budget, runs, jobs=1, threads=2, compiled=compiled)
     return time_sb3(env, hidden, budget, jobs=2)
 
 
@@ -162,7 +170,9 @@ def main() -> int:
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--timed", type=int, default=2000, help="timed env steps per run")
     parser.add_argument("--warmup", type=int, default=500, help="env steps after learning starts")
-    parser.add_argument("--variants", default="compare,packed,one-pack,sb3")
+    parser.add_argument(
+        "--variants", default="compare,compare-eager,packed,packed-eager,one-pack,sb3"
+    )
     parser.add_argument("--out", default="experiments/bench_grid_results.json")
     parser.add_argument("--memory-only", action="store_true", help="only the pack's memory")
     args = parser.parse_args()
@@ -204,12 +214,15 @@ def main() -> int:
             )
             sys.stdout.flush()
         base = row.get("compare", {}).get("env_steps_per_s")
+        eager = row.get("compare-eager", {}).get("env_steps_per_s")
         sb3 = row.get("sb3", {}).get("env_steps_per_s")
         for value in list(row.values()):
             if not isinstance(value, dict):
                 continue
             if base:
                 value["vs_compare"] = value["env_steps_per_s"] / base
+            if eager:
+                value["vs_compare_eager"] = value["env_steps_per_s"] / eager
             if sb3:
                 value["vs_sb3"] = value["env_steps_per_s"] / sb3
             value["fraction_of_peak"] = value["gflop_per_s"] / peak
@@ -217,8 +230,11 @@ def main() -> int:
     results["pack_15_halfcheetah_210k_peak_rss_mb"] = memory = pack_memory()
     print(f"15-run HalfCheetah-v5 pack (256-256), 210,000 steps each: {memory:.0f} MB peak")
     print()
-    print("| env | nets | variant | env steps/s | vs compare | vs SB3 | GFLOP/s | of peak |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| env | nets | variant | env steps/s | vs compare | vs compare-eager | vs SB3 | "
+        "GFLOP/s | of peak |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for env, row in results["envs"].items():
         for variant, v in row.items():
             if not isinstance(v, dict):
@@ -226,6 +242,7 @@ def main() -> int:
             print(
                 f"| {env} | {row['hidden']}-{row['hidden']} | {variant} | "
                 f"{v['env_steps_per_s']:.0f} | {v.get('vs_compare', 0):.2f}x | "
+                f"{v.get('vs_compare_eager', 0):.2f}x | "
                 f"{v.get('vs_sb3', 0):.2f}x | {v['gflop_per_s']:.0f} | "
                 f"{v['fraction_of_peak']:.0%} |"
             )

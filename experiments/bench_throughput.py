@@ -3,7 +3,8 @@ and against the machine's own matmul rate, all measured in this one run.
 
 Identical settings everywhere: actor and critic 256-256, batch 256, one gradient update
 per collected transition per agent, learning starts after 1,000 steps, CPU. mddpg runs
-in float32 and, reported separately, with `--precision bf16`; SB3 runs in float32.
+in float32 (eager, and as `fp32+compile` with the compiled update, `--compile on`) and,
+reported separately, with `--precision bf16`; SB3 runs in float32.
 Every measurement runs in a fresh process and times a window of env steps after a
 warm-up; the configurations are interleaved over the repeats so machine noise hits them
 alike. `sb3` is SB3 as users run it, the yardstick of the ratios; `sb3-mallopt` is SB3
@@ -57,7 +58,7 @@ def update_flops(obs: int, act: int, hidden: int = HIDDEN, batch: int = BATCH) -
 def matmul_peak(threads: int, precision: str, seconds: float = 1.5) -> float:
     """Best GFLOP/s of torch matmuls at this benchmark's sizes, in fp32 or bf16."""
     torch.set_num_threads(threads)
-    dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[precision]
+    dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[precision.removesuffix("+compile")]
     best = 0.0
     for shape in ((1, 256, 256, 256), (3, 256, 256, 256), (6, 256, 256, 256)):
         e, m, k, n = shape
@@ -82,7 +83,8 @@ def measure_mddpg(
         "algo": algo,
         "env": env,
         "threads": threads,
-        "precision": precision,
+        "precision": precision.removesuffix("+compile"),
+        "compile": "on" if precision.endswith("+compile") else "off",
         "hidden": HIDDEN,
         "batch_size": BATCH,
         "learning_starts": LEARNING_STARTS,
@@ -261,7 +263,7 @@ def main() -> int:
     # after the two methods with targets, so their paired ratios are close in time.
     parser.add_argument("--methods", default="ddpg,multi,sb3,ddpg-param,sb3-mallopt")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # a child: one measurement
-    parser.add_argument("--precisions", default="fp32,bf16")
+    parser.add_argument("--precisions", default="fp32,fp32+compile,bf16")
     parser.add_argument("--skip-memory", action="store_true")
     parser.add_argument("--out", default="bench_throughput.json")
     args = parser.parse_args()

@@ -83,9 +83,11 @@ class TrainConfig:
     )
     precision: str = _f(
         "fp32",
-        "Matrix products of the updates: fp32, or bf16 for the hidden layers (weights, "
-        "Adam and the output layers stay fp32; fast on CPUs with AVX512-BF16 or AMX).",
-        choices=("fp32", "bf16"),
+        "Matrix products of the updates: fp32, or bf16 for the hidden layers of both "
+        "networks, of the actor alone (bf16-actor) or of the critic alone (bf16-critic); "
+        "weights, Adam, the output layers and the TD target stay fp32. Fast on CPUs with "
+        "AVX512-BF16 or AMX.",
+        choices=("fp32", "bf16", "bf16-actor", "bf16-critic"),
     )
 
     compile: str = _f(

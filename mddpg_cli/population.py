@@ -32,7 +32,14 @@ from mddpg_cli.buffer import Batch
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.networks import StackedMLP, Tape
 
-PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+F32, BF16 = torch.float32, torch.bfloat16
+# The `precision` setting: the (actor, critic) precision of the hidden layers' products.
+PRECISIONS = {
+    "fp32": (F32, F32),
+    "bf16": (BF16, BF16),
+    "bf16-actor": (BF16, F32),
+    "bf16-critic": (F32, BF16),
+}
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
 ACT_ROWS = 8  # see `Population.act`
@@ -112,13 +119,14 @@ class Population:
         hyper: Hyper,
         generator: torch.Generator | None,
         device: torch.device,
-        precision: torch.dtype = torch.float32,
+        precision: tuple[torch.dtype, torch.dtype] = (F32, F32),
         compiled: bool = False,
     ) -> None:
         self.agents = agents
         self.compiled = compiled
         self.hyper = hyper
-        self.precision = precision  # of the hidden layers' matrix products in `update`
+        # Of the hidden layers' matrix products in `update`: actor's, critic's.
+        self.precision = precision
         self.actor_net = StackedMLP(
             [obs_dim, hidden, hidden, act_dim],
             layer_norm=True,
@@ -142,11 +150,11 @@ class Population:
         self.adam_step = torch.zeros(agents, 1, device=device)
         # Gradient buffers, and the per-layer views the update of all agents uses,
         # made once: the buffers are only ever changed in place.
-        self.actor_grad = torch.zeros_like(self.actor, dtype=precision)
-        self.critic_grad = torch.zeros_like(self.critic, dtype=precision)
+        self.actor_grad = torch.zeros_like(self.actor, dtype=precision[0])
+        self.critic_grad = torch.zeros_like(self.critic, dtype=precision[1])
         # Adam steps in fp32: bf16 gradients are copied here first.
-        self.actor_grad32 = self.actor_grad if precision == torch.float32 else self.actor.clone()
-        self.critic_grad32 = self.critic_grad if precision == torch.float32 else self.critic.clone()
+        self.actor_grad32 = self.actor_grad if precision[0] == F32 else self.actor.clone()
+        self.critic_grad32 = self.critic_grad if precision[1] == F32 else self.critic.clone()
         # Adam and the target update step each agent's slots as tensors of their own,
         # so an agent's arithmetic never depends on where it sits in the population
         # (a kernel treats the ends of a long buffer differently from its middle): an
@@ -274,15 +282,17 @@ class Population:
             assert live is not None
             nets = [net.select(t, live) for net, t in zip(self._net_of_each, nets, strict=True)]
             grads = (
-                torch.empty_like(nets[0], dtype=self.precision),
-                torch.empty_like(nets[1], dtype=self.precision),
+                torch.empty_like(nets[0], dtype=self.precision[0]),
+                torch.empty_like(nets[1], dtype=self.precision[1]),
             )
             views = self._layer_views(nets, grads)
-        if self.precision != torch.float32:
+        if self.precision != (F32, F32):  # actor, critic, their targets
             views = (
                 tuple(
-                    net.lowered(flat, v, self.precision)
-                    for net, flat, v in zip(self._net_of_each, nets, views[:4], strict=True)
+                    v if dtype == F32 else net.lowered(flat, v, dtype)
+                    for net, flat, v, dtype in zip(
+                        self._net_of_each, nets, views[:4], self.precision * 2, strict=True
+                    )
                 )
                 + views[4:]
             )
@@ -305,8 +315,9 @@ class Population:
                 for s, v in zip(net.slots, net.split(part), strict=True):
                     s.view(full, self.agents).index_copy_(0, live, v[: live.numel()].float())
         else:
-            if self.precision != torch.float32:
+            if self.precision[0] != F32:
                 self.actor_grad32.copy_(self.actor_grad)
+            if self.precision[1] != F32:
                 self.critic_grad32.copy_(self.critic_grad)
             if live is not None:
                 critic_loss, actor_loss = critic_loss[live], actor_loss[live]

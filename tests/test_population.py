@@ -9,7 +9,7 @@ import torch
 
 from mddpg_cli.buffer import Batch
 from mddpg_cli.memory import keep_freed_memory
-from mddpg_cli.population import AGENT_TENSORS, Hyper, Population
+from mddpg_cli.population import AGENT_TENSORS, PRECISIONS, Hyper, Population
 from tests.reference import ReferenceDDPG, flat_from_mlp, mlp_from_stack
 
 OBS, ACT, B = 4, 2, 16
@@ -17,7 +17,7 @@ HYPER = Hyper(gamma=0.99, tau=0.05, actor_lr=1e-3, critic_lr=2e-3)
 
 
 def _population(
-    agents: int, seed: int = 0, hidden: int = 16, precision: torch.dtype = torch.float32
+    agents: int, seed: int = 0, hidden: int = 16, precision: str = "fp32"
 ) -> Population:
     return Population(
         OBS,
@@ -29,7 +29,7 @@ def _population(
         hyper=HYPER,
         generator=torch.Generator().manual_seed(seed),
         device=torch.device("cpu"),
-        precision=precision,
+        precision=PRECISIONS[precision],
     )
 
 
@@ -191,8 +191,11 @@ def test_agents_with_different_step_counts_update_like_independent_agents() -> N
     assert together.adam_step.flatten().tolist() == [1.0, 2.0, 1.0]
 
 
-def test_bf16_updates_follow_fp32_updates_and_keep_fp32_weights_and_adam_state() -> None:
-    full, low = _population(3, hidden=64), _population(3, hidden=64, precision=torch.bfloat16)
+@pytest.mark.parametrize("precision", ["bf16", "bf16-actor", "bf16-critic"])
+def test_bf16_updates_follow_fp32_updates_and_keep_fp32_weights_and_adam_state(
+    precision: str,
+) -> None:
+    full, low = _population(3, hidden=64), _population(3, hidden=64, precision=precision)
     before = {name: getattr(full, name).clone() for name in ("actor", "critic")}
     for step in range(5):
         batch = _batch(3, step, size=64)
@@ -204,6 +207,17 @@ def test_bf16_updates_follow_fp32_updates_and_keep_fp32_weights_and_adam_state()
     for name, start in before.items():
         moved_full, moved_low = getattr(full, name) - start, getattr(low, name) - start
         assert float(torch.nn.functional.cosine_similarity(moved_full, moved_low, dim=0)) > 0.99
+
+
+@pytest.mark.parametrize(("precision", "low"), [("bf16-actor", "actor"), ("bf16-critic", "critic")])
+def test_bf16_in_one_network_leaves_the_other_network_computing_in_fp32(
+    precision: str, low: str
+) -> None:
+    mixed = _population(2, hidden=64, precision=precision)
+    mixed.update(_batch(2, 0, size=64))
+    high = "critic" if low == "actor" else "actor"
+    assert getattr(mixed, f"{low}_grad").dtype == torch.bfloat16  # its products' gradients
+    assert getattr(mixed, f"{high}_grad").dtype == torch.float32
 
 
 def test_updates_reuse_freed_memory_instead_of_faulting_in_fresh_pages() -> None:

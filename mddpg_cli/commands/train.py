@@ -263,8 +263,8 @@ def run_train(
         current.append(run_id)
         verb = f"resuming at env step {trainer.env_steps}" if resume else "training"
         device = str(trainer.pack.device)
-        if config.precision == "bf16":
-            device += ", bf16 matmuls"
+        if config.precision != "fp32":
+            device += f", {config.precision} matmuls"
             if not native_bf16(trainer.pack.device):
                 device += " (this CPU has no bf16 units: expect them slower than fp32)"
         if trainer.pack.compile_s:

@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed-stamp
 # inductor builds the compiled update with.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql g++
 
-.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 sample paper paper-report paper-adapt tune bench bench-update bench-grid bench-install clean
+.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 check-bf16-parts sample paper paper-report paper-adapt tune bench study-rates bench-update bench-grid bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -63,6 +63,10 @@ check-halfcheetah: install
 check-bf16: install
 	$(BIN)/python experiments/check_bf16.py
 
+# bf16 in the actor alone and in the critic alone, multi on HalfCheetah-v5 (about 1.5 h).
+check-bf16-parts: install
+	$(BIN)/python experiments/check_bf16_parts.py
+
 sample: install
 	$(BIN)/python experiments/make_sample.py
 
@@ -88,11 +92,19 @@ paper-adapt: install
 
 # BENCH_ARGS, e.g. "--repeats 1 --envs HalfCheetah-v5", goes to the single-run script and
 # GRID_ARGS, e.g. "--timed 500 --envs Pendulum-v1", to the grid script (--help lists all).
+# Each script writes its figures beside itself; bench_targets.py prints them against the
+# speed targets at the end, with the CPU that measured them.
 bench: bench-install
 	$(BIN)/python experiments/bench_update.py
-	$(BIN)/python experiments/bench_throughput.py $(BENCH_ARGS)
-	$(BIN)/python experiments/bench_grid.py $(GRID_ARGS)
+	$(BIN)/python experiments/bench_throughput.py --out experiments/bench_results.json $(BENCH_ARGS)
+	$(BIN)/python experiments/bench_grid.py --envs Pendulum-v1,InvertedDoublePendulum-v5 \
+		--out experiments/bench_grid_results_64.json $(GRID_ARGS)
 	$(BIN)/python experiments/bench_threads.py
+	$(BIN)/python experiments/bench_targets.py
+
+# The paper study's groups trained on the eager and on the compiled update (about 15 min).
+study-rates: install
+	$(BIN)/python experiments/study_rates.py
 
 bench-update: install
 	$(BIN)/python experiments/bench_update.py

@@ -374,8 +374,8 @@ def main() -> int:
             {
                 "rows": rows,
                 "memory": memory,
-                "machine": platform.platform(),
                 "cpu": cpu(),
+                "machine": platform.platform(),
                 "torch": torch.__version__,
             },
             indent=2,

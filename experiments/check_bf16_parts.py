@@ -66,7 +66,8 @@ def main() -> int:
     from mddpg_cli.store import Store
 
     arms = args.arms.split(",")
-    Path(args.db).unlink(missing_ok=True)
+    for suffix in ("", "-wal", "-shm"):  # a fresh file, with no journal of an earlier one
+        Path(args.db + suffix).unlink(missing_ok=True)
     Store(args.db)  # the schema once, before the workers race for it
     jobs = [(arm, seed, args.db, args.steps) for seed in SEEDS for arm in arms]  # arms side by side
     started = time.perf_counter()

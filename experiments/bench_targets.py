@@ -1,0 +1,77 @@
+"""The speed targets, met or missed, from the benchmark files `make bench` just wrote.
+
+Every figure is a ratio against a yardstick measured in the same run on the same
+machine (the CPU is named with each):
+
+- the update (bench_update.json): compiled against eager, per agent, 2x at 64-64 with 15
+  agents and 1.3x at 256-256 with 3; the compile at most 10 s on a warm cache;
+- the grid (bench_grid_results_64.json): 15 runs of 64-64 packed, at least 3x
+  `compare --pack none` and 5x Stable-Baselines3 DDPG, on Pendulum-v1 and
+  InvertedDoublePendulum-v5;
+- one run (bench_results.json): HalfCheetah-v5 256-256 on 2 threads, `multi` at least
+  2.0x SB3 and `ddpg` at least 1.5x, on the compiled update.
+
+    .venv/bin/python experiments/bench_targets.py
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).parent
+
+
+def read(name: str) -> dict[str, Any] | None:
+    path = HERE / name
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def line(what: str, value: float, target: float, unit: str = "x", lower: bool = False) -> str:
+    met = value <= target if lower else value >= target
+    sign = "<=" if lower else ">="
+    return (
+        f"  {what}: {value:.2f}{unit} (target {sign} {target:g}{unit}: "
+        f"{'met' if met else 'missed'})"
+    )
+
+
+def main() -> None:
+    update = read("bench_update.json")
+    if update:
+        print(f"the update, {update['cpu']}, 1 thread:")
+        for shape in ("64x15", "256x3"):
+            u = update[shape]
+            print(
+                line(
+                    f"{u['hidden']}-{u['hidden']}, {u['agents']} agents", u["speedup"], u["target"]
+                )
+            )
+            print(line("  compile, warm cache", u["compile_warm_s"], 10, " s", lower=True))
+    grid = read("bench_grid_results_64.json")
+    if grid:
+        print(f"the grid of 15 runs, {grid['cpu']}:")
+        for env, row in grid["envs"].items():
+            packed = row.get("packed")
+            if not packed:
+                continue
+            if "vs_compare" in packed:
+                print(line(f"{env} packed vs compare --pack none", packed["vs_compare"], 3))
+            if "vs_compare_eager" in packed:
+                eager = packed["vs_compare_eager"]
+                print(line(f"{env} packed vs compare --pack none, eager", eager, 3))
+            if "vs_sb3" in packed:
+                print(line(f"{env} packed vs SB3", packed["vs_sb3"], 5))
+    one = read("bench_results.json")
+    if one:
+        print(f"one run, {one.get('cpu', one['machine'])}:")
+        targets = {"multi": 2.0, "ddpg": 1.5}
+        for r in one["rows"]:
+            if r["env"] == "HalfCheetah-v5" and r["threads"] == 2 and r["method"] in targets:
+                what = f"HalfCheetah-v5 {r['method']} {r['precision']} vs SB3, 2 threads"
+                print(line(what, r["vs_sb3"], targets[r["method"]]))
+
+
+if __name__ == "__main__":
+    main()

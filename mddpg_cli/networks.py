@@ -254,12 +254,11 @@ class StackedMLP:
                 return linear_input_grad(grad[:, rows], weight[:, cols])
         return None
 
-    def lowered(self, params: Tensor, views: list[Tensor], dtype: torch.dtype) -> list[Tensor]:
-        """`split(params)` with the hidden layers' parameters cast to `dtype`; the output
-        layer keeps `views`' (`params`') precision, so Q-values and TD errors stay fp32."""
+    def lowered(self, views: list[Tensor], dtype: torch.dtype) -> list[Tensor]:
+        """The per-layer `views` with the hidden layers' parameters cast to `dtype`; the
+        output layer keeps its precision, so Q-values and TD errors stay fp32."""
         output = {self.layers[-1].weight, self.layers[-1].bias}
-        low = self.split(params.to(dtype))
-        return [v if s in output else c for v, c, s in zip(views, low, self.slots, strict=True)]
+        return [v if s in output else v.to(dtype) for v, s in zip(views, self.slots, strict=True)]
 
     def _parts(self, params: Tensor | list[Tensor]) -> dict[Slot, Tensor]:
         views = params if isinstance(params, list) else self.split(params)

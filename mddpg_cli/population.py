@@ -274,33 +274,17 @@ class Population:
                 f"the batch has {batch.obs.shape[0]} mini-batches; this update needs "
                 f"{rows_expected}"
             )
-        nets = [self.actor, self.critic, self.actor_target, self.critic_target]
-        if not gathered:
-            grads = (self.actor_grad, self.critic_grad)
-            views = self._all_agents
-        else:  # L-member copies
+        if gathered:  # the live agents' networks gathered first, so the cost follows them
             assert live is not None
-            nets = [net.select(t, live) for net, t in zip(self._net_of_each, nets, strict=True)]
-            grads = (
-                torch.empty_like(nets[0], dtype=self.precision[0]),
-                torch.empty_like(nets[1], dtype=self.precision[1]),
-            )
-            views = self._layer_views(nets, grads)
-        if self.precision != (F32, F32):  # actor, critic, their targets
-            views = (
-                tuple(
-                    v if dtype == F32 else net.lowered(flat, v, dtype)
-                    for net, flat, v, dtype in zip(
-                        self._net_of_each, nets, views[:4], self.precision * 2, strict=True
-                    )
-                )
-                + views[4:]
-            )
-        actor, critic, actor_target, critic_target, actor_grad, critic_grad = views
-        gradients = compiled_gradients() if self.compiled else Population._gradients
-        critic_loss, actor_loss = gradients(
-            self, actor, critic, actor_target, critic_target, actor_grad, critic_grad, batch
-        )
+            gradients = compiled_gathered() if self.compiled else Population._gathered_gradients
+            critic_loss, actor_loss, *grads = gradients(self, *self._all_agents[:4], live, batch)
+        else:
+            actor, critic, actor_target, critic_target, actor_grad, critic_grad = self._all_agents
+            gradients = compiled_gradients() if self.compiled else Population._gradients
+            critic_loss, actor_loss = gradients(
+                self, *self._lowered(actor, critic, actor_target, critic_target),
+                actor_grad, critic_grad, batch,
+            )  # fmt: skip
         if passengers:
             assert live is not None and gathered
             live = live[:-passengers]
@@ -312,7 +296,7 @@ class Population:
                 (self.actor_net, self.actor_grad32, grads[0]),
                 (self.critic_net, self.critic_grad32, grads[1]),
             ):
-                for s, v in zip(net.slots, net.split(part), strict=True):
+                for s, v in zip(net.slots, part, strict=True):
                     s.view(full, self.agents).index_copy_(0, live, v[: live.numel()].float())
         else:
             if self.precision[0] != F32:
@@ -323,6 +307,36 @@ class Population:
                 critic_loss, actor_loss = critic_loss[live], actor_loss[live]
         self._apply(rows)
         return critic_loss, actor_loss
+
+    def _gathered_gradients(
+        self,
+        actor: list[Tensor],
+        critic: list[Tensor],
+        actor_target: list[Tensor],
+        critic_target: list[Tensor],
+        live: Tensor,
+        b: Batch,
+    ) -> tuple[Tensor, Tensor, list[Tensor], list[Tensor]]:
+        """`_gradients` of the agents `live` (`b` holds their batches), from the whole
+        population's per-layer views; returns their losses and their per-layer actor
+        and critic gradients `[L, ...]`."""
+        nets = [
+            [v.index_select(0, live) for v in views]
+            for views in (actor, critic, actor_target, critic_target)
+        ]
+        dtypes = self.precision
+        actor_grad = [torch.empty_like(v, dtype=dtypes[0]) for v in nets[0]]
+        critic_grad = [torch.empty_like(v, dtype=dtypes[1]) for v in nets[1]]
+        critic_loss, actor_loss = self._gradients(*self._lowered(*nets), actor_grad, critic_grad, b)
+        return critic_loss, actor_loss, actor_grad, critic_grad
+
+    def _lowered(self, *views: list[Tensor]) -> tuple[list[Tensor], ...]:
+        """The per-layer views of actor, critic and their targets, each network's hidden
+        layers in its precision (its output layer stays fp32)."""
+        return tuple(
+            v if dtype == F32 else net.lowered(v, dtype)
+            for net, v, dtype in zip(self._net_of_each, views, self.precision * 2, strict=True)
+        )
 
     def _gradients(
         self,
@@ -443,3 +457,11 @@ def compiled_gradients() -> Callable[..., tuple[Tensor, Tensor]]:
     # measures many sizes.
     torch._dynamo.config.recompile_limit = 256
     return torch.compile(Population._gradients, dynamic=False)
+
+
+@functools.cache
+def compiled_gathered() -> Callable[..., tuple[Tensor, Tensor, list[Tensor], list[Tensor]]]:
+    """`Population._gathered_gradients` compiled like `compiled_gradients`: the gather of
+    the live agents' layers is part of the compiled graph."""
+    compiled_gradients()  # the cache directory and the recompile limit
+    return torch.compile(Population._gathered_gradients, dynamic=False)

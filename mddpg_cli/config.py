@@ -93,7 +93,7 @@ class TrainConfig:
     compile: str = _f(
         "auto",
         "Compile the update (forward, hand-written backward) with torch.compile: on, off, "
-        f"or auto (on for fp32 on the CPU with a budget of {COMPILE_FROM:,} env steps or "
+        f"or auto (on for CPU runs with a budget of {COMPILE_FROM:,} env steps or "
         "more, which earns back the first update's compile of several seconds).",
         choices=("auto", "on", "off"),
     )
@@ -175,10 +175,8 @@ class TrainConfig:
         if config.agents == 0:
             config = dataclasses.replace(config, agents=3 if config.algo == Algo.MULTI else 1)
         if config.compile == "auto":
-            compiles = (
-                config.precision == "fp32"
-                and config.steps >= COMPILE_FROM
-                and (config.device == "cpu" or (config.device == "auto" and not _cuda()))
+            compiles = config.steps >= COMPILE_FROM and (
+                config.device == "cpu" or (config.device == "auto" and not _cuda())
             )
             config = dataclasses.replace(config, compile="on" if compiles else "off")
         return config
@@ -284,8 +282,6 @@ def validate(config: TrainConfig) -> None:
         raise MddpgError("--sigma-min is above --sigma-max; make the clamp range non-empty.")
     if config.gamma > 1.0 or config.tau > 1.0:
         raise MddpgError("--gamma and --tau must lie in (0, 1].")
-    if config.compile == "on" and config.precision != "fp32":
-        raise MddpgError("--compile on compiles the fp32 update; use --compile off with bf16.")
     if config.sigma0 < config.sigma_min or config.sigma0 > config.sigma_max:
         raise MddpgError("--sigma0 lies outside [--sigma-min, --sigma-max]; widen the clamp.")
 

@@ -279,12 +279,7 @@ class Population:
             gradients = compiled_gathered() if self.compiled else Population._gathered_gradients
             critic_loss, actor_loss, *grads = gradients(self, *self._all_agents[:4], live, batch)
         else:
-            actor, critic, actor_target, critic_target, actor_grad, critic_grad = self._all_agents
-            gradients = compiled_gradients() if self.compiled else Population._gradients
-            critic_loss, actor_loss = gradients(
-                self, *self._lowered(actor, critic, actor_target, critic_target),
-                actor_grad, critic_grad, batch,
-            )  # fmt: skip
+            critic_loss, actor_loss = self._every_agents_gradients(batch)
         if passengers:
             assert live is not None and gathered
             live = live[:-passengers]
@@ -307,6 +302,15 @@ class Population:
                 critic_loss, actor_loss = critic_loss[live], actor_loss[live]
         self._apply(rows)
         return critic_loss, actor_loss
+
+    def _every_agents_gradients(self, batch: Batch) -> tuple[Tensor, Tensor]:
+        """`_gradients` of every agent into the population's gradient buffers."""
+        actor, critic, actor_target, critic_target, actor_grad, critic_grad = self._all_agents
+        gradients = compiled_gradients() if self.compiled else Population._gradients
+        return gradients(
+            self, *self._lowered(actor, critic, actor_target, critic_target),
+            actor_grad, critic_grad, batch,
+        )  # fmt: skip
 
     def _gathered_gradients(
         self,
@@ -392,7 +396,7 @@ class Population:
 
         batch = Batch(zeros(obs), zeros(act), zeros(1), zeros(obs), zeros(1))
         try:
-            compiled_gradients()(self, *self._all_agents, batch)
+            self._every_agents_gradients(batch)
         except Exception as exc:  # no C++ compiler, an unwritable cache, ...
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
             raise MddpgError(

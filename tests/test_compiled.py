@@ -12,18 +12,18 @@ import torch
 
 from mddpg_cli.buffer import Batch
 from mddpg_cli.config import COMPILE_FROM, stored_config
-from mddpg_cli.population import Hyper, Population
+from mddpg_cli.population import PRECISIONS, Hyper, Population
 from mddpg_cli.trainer import Pack
 from tests.conftest import ListSink, resumed, stopped_at, tiny_config
 
 OBS, ACT, BATCH = 4, 1, 32
 
 
-def _population(agents: int, compiled: bool) -> Population:
+def _population(agents: int, compiled: bool, precision: str = "fp32") -> Population:
     return Population(
         OBS, ACT, agents, hidden=16, critic_layer_norm=False, final_init=3e-3,
         hyper=Hyper(0.99, 0.005, 1e-3, 1e-3), generator=torch.Generator().manual_seed(0),
-        device=torch.device("cpu"), compiled=compiled,
+        device=torch.device("cpu"), compiled=compiled, precision=PRECISIONS[precision],
     )  # fmt: skip
 
 
@@ -47,8 +47,22 @@ def test_the_compiled_update_computes_the_eager_update() -> None:
         torch.testing.assert_close(getattr(eager, name), getattr(compiled, name))
 
 
-def test_a_compiled_agent_has_the_same_bits_in_any_population_of_two_or_more() -> None:
-    big, small = _population(5, True), _population(2, True)
+def test_the_compiled_bf16_update_computes_the_eager_bf16_update() -> None:
+    eager, compiled = _population(3, False, "bf16"), _population(3, True, "bf16")
+    for k in range(5):
+        losses = eager.update(_batch(3, k)), compiled.update(_batch(3, k))
+        torch.testing.assert_close(losses[0], losses[1], rtol=0.02, atol=1e-3)
+    for name in ("actor", "critic"):
+        torch.testing.assert_close(
+            getattr(eager, name), getattr(compiled, name), rtol=0.01, atol=1e-3
+        )
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "bf16-actor", "bf16-critic"])
+def test_a_compiled_agent_has_the_same_bits_in_any_population_of_two_or_more(
+    precision: str,
+) -> None:
+    big, small = _population(5, True, precision), _population(2, True, precision)
     for k in range(10):
         batch = _batch(5, k)
         big.update(batch)
@@ -85,10 +99,10 @@ def test_a_run_stored_before_the_setting_continues_eager() -> None:
     assert stored_config({**stored, "compile": "on"}).compile == "on"
 
 
-def test_auto_compiles_long_fp32_cpu_runs_only() -> None:
+def test_auto_compiles_long_cpu_runs_only() -> None:
     assert tiny_config(steps=COMPILE_FROM).compile == "on"
     assert tiny_config(steps=COMPILE_FROM - 1).compile == "off"
-    assert tiny_config(steps=COMPILE_FROM, precision="bf16").compile == "off"
+    assert tiny_config(steps=COMPILE_FROM, precision="bf16").compile == "on"
     assert tiny_config(steps=10, compile="on").compile == "on"
 
 

@@ -45,10 +45,13 @@ def _setting_parameters(name: str) -> list[inspect.Parameter]:
     text = f.metadata["help"]
     if kind is bool:
         text += f" {flag.replace('--', '--no-', 1)} turns it off again (over --config)."
+    metavar = f"<{'|'.join(choices)}>" if choices else None
+    if metavar and len(metavar) > 24:  # too wide for the options' column: the help lists them
+        metavar = "<str>"
     option = typer.Option(
         flag,
         help=text,
-        metavar=f"<{'|'.join(choices)}>" if choices else None,
+        metavar=metavar,
         rich_help_panel="Run" if name in _MAIN else "Hyper-parameters",
     )
     # The real default shows as [default: x] like every other option's; `train` keeps

@@ -3,7 +3,8 @@
 One `Population.update` (actor with LayerNorm, critic without, batch 256, fp32, one
 torch thread) at the issue's two shapes, eager and compiled in the same process,
 interleaved over several rounds (the best round of each counts, so a noisy neighbour
-costs both alike):
+costs both alike), and beside them the compiled update in the opt-in precisions
+(bf16-actor, bf16-critic, bf16), each against the same eager fp32 update:
 
 - 64-64 with 15 agents at Pendulum's shapes (obs 3, act 1): target 2x per agent;
 - 256-256 with 3 agents at HalfCheetah's shapes (obs 17, act 6): target 1.3x.
@@ -36,13 +37,25 @@ SHAPES = {
 BATCH = 256
 
 
-def population(hidden: int, agents: int, obs: int, act: int, compiled: bool):
-    from mddpg_cli.population import Hyper, Population
+# Each path against the eager fp32 update; the targets are the compiled fp32 update's.
+PATHS = {  # name -> (compiled, precision)
+    "eager": (False, "fp32"),
+    "compiled": (True, "fp32"),
+    "compiled bf16-actor": (True, "bf16-actor"),
+    "compiled bf16-critic": (True, "bf16-critic"),
+    "compiled bf16": (True, "bf16"),
+}
+
+
+def population(
+    hidden: int, agents: int, obs: int, act: int, compiled: bool, precision: str = "fp32"
+):
+    from mddpg_cli.population import PRECISIONS, Hyper, Population
 
     return Population(
         obs, act, agents, hidden=hidden, critic_layer_norm=False, final_init=3e-3,
         hyper=Hyper(0.99, 0.005, 1e-3, 1e-3), generator=torch.Generator().manual_seed(0),
-        device=torch.device("cpu"), compiled=compiled,
+        device=torch.device("cpu"), compiled=compiled, precision=PRECISIONS[precision],
     )  # fmt: skip
 
 
@@ -100,13 +113,13 @@ def main() -> None:
             cold = compile_seconds(name, cache)
             warm = compile_seconds(name, cache)
         b = batch(agents, obs, act)
-        eager, compiled = (population(hidden, agents, obs, act, c) for c in (False, True))
-        for pop in (eager, compiled):
+        pops = {path: population(hidden, agents, obs, act, *how) for path, how in PATHS.items()}
+        for pop in pops.values():
             per_update(pop, b, 3)  # warm up (and compile)
-        times: dict[str, list[float]] = {"eager": [], "compiled": []}
+        times: dict[str, list[float]] = {path: [] for path in pops}
         for _ in range(args.rounds):
-            times["eager"].append(per_update(eager, b, args.updates))
-            times["compiled"].append(per_update(compiled, b, args.updates))
+            for path, pop in pops.items():
+                times[path].append(per_update(pop, b, args.updates))
         best = {k: min(v) for k, v in times.items()}
         ratio = best["eager"] / best["compiled"]
         results[name] = {
@@ -120,12 +133,19 @@ def main() -> None:
             "target": target,
             "compile_cold_s": round(cold, 1),
             "compile_warm_s": round(warm, 1),
+            "paths_ms": {k: round(v * 1e3, 3) for k, v in best.items()},
+            "paths_speedup": {k: round(best["eager"] / v, 2) for k, v in best.items()},
         }
         print(
             f"{hidden}-{hidden}, {agents} agents: eager {best['eager'] * 1e3:.2f} ms, compiled "
             f"{best['compiled'] * 1e3:.2f} ms per update: {ratio:.2f}x (target {target}x, "
             f"{'met' if ratio >= target else 'missed'}); compile {cold:.1f} s cold, "
-            f"{warm:.1f} s warm",
+            f"{warm:.1f} s warm; opt-in precisions compiled: "
+            + ", ".join(
+                f"{k.removeprefix('compiled ')} {best['eager'] / v:.2f}x"
+                for k, v in best.items()
+                if k.startswith("compiled ")
+            ),
             flush=True,
         )
     load = os.getloadavg()[0]

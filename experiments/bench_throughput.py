@@ -58,7 +58,7 @@ def update_flops(obs: int, act: int, hidden: int = HIDDEN, batch: int = BATCH) -
 def matmul_peak(threads: int, precision: str, seconds: float = 1.5) -> float:
     """Best GFLOP/s of torch matmuls at this benchmark's sizes, in fp32 or bf16."""
     torch.set_num_threads(threads)
-    dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[precision.removesuffix("+compile")]
+    dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[precision]
     best = 0.0
     for shape in ((1, 256, 256, 256), (3, 256, 256, 256), (6, 256, 256, 256)):
         e, m, k, n = shape
@@ -282,7 +282,9 @@ def main() -> int:
         for p in (precisions if not name.startswith("sb3") else ["fp32"])
     ]
     results: dict[tuple[str, int, str, str], list[dict[str, Any]]] = {c: [] for c in configs}
-    peaks: dict[tuple[int, str], list[float]] = {(t, p): [] for t in threads for p in precisions}
+    # The matmul peak of each precision (a `+compile` path has its precision's peak).
+    bases = sorted({p.removesuffix("+compile") for p in precisions} | {"fp32"})
+    peaks: dict[tuple[int, str], list[float]] = {(t, p): [] for t in threads for p in bases}
     started = time.perf_counter()
     for repeat in range(args.repeats):
         for t, p in peaks:
@@ -304,7 +306,7 @@ def main() -> int:
         # Each repeat's rate over SB3's in the same repeat, measured minutes apart at most.
         yardstick = [r["steps_per_s"] for r in results.get((env, t, "sb3", "fp32"), [])]
         ratios = [a / b for a, b in zip(rates, yardstick, strict=True)] if yardstick else [0.0]
-        peak = statistics.median(peaks[(t, p)])
+        peak = statistics.median(peaks[(t, p.removesuffix("+compile"))])
         obs, act = ENVS[env]
         achieved = statistics.median(rates) * update_flops(obs, act) / 1e9
         row = {

@@ -8,8 +8,9 @@ machine (the CPU is named with each):
 - the grid (bench_grid_results_64.json): 15 runs of 64-64 packed, at least 3x
   `compare --pack none` and 5x Stable-Baselines3 DDPG, on Pendulum-v1 and
   InvertedDoublePendulum-v5;
-- one run (bench_results.json): HalfCheetah-v5 256-256 on 2 threads, `multi` at least
-  2.0x SB3 and `ddpg` at least 1.5x, on the compiled update.
+- one run (bench_results.json from `make bench`, bench_results_halfcheetah.json from a
+  HalfCheetah-only run): HalfCheetah-v5 256-256 on 2 threads, `multi` at least 2.0x SB3
+  and `ddpg` at least 1.5x, on the compiled update (`fp32+compile`).
 
     .venv/bin/python experiments/bench_targets.py
 """
@@ -63,9 +64,11 @@ def main() -> None:
                 print(line(f"{env} packed vs compare --pack none, eager", eager, 3))
             if "vs_sb3" in packed:
                 print(line(f"{env} packed vs SB3", packed["vs_sb3"], 5))
-    one = read("bench_results.json")
-    if one:
-        print(f"one run, {one.get('cpu', one['machine'])}:")
+    for name in ("bench_results.json", "bench_results_halfcheetah.json"):
+        one = read(name)
+        if not one:
+            continue
+        print(f"one run ({name}), {one.get('cpu', one['machine'])}:")
         targets = {"multi": 2.0, "ddpg": 1.5}
         for r in one["rows"]:
             if r["env"] == "HalfCheetah-v5" and r["threads"] == 2 and r["method"] in targets:

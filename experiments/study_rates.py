@@ -8,7 +8,9 @@ on`, which `compile auto` now picks for these budgets). Each path trains the pac
 twice, with a short and a long budget per run, and its rate is the difference in env
 steps over the difference in seconds, so process start-up, env creation, the compile
 and the steps before learning starts cancel out (evaluations and checkpoints off: both
-paths evaluate alike). The group's stored wall time, scaled by the ratio of the two
+paths evaluate alike). The compiled path trains its short budget once untimed first, so
+that each population size its packs meet is in inductor's cache and the timed grids pay
+the same warm compiles. The group's stored wall time, scaled by the ratio of the two
 rates, is what the group would take on the compiled update. Writes
 experiments/study_rates.json with the CPU.
 
@@ -91,6 +93,8 @@ def main() -> None:
         runs = sum(len(p) for p in packs)
         rates = {}
         for path, compiled in (("eager", False), ("compiled", True)):
+            if compiled:  # each population size compiles cold once; the timed grids warm
+                grid_seconds(packs, WARM, compiled)
             short = grid_seconds(packs, WARM, compiled)
             long = grid_seconds(packs, WARM + args.timed, compiled)
             rates[path] = runs * args.timed / (long - short)

@@ -40,6 +40,11 @@ PRECISIONS = {
     "bf16-actor": (BF16, F32),
     "bf16-critic": (F32, BF16),
 }
+# Per-layer views of actor, critic, actor target and critic target (and, in
+# `LayerViews`, of the actor's and critic's gradient buffers after them).
+Views = list[Tensor]
+NetViews = tuple[Views, Views, Views, Views]
+LayerViews = tuple[Views, Views, Views, Views, Views, Views]
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
 ACT_ROWS = 8  # see `Population.act`
@@ -175,7 +180,6 @@ class Population:
             )
         }
         self._step_views = [self.adam_step[e, 0] for e in range(agents)]
-        self._net_of_each = (self.actor_net, self.critic_net) * 2  # actor, critic, targets
         self._all_agents = self._layer_views(
             (self.actor, self.critic, self.actor_target, self.critic_target),
             (self.actor_grad, self.critic_grad),
@@ -334,13 +338,16 @@ class Population:
         critic_loss, actor_loss = self._gradients(*self._lowered(*nets), actor_grad, critic_grad, b)
         return critic_loss, actor_loss, actor_grad, critic_grad
 
-    def _lowered(self, *views: list[Tensor]) -> tuple[list[Tensor], ...]:
+    def _lowered(self, actor: Views, critic: Views, actor_t: Views, critic_t: Views) -> NetViews:
         """The per-layer views of actor, critic and their targets, each network's hidden
         layers in its precision (its output layer stays fp32)."""
-        return tuple(
-            v if dtype == F32 else net.lowered(v, dtype)
-            for net, v, dtype in zip(self._net_of_each, views, self.precision * 2, strict=True)
-        )
+        a, c = self.precision
+
+        def low(net: StackedMLP, views: Views, dtype: torch.dtype) -> Views:
+            return views if dtype == F32 else net.lowered(views, dtype)
+
+        an, cn = self.actor_net, self.critic_net
+        return low(an, actor, a), low(cn, critic, c), low(an, actor_t, a), low(cn, critic_t, c)
 
     def _gradients(
         self,
@@ -405,9 +412,7 @@ class Population:
             ) from None
         return time.perf_counter() - started
 
-    def _layer_views(
-        self, nets: Sequence[Tensor], grads: Sequence[Tensor]
-    ) -> tuple[list[Tensor], ...]:
+    def _layer_views(self, nets: Sequence[Tensor], grads: Sequence[Tensor]) -> LayerViews:
         """Per-layer views of actor, critic, their targets, and the two gradient buffers."""
         actor, critic, actor_target, critic_target = nets
         return (

@@ -255,8 +255,9 @@ class StackedMLP:
         return None
 
     def lowered(self, views: list[Tensor], dtype: torch.dtype) -> list[Tensor]:
-        """The per-layer `views` with the hidden layers' parameters cast to `dtype`; the
-        output layer keeps its precision, so Q-values and TD errors stay fp32."""
+        """The per-layer `views` with the hidden layers' parameters cast to `dtype` (the
+        same tensors where they have it already); the output layer keeps its precision,
+        so Q-values and TD errors stay fp32."""
         output = {self.layers[-1].weight, self.layers[-1].bias}
         return [v if s in output else v.to(dtype) for v, s in zip(views, self.slots, strict=True)]
 

@@ -24,6 +24,7 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -342,12 +343,11 @@ class Population:
         """The per-layer views of actor, critic and their targets, each network's hidden
         layers in its precision (its output layer stays fp32)."""
         a, c = self.precision
-
-        def low(net: StackedMLP, views: Views, dtype: torch.dtype) -> Views:
-            return views if dtype == F32 else net.lowered(views, dtype)
-
         an, cn = self.actor_net, self.critic_net
-        return low(an, actor, a), low(cn, critic, c), low(an, actor_t, a), low(cn, critic_t, c)
+        return (
+            an.lowered(actor, a), cn.lowered(critic, c),
+            an.lowered(actor_t, a), cn.lowered(critic_t, c),
+        )  # fmt: skip
 
     def _gradients(
         self,
@@ -449,15 +449,11 @@ class Population:
             torch._foreach_lerp_(listed(net + "_target"), params, h.tau)
 
 
-@functools.cache
-def compiled_gradients() -> Callable[..., tuple[Tensor, Tensor]]:
-    """`Population._gradients` compiled by torch.compile (inductor fuses the element-wise
-    chains of LayerNorm, ReLU and the losses into the loops around the products), for
-    static shapes: each population size compiles once per process, and inductor's
-    on-disk cache (under ~/.cache/mddpg/inductor unless TORCHINDUCTOR_CACHE_DIR says
-    otherwise) makes the next process's compile short. The compiled kernels do not
-    depend on where an agent sits in the population: its bits are the same in any
-    population of two or more agents."""
+def _compile(function: Callable[..., Any]) -> Callable[..., Any]:
+    """`function` compiled by torch.compile for static shapes: each population size
+    compiles once per process, and inductor's on-disk cache (under
+    ~/.cache/mddpg/inductor unless TORCHINDUCTOR_CACHE_DIR says otherwise) makes the next
+    process's compile short."""
     os.environ.setdefault(
         "TORCHINDUCTOR_CACHE_DIR", str(Path.home() / ".cache" / "mddpg" / "inductor")
     )
@@ -465,12 +461,20 @@ def compiled_gradients() -> Callable[..., tuple[Tensor, Tensor]]:
     # torch would run the eager code instead, silently: a process that plans a grid
     # measures many sizes.
     torch._dynamo.config.recompile_limit = 256
-    return torch.compile(Population._gradients, dynamic=False)
+    return torch.compile(function, dynamic=False)
+
+
+@functools.cache
+def compiled_gradients() -> Callable[..., tuple[Tensor, Tensor]]:
+    """`Population._gradients` compiled (inductor fuses the element-wise chains of
+    LayerNorm, ReLU and the losses into the loops around the products). The compiled
+    kernels do not depend on where an agent sits in the population: its bits are the
+    same in any population of two or more agents."""
+    return _compile(Population._gradients)
 
 
 @functools.cache
 def compiled_gathered() -> Callable[..., tuple[Tensor, Tensor, list[Tensor], list[Tensor]]]:
     """`Population._gathered_gradients` compiled like `compiled_gradients`: the gather of
     the live agents' layers is part of the compiled graph."""
-    compiled_gradients()  # the cache directory and the recompile limit
-    return torch.compile(Population._gathered_gradients, dynamic=False)
+    return _compile(Population._gathered_gradients)

@@ -57,6 +57,13 @@ from mddpg_cli.population import PRECISIONS, Hyper, Population
 from mddpg_cli.records import MetricsSink, Progress, TrainResult
 from mddpg_cli.run import Run
 
+# A compiled pack gathers a size of live agents (compiling its graph: 1-4 s on a warm
+# inductor cache, about 20 s on a cold one) only once it has met that size this often;
+# until then, and for sizes met a few times only (the step where a budget ends inside a
+# loop step, the first learning step), it computes every agent and steps the live ones,
+# which gives the same bits.
+GATHER_AFTER = 100
+
 # Settings that enter the batched update or the process: the runs of one pack share them.
 # Everything else (method, seed, agents, budget, noise, schedules) is each run's own.
 PACK_KEYS = (
@@ -204,6 +211,7 @@ class Pack:
         self.stop_requested = False
         self.started = time.perf_counter()  # the session's clock (a resumed run adds its own)
         self.clock = Stopwatch()  # where the time goes
+        self.sizes_met: dict[int, int] = {}  # compiled: how often each gathered size came
 
     def request_stop(self) -> None:
         """Every run finishes its current episode, saves a checkpoint and stops."""
@@ -324,10 +332,12 @@ class Pack:
             if self.population.compiled:
                 # Compiled: gather the live agents into the next power of two (at least
                 # 2) below the population, filled up with agents that compute and do not
-                # step, so a pack compiles a few sizes; a compiled agent's bits are the
-                # same in any population of two or more.
+                # step, so a pack compiles a few sizes, each once it is met often
+                # (GATHER_AFTER); a compiled agent's bits are the same in any population
+                # of two or more, gathered or not.
                 size = max(2, 1 << (updated.size - 1).bit_length())
-                gathered = size < self.agents
+                met = self.sizes_met[size] = self.sizes_met.get(size, 0) + 1
+                gathered = size < self.agents and met > GATHER_AFTER
                 if gathered and size > updated.size:
                     idle = np.setdiff1d(np.arange(self.agents), updated)[: size - updated.size]
                     passengers = idle.size

@@ -10,6 +10,7 @@ from typing import Any
 import pytest
 import torch
 
+from mddpg_cli import trainer
 from mddpg_cli.buffer import Batch
 from mddpg_cli.config import COMPILE_FROM, stored_config
 from mddpg_cli.population import PRECISIONS, Hyper, Population
@@ -140,3 +141,34 @@ def test_a_compiled_pack_twice_and_stopped_and_resumed_gives_the_same_bits() -> 
         kept = a.checkpoints[-1]["counters"]["episodes"]
         got = [r.returns for r in a.episodes[:kept] + b.episodes]
         assert got == [r.returns for r in ref.episodes]
+
+
+@pytest.mark.slow
+def test_a_compiled_pack_gathers_a_size_once_met_often_and_the_bits_do_not_change(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A size of live agents is computed with every agent until the pack has met it
+    GATHER_AFTER times; after that it is gathered (compiled once). The runs train alike
+    whichever way a step goes."""
+    gathered: list[int] = []
+    update = Population.update
+
+    def spy(self: Population, batch: Batch, live: Any = None, **kw: Any) -> Any:
+        if kw.get("gathered"):
+            gathered.append(batch.obs.shape[0])
+        return update(self, batch, live, **kw)
+
+    monkeypatch.setattr(Population, "update", spy)
+    trained = {}
+    for after in (10**9, 0, 100):
+        monkeypatch.setattr(trainer, "GATHER_AFTER", after)
+        gathered.clear()
+        pack, sinks = Pack(_configs()), [ListSink() for _ in MIXED]
+        pack.run(sinks)
+        # 5 agents: 1-2 live go as 2, 3-4 as 4, each once met more than `after` times
+        assert pack.sizes_met.keys() == {2, 4}
+        assert {n: gathered.count(n) for n in (2, 4)} == {
+            n: max(0, met - after) for n, met in pack.sizes_met.items()
+        }
+        trained[after] = [[r.returns for r in s.episodes] for s in sinks]
+    assert trained[0] == trained[10**9] == trained[100]

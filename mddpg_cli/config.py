@@ -93,7 +93,7 @@ class TrainConfig:
     compile: str = _f(
         "auto",
         "Compile the update (forward, hand-written backward) with torch.compile: on, off, "
-        f"or auto (on for 1-thread CPU runs with a budget of {COMPILE_FROM:,} env steps or "
+        f"or auto (on for CPU runs with a budget of {COMPILE_FROM:,} env steps or "
         "more, which earns back the first update's compile of several seconds).",
         choices=("auto", "on", "off"),
     )
@@ -175,12 +175,8 @@ class TrainConfig:
         if config.agents == 0:
             config = dataclasses.replace(config, agents=3 if config.algo == Algo.MULTI else 1)
         if config.compile == "auto":
-            # One thread only: on 2 threads a compiled 3-agent HalfCheetah run measured
-            # 0.54x its eager rate (the eager update splits uneven batches per agent).
-            compiles = (
-                config.steps >= COMPILE_FROM
-                and config.threads == 1
-                and (config.device == "cpu" or (config.device == "auto" and not _cuda()))
+            compiles = config.steps >= COMPILE_FROM and (
+                config.device == "cpu" or (config.device == "auto" and not _cuda())
             )
             config = dataclasses.replace(config, compile="on" if compiles else "off")
         return config

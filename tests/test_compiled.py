@@ -104,7 +104,7 @@ def test_auto_compiles_long_cpu_runs_only() -> None:
     assert tiny_config(steps=COMPILE_FROM).compile == "on"
     assert tiny_config(steps=COMPILE_FROM - 1).compile == "off"
     assert tiny_config(steps=COMPILE_FROM, precision="bf16").compile == "on"
-    assert tiny_config(steps=COMPILE_FROM, threads=2).compile == "off"
+    assert tiny_config(steps=COMPILE_FROM, threads=2).compile == "on"
     assert tiny_config(steps=10, compile="on").compile == "on"
 
 

@@ -21,10 +21,10 @@ one machine:
 The mddpg variants run the compiled update (`--compile on`, which `compile auto` picks at
 real budgets; the timed grids are too short for auto to pick it); `-eager` after a
 variant's name runs it with `--compile off`, the update before compiling. A compiled
-variant trains its short grid once untimed first: each size of population a pack meets
-compiles from a cold cache the first time (about 20 s) and in each later process from
-the warm one (a few seconds), so the timed grids pay the same warm compiles and those
-cancel out with the rest of the start-up. The ratios are
+variant trains its long grid once untimed first: each size of population a pack compiles
+(a gathered size at its 101st meeting with it) compiles from a cold cache the first time
+(about 20 s) and in each later process from the warm one (a few seconds), so the timed
+grids pay warm compiles only, which mostly cancel out with the rest of the start-up. The ratios are
 against `compare` (compiled, as compare runs it at real budgets) and `compare-eager`.
 
 Prints total env steps/s of each grid, the ratios, and the share of the machine's
@@ -201,7 +201,7 @@ def main() -> int:
         row: dict[str, Any] = {"hidden": hidden}
         for variant in args.variants.split(","):
             if not variant.endswith("-eager") and variant != "sb3":
-                grid_seconds(variant, env, hidden, short)  # fills the compile cache
+                grid_seconds(variant, env, hidden, steps)  # fills the compile cache
             short_s = grid_seconds(variant, env, hidden, short)
             long_s = grid_seconds(variant, env, hidden, steps)
             seconds = long_s - short_s

@@ -8,11 +8,12 @@ on`, which `compile auto` now picks for these budgets). Each path trains the pac
 twice, with a short and a long budget per run, and its rate is the difference in env
 steps over the difference in seconds, so process start-up, env creation, the compile
 and the steps before learning starts cancel out (evaluations and checkpoints off: both
-paths evaluate alike). The compiled path trains its short budget once untimed first, so
-that each population size its packs meet is in inductor's cache and the timed grids pay
-the same warm compiles. The group's stored wall time, scaled by the ratio of the two
-rates, is what the group would take on the compiled update. Writes
-experiments/study_rates.json with the CPU.
+paths evaluate alike). The compiled path trains its long budget once untimed first, so
+that each population size its packs compile is in inductor's cache (a pack compiles a
+gathered size at its 101st meeting with it, which the long budget may reach and the
+short one not) and the timed grids pay warm compiles only. The group's stored wall
+time, scaled by the ratio of the two rates, is what the group would take on the
+compiled update. Writes experiments/study_rates.json with the CPU.
 
     .venv/bin/python experiments/study_rates.py [--timed 2000]
 """
@@ -94,7 +95,7 @@ def main() -> None:
         rates = {}
         for path, compiled in (("eager", False), ("compiled", True)):
             if compiled:  # each population size compiles cold once; the timed grids warm
-                grid_seconds(packs, WARM, compiled)
+                grid_seconds(packs, WARM + args.timed, compiled)
             short = grid_seconds(packs, WARM, compiled)
             long = grid_seconds(packs, WARM + args.timed, compiled)
             rates[path] = runs * args.timed / (long - short)

@@ -8,7 +8,8 @@ on`, which `compile auto` now picks for these budgets). Each path trains the pac
 twice, with a short and a long budget per run, and its rate is the difference in env
 steps over the difference in seconds, so process start-up, env creation, the compile
 and the steps before learning starts cancel out (evaluations and checkpoints off: both
-paths evaluate alike). The compiled path trains its long budget once untimed first, so
+paths evaluate alike), the two paths interleaved (eager short, compiled short, eager
+long, compiled long). The compiled path trains its long budget once untimed first, so
 that each population size its packs compile is in inductor's cache (a pack compiles a
 gathered size at its 101st meeting with it, which the long budget may reach and the
 short one not) and the timed grids pay warm compiles only. The group's stored wall
@@ -92,13 +93,19 @@ def main() -> None:
     for name in args.groups.split(","):
         packs, wall, env_steps = sitting(name)
         runs = sum(len(p) for p in packs)
-        rates = {}
-        for path, compiled in (("eager", False), ("compiled", True)):
-            if compiled:  # each population size compiles cold once; the timed grids warm
-                grid_seconds(packs, WARM + args.timed, compiled)
-            short = grid_seconds(packs, WARM, compiled)
-            long = grid_seconds(packs, WARM + args.timed, compiled)
-            rates[path] = runs * args.timed / (long - short)
+        paths = {"eager": False, "compiled": True}
+        # Each population size compiles cold once; the timed grids then compile warm.
+        grid_seconds(packs, WARM + args.timed, compiled=True)
+        # Interleaved, so that the machine's drift between grids hits both paths alike.
+        seconds = {
+            (path, budget): grid_seconds(packs, budget, compiled)
+            for budget in (WARM, WARM + args.timed)
+            for path, compiled in paths.items()
+        }
+        rates = {
+            path: runs * args.timed / (seconds[path, WARM + args.timed] - seconds[path, WARM])
+            for path in paths
+        }
         speedup = rates["compiled"] / rates["eager"]
         row = {
             "group": name,

@@ -24,8 +24,9 @@ variant's name runs it with `--compile off`, the update before compiling. A comp
 variant trains its long grid once untimed first: each size of population a pack compiles
 (a gathered size at its 101st meeting with it) compiles from a cold cache the first time
 (about 20 s) and in each later process from the warm one (a few seconds), so the timed
-grids pay warm compiles only, which mostly cancel out with the rest of the start-up. The ratios are
-against `compare` (compiled, as compare runs it at real budgets) and `compare-eager`.
+grids pay warm compiles only, which mostly cancel out with the rest of the start-up.
+The ratios are against `compare` (compiled, as compare runs it at real budgets) and
+`compare-eager`.
 
 Prints total env steps/s of each grid, the ratios, and the share of the machine's
 2-thread fp32 matmul rate the packed grid's updates reach; writes JSON (`--out`).

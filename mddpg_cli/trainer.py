@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import functools
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -211,7 +212,7 @@ class Pack:
         self.stop_requested = False
         self.started = time.perf_counter()  # the session's clock (a resumed run adds its own)
         self.clock = Stopwatch()  # where the time goes
-        self.sizes_met: dict[int, int] = {}  # compiled: how often each gathered size came
+        self.sizes_met: Counter[int] = Counter()  # compiled: live-agent sizes met so far
 
     def request_stop(self) -> None:
         """Every run finishes its current episode, saves a checkpoint and stops."""
@@ -336,8 +337,8 @@ class Pack:
                 # (GATHER_AFTER); a compiled agent's bits are the same in any population
                 # of two or more, gathered or not.
                 size = max(2, 1 << (updated.size - 1).bit_length())
-                met = self.sizes_met[size] = self.sizes_met.get(size, 0) + 1
-                gathered = size < self.agents and met > GATHER_AFTER
+                self.sizes_met[size] += 1
+                gathered = size < self.agents and self.sizes_met[size] > GATHER_AFTER
                 if gathered and size > updated.size:
                     idle = np.setdiff1d(np.arange(self.agents), updated)[: size - updated.size]
                     passengers = idle.size

@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed-stamp
 # inductor builds the compiled update with.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql g++
 
-.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 check-bf16-parts sample paper paper-report paper-adapt tune bench study-rates bench-update bench-grid bench-install clean
+.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 check-bf16-parts sample paper paper-report paper-adapt tune bench study-rates bench-update bench-grid bench-scale bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -100,6 +100,7 @@ bench: bench-install
 	$(BIN)/python experiments/bench_grid.py --envs Pendulum-v1,InvertedDoublePendulum-v5 \
 		--out experiments/bench_grid_results_64.json $(GRID_ARGS)
 	$(BIN)/python experiments/bench_threads.py
+	$(BIN)/python experiments/bench_scale.py
 	$(BIN)/python experiments/bench_targets.py
 
 # The paper study's groups trained on the eager and on the compiled update (about 15 min).
@@ -108,6 +109,10 @@ study-rates: install
 
 bench-update: install
 	$(BIN)/python experiments/bench_update.py
+
+# One pack of K = 3 ... 96 runs: env steps/s of the pack and per run, laps, % of matmul peak.
+bench-scale: install
+	$(BIN)/python experiments/bench_scale.py $(SCALE_ARGS)
 
 bench-grid: bench-install
 	$(BIN)/python experiments/bench_grid.py $(GRID_ARGS)

@@ -49,6 +49,10 @@ LayerViews = tuple[Views, Views, Views, Views, Views, Views]
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
 ACT_ROWS = 8  # see `Population.act`
+# A compiled update of more agents than this runs them in blocks of this many, each block
+# one call of the compiled graph: a block's activations stay in the CPU's caches from its
+# forward pass to its backward pass, and one graph serves every population size.
+BLOCK = 16
 
 # The per-agent tensors that make up an agent; `select`/`broadcast` move all of them.
 AGENT_TENSORS = (
@@ -127,9 +131,13 @@ class Population:
         device: torch.device,
         precision: tuple[torch.dtype, torch.dtype] = (F32, F32),
         compiled: bool = False,
+        block: int = BLOCK,
     ) -> None:
         self.agents = agents
         self.compiled = compiled
+        # Agents per call of the compiled graph (a compiled agent's bits are the same in
+        # any population of two or more, so blocks change no bits).
+        self.block = block if compiled and agents > block else agents
         self.hyper = hyper
         # Of the hidden layers' matrix products in `update`: actor's, critic's.
         self.precision = precision
@@ -281,8 +289,7 @@ class Population:
             )
         if gathered:  # the live agents' networks gathered first, so the cost follows them
             assert live is not None
-            gradients = compiled_gathered() if self.compiled else Population._gathered_gradients
-            critic_loss, actor_loss, *grads = gradients(self, *self._all_agents[:4], live, batch)
+            critic_loss, actor_loss = self._gathered_blocks(live, batch, live.numel() - passengers)
         else:
             critic_loss, actor_loss = self._every_agents_gradients(batch)
         if passengers:
@@ -290,15 +297,7 @@ class Population:
             live = live[:-passengers]
             critic_loss, actor_loss = critic_loss[:-passengers], actor_loss[:-passengers]
         rows = list(range(self.agents)) if live is None else live.tolist()
-        if gathered:  # the live agents' gradients into their rows of the step buffers
-            assert live is not None
-            for net, full, part in (
-                (self.actor_net, self.actor_grad32, grads[0]),
-                (self.critic_net, self.critic_grad32, grads[1]),
-            ):
-                for s, v in zip(net.slots, part, strict=True):
-                    s.view(full, self.agents).index_copy_(0, live, v[: live.numel()].float())
-        else:
+        if not gathered:
             if self.precision[0] != F32:
                 self.actor_grad32.copy_(self.actor_grad)
             if self.precision[1] != F32:
@@ -309,13 +308,50 @@ class Population:
         return critic_loss, actor_loss
 
     def _every_agents_gradients(self, batch: Batch) -> tuple[Tensor, Tensor]:
-        """`_gradients` of every agent into the population's gradient buffers."""
-        actor, critic, actor_target, critic_target, actor_grad, critic_grad = self._all_agents
+        """`_gradients` of every agent into the population's gradient buffers, a block
+        of agents at a time; the last block ends at the last agent, so it may compute
+        some agents of the block before it again (the same bits, written twice)."""
         gradients = compiled_gradients() if self.compiled else Population._gradients
-        return gradients(
-            self, *self._lowered(actor, critic, actor_target, critic_target),
-            actor_grad, critic_grad, batch,
-        )  # fmt: skip
+        if self.block == self.agents:
+            return gradients(
+                self, *self._lowered(*self._all_agents[:4]), *self._all_agents[4:], batch
+            )
+        critic_loss = torch.empty(self.agents, device=self.actor.device)
+        actor_loss = torch.empty_like(critic_loss)
+        for first in [*range(0, self.agents - self.block, self.block), self.agents - self.block]:
+            span = slice(first, first + self.block)
+            a, c, a_target, c_target, a_grad, c_grad = (
+                [v[span] for v in views] for views in self._all_agents
+            )
+            critic_loss[span], actor_loss[span] = gradients(
+                self, *self._lowered(a, c, a_target, c_target), a_grad, c_grad,
+                Batch(*(t[span] for t in batch)),
+            )  # fmt: skip
+        return critic_loss, actor_loss
+
+    def _gathered_blocks(self, live: Tensor, batch: Batch, stepping: int) -> tuple[Tensor, Tensor]:
+        """`_gathered_gradients` of the agents `live` (`batch` holds their mini-batches), a
+        block at a time, and the gradients of the first `stepping` of them into their rows
+        of the step buffers; returns the losses of all of `live`."""
+        gradients = compiled_gathered() if self.compiled else Population._gathered_gradients
+        size = self.block if self.block < self.agents else live.numel()
+        if live.numel() % size:
+            raise ValueError(f"a gathered update of {self.agents} agents gathers blocks of {size}")
+        losses = []
+        for first in range(0, live.numel(), size):
+            span = slice(first, first + size)
+            critic_loss, actor_loss, *grads = gradients(
+                self, *self._all_agents[:4], live[span], Batch(*(t[span] for t in batch))
+            )
+            losses.append((critic_loss, actor_loss))
+            steps = max(0, min(size, stepping - first))  # passengers do not step
+            for net, full, part in (
+                (self.actor_net, self.actor_grad32, grads[0]),
+                (self.critic_net, self.critic_grad32, grads[1]),
+            ):
+                for s, v in zip(net.slots, part, strict=True):
+                    s.view(full, self.agents).index_copy_(0, live[span][:steps], v[:steps].float())
+        return torch.cat([c for c, _ in losses]), torch.cat([a for _, a in losses])
 
     def _gathered_gradients(
         self,

@@ -332,13 +332,18 @@ class Pack:
         if updated.size < self.agents:
             if self.population.compiled:
                 # Compiled: gather the live agents into the next power of two (at least
-                # 2) below the population, filled up with agents that compute and do not
-                # step, so a pack compiles a few sizes, each once it is met often
-                # (GATHER_AFTER); a compiled agent's bits are the same in any population
-                # of two or more, gathered or not.
-                size = max(2, 1 << (updated.size - 1).bit_length())
-                self.sizes_met[size] += 1
-                gathered = size < self.agents and self.sizes_met[size] > GATHER_AFTER
+                # 2) below the population, or, where the update runs in blocks, into
+                # whole blocks, filled up with agents that compute and do not step; so a
+                # pack compiles a few sizes, each once it is met often (GATHER_AFTER). A
+                # compiled agent's bits are the same in any population of two or more,
+                # gathered or not.
+                block = self.population.block
+                if block < self.agents:
+                    size, graph = -(-updated.size // block) * block, block
+                else:
+                    size = graph = max(2, 1 << (updated.size - 1).bit_length())
+                self.sizes_met[graph] += 1
+                gathered = size < self.agents and self.sizes_met[graph] > GATHER_AFTER
                 if gathered and size > updated.size:
                     idle = np.setdiff1d(np.arange(self.agents), updated)[: size - updated.size]
                     passengers = idle.size

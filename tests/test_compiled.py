@@ -20,11 +20,14 @@ from tests.conftest import ListSink, resumed, stopped_at, tiny_config
 OBS, ACT, BATCH = 4, 1, 32
 
 
-def _population(agents: int, compiled: bool, precision: str = "fp32") -> Population:
+def _population(
+    agents: int, compiled: bool, precision: str = "fp32", block: int = 16
+) -> Population:
     return Population(
         OBS, ACT, agents, hidden=16, critic_layer_norm=False, final_init=3e-3,
         hyper=Hyper(0.99, 0.005, 1e-3, 1e-3), generator=torch.Generator().manual_seed(0),
         device=torch.device("cpu"), compiled=compiled, precision=PRECISIONS[precision],
+        block=block,
     )  # fmt: skip
 
 
@@ -91,6 +94,42 @@ def test_gathered_agents_and_their_passengers_in_a_compiled_update() -> None:
     for e, kept in zip((1, 3), before, strict=True):
         now = gathered.agent(e)
         assert all(torch.equal(now[n], kept[n]) for n in now), e
+
+
+def _same_agents(a: Population, b: Population, agents: range) -> bool:
+    return all(torch.equal(a.agent(e)[n], b.agent(e)[n]) for e in agents for n in a.agent(e))
+
+
+def test_a_compiled_update_in_blocks_gives_every_agent_the_bits_of_one_call() -> None:
+    """10 agents in blocks of 4 (the last block, agents 6-9, computes 6 and 7 again) step
+    bit for bit as in one call of all 10, every agent live or some."""
+    whole, blocks = _population(10, True, block=16), _population(10, True, block=4)
+    assert (whole.block, blocks.block) == (10, 4)
+    for k in range(3):
+        batch = _batch(10, k)
+        live = None if k < 2 else torch.tensor([1, 5, 8])
+        losses = whole.update(batch, live), blocks.update(batch, live)
+        assert all(torch.equal(x, y) for x, y in zip(*losses, strict=True))
+    assert _same_agents(whole, blocks, range(10))
+
+
+def test_gathered_blocks_with_passengers_step_only_the_live_agents() -> None:
+    """5 live agents of 10 gathered in blocks of 4 (the second block holds one live agent
+    and three passengers) step as in an update of every agent; the rest keep their bits."""
+    full, gathered = _population(10, True), _population(10, True, block=4)
+    before = _population(10, True, block=4)
+    batch, live = _batch(10, 0), [0, 2, 3, 7, 9]
+    full.update(batch, torch.tensor(live))
+    order = live + [1, 4, 5]  # three passengers fill the second block
+    losses = gathered.update(
+        Batch(*(t[order] for t in batch)), torch.tensor(order), gathered=True, passengers=3
+    )
+    assert losses[0].shape == (5,)
+    assert _same_agents(gathered, full, range(10))
+    assert _same_agents(gathered, before, range(10)) is False
+    assert _same_agents(gathered, before, range(1, 2))  # a passenger keeps its bits
+    with pytest.raises(ValueError, match="blocks of 4"):
+        gathered.update(Batch(*(t[:3] for t in batch)), torch.tensor([0, 1, 2]), gathered=True)
 
 
 def test_a_run_stored_before_the_setting_continues_eager() -> None:

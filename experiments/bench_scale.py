@@ -25,6 +25,7 @@ pack can do is keep its own speed (env steps/s of all its runs) from falling as 
 and run its updates near the matrix peak. Writes experiments/bench_scale.json with the CPU.
 
     .venv/bin/python experiments/bench_scale.py [--ks 3,6,12,24,48,96] [--loops 120]
+        [--hidden 64] [--envs Pendulum-v1,HalfCheetah-v5] [--out FILE]
 """
 
 from __future__ import annotations
@@ -55,8 +56,8 @@ def matmul_peak() -> float:
     return 2 * 1024**3 / best / 1e9
 
 
-def update_flops(obs: int, act: int) -> float:
-    """Matrix-product FLOPs of one agent's update (64-64, batch 256)."""
+def update_flops(obs: int, act: int, hidden: int) -> float:
+    """Matrix-product FLOPs of one agent's update (batch 256)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from mddpg_cli.buffer import Batch
@@ -64,7 +65,7 @@ def update_flops(obs: int, act: int) -> float:
 
     agents, batch = 2, 256
     pop = Population(
-        obs, act, agents, hidden=64, critic_layer_norm=False, final_init=3e-3,
+        obs, act, agents, hidden=hidden, critic_layer_norm=False, final_init=3e-3,
         hyper=Hyper(0.99, 0.005, 1e-3, 1e-3), generator=torch.Generator().manual_seed(0),
         device=torch.device("cpu"),
     )  # fmt: skip
@@ -74,12 +75,12 @@ def update_flops(obs: int, act: int) -> float:
     return counter.get_total_flops() / agents
 
 
-def configs(env: str, runs: int) -> list[Any]:
+def configs(env: str, runs: int, hidden: int) -> list[Any]:
     from mddpg_cli.config import TrainConfig
 
     return [
         TrainConfig(
-            algo="ddpg", env=env, seed=seed, hidden=64, steps=10**9, buffer_size=20_000,
+            algo="ddpg", env=env, seed=seed, hidden=hidden, steps=10**9, buffer_size=20_000,
             learning_starts=1, eval_every=0, eval_episodes=EVAL_EPISODES, compile="on",
             threads=1, checkpoint_every=0,
         ).resolved()
@@ -87,13 +88,13 @@ def configs(env: str, runs: int) -> list[Any]:
     ]  # fmt: skip
 
 
-def measure(env: str, runs: int, loops: int, evaluate: bool) -> dict[str, Any]:
+def measure(env: str, runs: int, hidden: int, loops: int, evaluate: bool) -> dict[str, Any]:
     """One pack of `runs` ddpg runs: env steps/s over `loops` loop steps, the laps, and
     with `evaluate` the seconds of one evaluation of one of its runs."""
     from mddpg_cli.records import NullSink
     from mddpg_cli.trainer import Pack
 
-    pack = Pack(configs(env, runs))
+    pack = Pack(configs(env, runs, hidden))
     try:
         pack.begin([NullSink() for _ in pack.runs])
         for _ in range(20):
@@ -127,16 +128,17 @@ def measure(env: str, runs: int, loops: int, evaluate: bool) -> dict[str, Any]:
 def main(args: argparse.Namespace) -> None:
     peak = matmul_peak()
     print(f"{cpu()}; fp32 matmul peak {peak:.1f} GFLOP/s on 1 thread", flush=True)
-    out: dict[str, Any] = {"cpu": cpu(), "peak_gflops": peak, "envs": {}}
-    for env, eval_every in ENVS.items():
+    out: dict[str, Any] = {"cpu": cpu(), "peak_gflops": peak, "hidden": args.hidden, "envs": {}}
+    for env in args.envs:
+        eval_every = ENVS[env]
         from mddpg_cli.envs import make_env
 
         _, info = make_env(env)
-        flops = update_flops(info.obs_dim, info.act_dim)
-        rows = [measure(env, k, args.loops, evaluate=k == args.ks[0]) for k in args.ks]
+        flops = update_flops(info.obs_dim, info.act_dim, args.hidden)
+        rows = [measure(env, k, args.hidden, args.loops, k == args.ks[0]) for k in args.ks]
         evaluation = next(r["evaluation_s"] for r in rows if r["evaluation_s"] is not None)
         print(
-            f"\n{env} (64-64, {flops / 1e6:.1f} MFLOP of products per agent update; one "
+            f"\n{env} ({args.hidden}-{args.hidden}, {flops / 1e6:.1f} MFLOP of products per agent update; one "
             f"evaluation of {EVAL_EPISODES} episodes {evaluation:.2f} s)"
         )
         print(
@@ -172,6 +174,8 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--ks", type=ints, default=[3, 6, 12, 24, 48, 96], help="runs per pack")
     parser.add_argument("--loops", type=int, default=120, help="timed loop steps per pack")
+    parser.add_argument("--hidden", type=int, default=64, help="units per hidden layer")
+    parser.add_argument("--envs", type=lambda s: s.split(","), default=list(ENVS))
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "bench_scale.json")
     torch.set_num_threads(1)
     main(parser.parse_args())

@@ -21,10 +21,14 @@ takes `Work . Rates`; the packs of a grid go to the workers longest first.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
+import json
 import math
+import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -272,6 +276,78 @@ class Measured:
         return 0.7 * self.fewest <= agents <= 1.3 * self.most
 
 
+# ------------------------------------------------------------------ kept rates
+def rates_file() -> Path:
+    """Where measured rates are kept: `rates.json` in MDDPG_CACHE_DIR (default
+    ~/.cache/mddpg, beside the compile cache)."""
+    return (
+        Path(os.environ.get("MDDPG_CACHE_DIR") or Path.home() / ".cache" / "mddpg") / "rates.json"
+    )
+
+
+def machine() -> str:
+    """This machine as the rates know it: its CPU model, vector units and cores, and the
+    versions of torch and mddpg (either may change the speed)."""
+    import torch
+
+    from mddpg_cli import __version__
+
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        text = ""
+    pairs = (line.split(":", 1) for line in text.splitlines() if ":" in line)
+    fields = {key.strip(): value.strip() for key, value in pairs}
+    units = hashlib.sha256(fields.get("flags", "").encode()).hexdigest()[:12]
+    model = fields.get("model name", "unknown CPU")
+    return f"{model} [{units}] x{os.cpu_count()}, torch {torch.__version__}, mddpg {__version__}"
+
+
+def _rates_key(configs: list[TrainConfig]) -> str:
+    c = configs[0]
+    return json.dumps([machine(), *shape_key(c), c.compile])
+
+
+def kept_rates(configs: list[TrainConfig]) -> Measured | None:
+    """Rates measured earlier on this machine for a pack of these shapes and about this
+    many agents, or None."""
+    try:
+        kept = json.loads(rates_file().read_text()).get(_rates_key(configs), [])
+    except (OSError, ValueError, AttributeError):  # none yet, or a damaged file
+        return None
+    agents = sum(c.agents for c in configs)
+    for entry in kept:
+        found = Measured(Rates(*entry["rates"]), entry["fewest"], entry["most"])
+        if found.covers(agents):
+            return found
+    return None
+
+
+def keep_rates(configs: list[TrainConfig], measured: Measured) -> None:
+    """Add `measured` to the kept rates (written whole, then renamed: another process
+    reading the file never sees half of it). A cache that cannot be written is skipped."""
+    path = rates_file()
+    try:
+        kept = json.loads(path.read_text()) if path.exists() else {}
+        if not isinstance(kept, dict):
+            kept = {}
+    except (OSError, ValueError):
+        kept = {}
+    entry = {
+        "rates": list(dataclasses.astuple(measured.rates)),
+        "fewest": measured.fewest,
+        "most": measured.most,
+    }
+    kept.setdefault(_rates_key(configs), []).append(entry)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(f"{path.name}.{os.getpid()}")
+        partial.write_text(json.dumps(kept, indent=1) + "\n")
+        os.replace(partial, path)
+    except OSError:
+        pass
+
+
 def _line(points: list[tuple[float, float]]) -> tuple[float, float]:
     """Intercept and slope of y = a + b x (both >= 0) through `points`: flat where the
     slope comes out negative, through the origin where the points have one x or the
@@ -311,6 +387,7 @@ def estimate(
     measured: dict[tuple[Any, ...], list[Measured]] = {}
     scales: dict[tuple[Any, ...], tuple[float, int]] = {}
     sources: dict[str, str] = {}
+    fresh: set[str] = set()  # envs with rates measured now (the others: kept ones)
     times = [0.0] * len(packs)
 
     def length(env: str) -> int:
@@ -323,7 +400,12 @@ def estimate(
         agents = sum(c.agents for c in configs)
         known = [m for m in measured.setdefault(key, []) if m.covers(agents)]
         if not known:
-            known = [measure(configs, seconds)]
+            found = kept_rates(configs)
+            if found is None:
+                found = measure(configs, seconds)
+                keep_rates(configs, found)
+                fresh.add(configs[0].env)
+            known = [found]
             measured[key] += known
         return known[0].rates
 
@@ -344,7 +426,12 @@ def estimate(
             price = sum(priced(p.configs, rates_for(p.configs)) for p in stored)
             scales[key] = (walls / price, len(stored)) if stored and price > 0 else (1.0, 0)
         scale, count = scales[key]
-        sources[c.env] = f"rates measured over {seconds:g} s of training per pack shape" + (
+        measured_how = (
+            f"rates measured over {seconds:g} s of training per pack shape"
+            if c.env in fresh
+            else f"rates measured earlier on this machine (kept in {rates_file()})"
+        )
+        sources[c.env] = measured_how + (
             f", scaled by {scale:.2f} to {count} finished pack(s) of its shapes in the database"
             if count
             else ""

@@ -49,9 +49,10 @@ LayerViews = tuple[Views, Views, Views, Views, Views, Views]
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
 ACT_ROWS = 8  # see `Population.act`
-# A compiled update of more agents than this runs them in blocks of this many, each block
-# one call of the compiled graph: a block's activations stay in the CPU's caches from its
-# forward pass to its backward pass, and one graph serves every population size.
+# A compiled update of more agents than this runs them in blocks of at most this many,
+# each block one call of the compiled graph: a block's activations stay nearer the CPU
+# from its forward pass to its backward pass (measured: 3-5% on a 48-run pack, 14% on
+# the update alone), and a big pack compiles one block size only.
 BLOCK = 16
 
 # The per-agent tensors that make up an agent; `select`/`broadcast` move all of them.
@@ -135,9 +136,11 @@ class Population:
     ) -> None:
         self.agents = agents
         self.compiled = compiled
-        # Agents per call of the compiled graph (a compiled agent's bits are the same in
-        # any population of two or more, so blocks change no bits).
-        self.block = block if compiled and agents > block else agents
+        # Agents per call of the compiled graph: as few blocks of at most `block` as
+        # cover the population, all of one size (a compiled agent's bits are the same
+        # in any population of two or more, so blocks change no bits).
+        blocks = -(-agents // block) if compiled else 1
+        self.block = -(-agents // blocks)
         self.hyper = hyper
         # Of the hidden layers' matrix products in `update`: actor's, critic's.
         self.precision = precision

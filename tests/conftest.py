@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +19,8 @@ from mddpg_cli.trainer import Pack, StopRequested
 
 torch.set_num_threads(1)
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Measured rates are kept in a folder of the test session's (each test gets its own).
+os.environ["MDDPG_CACHE_DIR"] = tempfile.mkdtemp(prefix="mddpg-cache-")
 # A compiled update that ran out of recompiles would quietly run eager: fail instead.
 torch._dynamo.config.fail_on_recompile_limit_hit = True
 
@@ -45,6 +48,15 @@ TINY_CLI = [
     "--threads",
     "1",
 ]
+
+
+@pytest.fixture(autouse=True)
+def fresh_rates(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """Every test starts with no kept rates (an estimate measures them afresh), in a
+    folder of its own, never the user's cache."""
+    folder = tmp_path_factory.mktemp("cache")
+    monkeypatch.setenv("MDDPG_CACHE_DIR", str(folder))
+    return folder
 
 
 def tiny_config(**overrides: Any) -> TrainConfig:

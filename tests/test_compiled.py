@@ -120,7 +120,7 @@ def test_gathered_blocks_with_passengers_step_only_the_live_agents() -> None:
     before = _population(10, True, block=4)
     batch, live = _batch(10, 0), [0, 2, 3, 7, 9]
     full.update(batch, torch.tensor(live))
-    order = live + [1, 4, 5]  # three passengers fill the second block
+    order = [*live, 1, 4, 5]  # three passengers fill the second block
     losses = gathered.update(
         Batch(*(t[order] for t in batch)), torch.tensor(order), gathered=True, passengers=3
     )

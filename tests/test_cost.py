@@ -3,6 +3,7 @@ the database's packs that scale them, and the words a plan is said in."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -99,6 +100,39 @@ def test_rates_measured_on_a_real_pack_cover_the_mixes_it_goes_through() -> None
     assert (measured.fewest, measured.most) == (1, 4)
     assert measured.covers(3) and not measured.covers(8)
     assert rates.seconds(cost.work([cost.member(c, 200) for c in configs])) > 0
+
+
+def test_rates_are_measured_once_per_machine_and_shape_and_kept(
+    monkeypatch: pytest.MonkeyPatch, fresh_rates: Path
+) -> None:
+    configs = [TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved()]
+    first = cost.estimate([configs], workers=1, seconds=0.2)
+    assert "rates measured over 0.2 s" in first.sources["Pendulum-v1"]
+    kept = json.loads((fresh_rates / "rates.json").read_text())
+    ((key, entries),) = kept.items()
+    assert cost.machine() in key and len(entries) == 1
+
+    def no_measuring(*_: Any) -> None:
+        raise AssertionError("measured again")
+
+    monkeypatch.setattr(cost, "measure", no_measuring)
+    again = cost.estimate([configs], workers=1, seconds=0.2)
+    assert again.seconds == first.seconds
+    assert "rates measured earlier on this machine" in again.sources["Pendulum-v1"]
+    # Another shape, or many more agents than were measured, is not covered: measured.
+    wider = [TrainConfig(algo="ddpg", steps=600, hidden=24, batch_size=8).resolved()]
+    with pytest.raises(AssertionError, match="measured again"):
+        cost.estimate([wider], workers=1, seconds=0.2)
+    with pytest.raises(AssertionError, match="measured again"):
+        cost.estimate([configs * 8], workers=1, seconds=0.2)
+
+
+def test_a_damaged_rates_file_is_measured_over(fresh_rates: Path) -> None:
+    (fresh_rates / "rates.json").write_text("{not json")
+    configs = [TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved()]
+    found = cost.estimate([configs], workers=1, seconds=0.2)
+    assert "rates measured over 0.2 s" in found.sources["Pendulum-v1"]
+    assert len(json.loads((fresh_rates / "rates.json").read_text())) == 1
 
 
 def test_packs_are_placed_on_the_workers_longest_first() -> None:

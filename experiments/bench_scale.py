@@ -138,8 +138,8 @@ def main(args: argparse.Namespace) -> None:
         rows = [measure(env, k, args.hidden, args.loops, k == args.ks[0]) for k in args.ks]
         evaluation = next(r["evaluation_s"] for r in rows if r["evaluation_s"] is not None)
         print(
-            f"\n{env} ({args.hidden}-{args.hidden}, {flops / 1e6:.1f} MFLOP of products per agent update; one "
-            f"evaluation of {EVAL_EPISODES} episodes {evaluation:.2f} s)"
+            f"\n{env} ({args.hidden}-{args.hidden}, {flops / 1e6:.1f} MFLOP of products per "
+            f"agent update; one evaluation of {EVAL_EPISODES} episodes {evaluation:.2f} s)"
         )
         print(
             f"{'runs':>5} {'pack/s':>8} {'per run':>8} {'w/ evals':>9} {'% peak':>7}  "

@@ -101,6 +101,7 @@ bench: bench-install
 		--out experiments/bench_grid_results_64.json $(GRID_ARGS)
 	$(BIN)/python experiments/bench_threads.py
 	$(BIN)/python experiments/bench_scale.py
+	$(BIN)/python experiments/bench_startup.py
 	$(BIN)/python experiments/bench_targets.py
 
 # The paper study's groups trained on the eager and on the compiled update (about 15 min).
@@ -113,6 +114,7 @@ bench-update: install
 # One pack of K = 3 ... 96 runs: env steps/s of the pack and per run, laps, % of matmul peak.
 bench-scale: install
 	$(BIN)/python experiments/bench_scale.py $(SCALE_ARGS)
+	$(BIN)/python experiments/bench_startup.py
 
 bench-grid: bench-install
 	$(BIN)/python experiments/bench_grid.py $(GRID_ARGS)

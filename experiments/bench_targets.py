@@ -10,7 +10,12 @@ machine (the CPU is named with each):
   InvertedDoublePendulum-v5;
 - one run (bench_results.json from `make bench`, bench_results_halfcheetah.json from a
   HalfCheetah-only run): HalfCheetah-v5 256-256 on 2 threads, `multi` at least 2.0x SB3
-  and `ddpg` at least 1.5x, on the compiled update (`fp32+compile`).
+  and `ddpg` at least 1.5x, on the compiled update (`fp32+compile`);
+- how a pack scales (bench_scale.json): a pack's env steps/s never falls as its runs
+  grow (within 5%, the sitting's noise), a 64-64 pack at 40% of the fp32 matmul peak
+  measured in the same run, and per-run speed at 48 runs 2x that at 3 (which no pack
+  can reach: every env step of every run is one agent update);
+- start-up (bench_startup.json): a small grid's first step within 5 s of the command.
 
     .venv/bin/python experiments/bench_targets.py
 """
@@ -74,6 +79,25 @@ def main() -> None:
             if r["env"] == "HalfCheetah-v5" and r["threads"] == 2 and r["method"] in targets:
                 what = f"HalfCheetah-v5 {r['method']} {r['precision']} vs SB3, 2 threads"
                 print(line(what, r["vs_sb3"], targets[r["method"]]))
+    scale = read("bench_scale.json")
+    if scale:
+        print(f"a pack of K runs, {scale['cpu']}, 1 thread, compiled:")
+        for env, found in scale["envs"].items():
+            rows = {r["runs"]: r for r in found["rows"]}
+            rates = [r["env_steps_per_s"] for r in found["rows"]]
+            worst = min(later / max(rates[:k]) for k, later in enumerate(rates) if k)
+            print(line(f"{env} pack speed, worst against any smaller pack", worst, 0.95))
+            best = max(r["fraction_of_peak"] for r in found["rows"])
+            print(line(f"{env} fraction of the fp32 peak, best K", 100 * best, 40, "%"))
+            if 3 in rows and 48 in rows:
+                per_run = rows[48]["per_run"] / rows[3]["per_run"]
+                print(line(f"{env} per-run speed at 48 runs vs 3", per_run, 2))
+    startup = read("bench_startup.json")
+    if startup:
+        print(f"start-up, {startup['cpu']}:")
+        for path in ("eager", "compiled"):
+            first = startup[path]["first_step_s"]
+            print(line(f"a small grid's first step, {path}", first, 5, " s", lower=True))
 
 
 if __name__ == "__main__":

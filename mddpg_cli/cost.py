@@ -348,6 +348,30 @@ def keep_rates(configs: list[TrainConfig], measured: Measured) -> None:
         pass
 
 
+def rates_of(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Measured:
+    """The rates of a pack like `configs`: kept ones, or measured now (and kept)."""
+    found = kept_rates(configs)
+    if found is None:
+        found = measure(configs, seconds)
+        keep_rates(configs, found)
+    return found
+
+
+def packing_pays(config: TrainConfig, runs: int, seconds: float = 1.0) -> float:
+    """How much faster (> 1) or slower (< 1) `runs` one-agent runs of `config`'s shapes
+    train as one pack than one process each: the seconds of an agent's env step with
+    its update, alone against in a pack of `runs`, at rates measured on this machine
+    (kept, so a machine measures each shape once)."""
+    one = dataclasses.replace(config, algo="ddpg", agents=0).resolved()
+    pack = [dataclasses.replace(one, seed=one.seed + k) for k in range(runs)]
+
+    def per_agent_step(configs: list[TrainConfig]) -> float:
+        r = rates_of(configs, seconds).rates
+        return r.step + r.update / len(configs) + r.agent_update
+
+    return per_agent_step([one]) / per_agent_step(pack)
+
+
 def _line(points: list[tuple[float, float]]) -> tuple[float, float]:
     """Intercept and slope of y = a + b x (both >= 0) through `points`: flat where the
     slope comes out negative, through the origin where the points have one x or the
@@ -400,12 +424,9 @@ def estimate(
         agents = sum(c.agents for c in configs)
         known = [m for m in measured.setdefault(key, []) if m.covers(agents)]
         if not known:
-            found = kept_rates(configs)
-            if found is None:
-                found = measure(configs, seconds)
-                keep_rates(configs, found)
+            if kept_rates(configs) is None:
                 fresh.add(configs[0].env)
-            known = [found]
+            known = [rates_of(configs, seconds)]
             measured[key] += known
         return known[0].rates
 

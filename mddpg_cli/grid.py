@@ -49,37 +49,54 @@ def pack_label(jobs: PackJobs) -> str:
     return jobs[0].label if len(jobs) == 1 else f"{jobs[0].env} pack of {len(jobs)} runs"
 
 
-PACK_UP_TO_HIDDEN = 128  # auto packs networks up to this wide (measured: 64 wins, 256 loses)
+PACK_UP_TO_HIDDEN = 128  # auto packs networks up to this wide without measuring (64 wins)
+PROBE_RUNS = 6  # at most this many runs in the pack that decides whether wider nets pack
 
 
-def into_packs(jobs: list[Job], size: int | None, workers: int) -> list[PackJobs]:
-    """Group cells into packs of at most `size` runs (None, auto: one pack per worker and
-    pack key, as even as can be, for networks up to PACK_UP_TO_HIDDEN wide, and every
-    run alone above; 1: every run alone).
+def into_packs(
+    jobs: list[Job], size: int | None, workers: int, notes: list[str] | None = None
+) -> list[PackJobs]:
+    """Group cells into packs of at most `size` runs (1: every run alone; None, auto: one
+    pack per worker and pack key, as even as can be, where a pack trains faster than
+    one process per run on this machine).
 
     Only runs that share every pack key (env, network shapes, update settings, device,
     threads) go together; interrupted runs are resumed with the runs of their own pack.
-    On 2 cores the grid benchmark measured 64-wide packs well ahead of one process per
-    run, and 256-wide ones behind it: there a batched update is no cheaper per agent
-    and the pack adds its own bookkeeping.
+    Networks up to PACK_UP_TO_HIDDEN wide always pack (every machine measured so far ran
+    64-wide packs 1.3-1.6x the grid one process per run). For wider ones auto measures
+    once per machine and shape (the rates are kept) whether a pack of as many runs
+    beats one run alone per agent step, and says in `notes` what it chose and why.
     """
+    from mddpg_cli import cost
     from mddpg_cli.runner import resolve
     from mddpg_cli.trainer import pack_key
 
     groups: dict[Any, list[Job]] = {}
-    wide: dict[Any, bool] = {}
+    first: dict[Any, Any] = {}
     for job in jobs:
         config = resolve(job.settings)
         key = ("resume", job.pack or job.resume_id) if job.resume_id is not None else None
         key = key or pack_key(config)
         groups.setdefault(key, []).append(job)
-        wide[key] = config.hidden > PACK_UP_TO_HIDDEN
+        first.setdefault(key, config)
     packs: list[PackJobs] = []
     for key, members in groups.items():
-        if size is None and wide[key] and key[0] != "resume":
+        config, count = first[key], min(workers, len(members))
+        together = True
+        if size is None and key[0] != "resume" and config.hidden > PACK_UP_TO_HIDDEN:
+            runs = min(-(-len(members) // count), PROBE_RUNS)
+            speedup = cost.packing_pays(config, runs) if runs > 1 else 0.0
+            together = speedup > 1.0
+            if notes is not None and runs > 1:
+                notes.append(
+                    f"{config.env}, networks {config.hidden} wide: "
+                    + ("packed" if together else "one process per run")
+                    + f" (a pack of {runs} runs trained {speedup:.2f}x as fast per agent "
+                    "step as one run alone, measured on this machine)"
+                )
+        if size is None and not together:
             packs += [[job] for job in members]
         elif size is None:
-            count = min(workers, len(members))
             packs += [members[k::count] for k in range(count)]
         else:
             packs += [members[k : k + size] for k in range(0, len(members), size)]
@@ -199,6 +216,27 @@ def run_in_child(jobs: PackJobs, db: str, group: str) -> None:
         raise SystemExit(1)
 
 
+def worker_context() -> Any:
+    """Where workers come from: forked from a server process that has imported the
+    trainer once (forkserver, where the platform has it), so a worker trains within
+    milliseconds instead of importing torch for 2 s; elsewhere a fresh interpreter
+    each (spawn). Either way a worker starts from a process that never trained, so no
+    thread pool is forked. The server keeps the environment it started with."""
+    if "forkserver" in mp.get_all_start_methods():
+        context = mp.get_context("forkserver")
+        context.set_forkserver_preload(["mddpg_cli.grid", "mddpg_cli.runner"])
+        return context
+    return mp.get_context("spawn")
+
+
+def warm_workers() -> None:
+    """Start the server workers fork from now, so its imports overlap the planning."""
+    if worker_context().get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
+
+
 def run_local(
     packs: list[PackJobs], db: str, group: str, workers: int, poll: Callable[[], None]
 ) -> list[str]:
@@ -207,7 +245,7 @@ def run_local(
     Returns one line per pack that failed. On Ctrl-C no new pack starts; the running
     ones finish their episodes, save checkpoints and are marked interrupted.
     """
-    context = mp.get_context("spawn")
+    context = worker_context()
     previous = signal.signal(signal.SIGTERM, raise_interrupt)  # `kill` stops the grid too
     waiting = list(packs)
     running: dict[Any, PackJobs] = {}

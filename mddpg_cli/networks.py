@@ -346,8 +346,13 @@ def _per_member(x: Tensor, weight: Tensor) -> bool:
     return uneven and min(x.shape[1], *weight.shape[1:]) >= 64
 
 
-@torch.compiler.assume_constant_result
 def _threads() -> int:
-    """torch's CPU threads; a constant to the compiled update (a pack that sets other
-    threads compiles again)."""
+    """torch's CPU threads; a constant to the compiled update (see `threads_constant`)."""
     return torch.get_num_threads()
+
+
+def threads_constant() -> None:
+    """Make `_threads` a constant to torch.compile (a pack that sets other threads
+    compiles again). Done when an update is first compiled, not at import: the
+    decorator imports torch's compiler, 1.4 s that an eager run need not wait for."""
+    torch.compiler.assume_constant_result(_threads)  # marks the function itself

@@ -31,7 +31,7 @@ from torch import Tensor
 
 from mddpg_cli.buffer import Batch
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.networks import StackedMLP, Tape
+from mddpg_cli.networks import StackedMLP, Tape, threads_constant
 
 F32, BF16 = torch.float32, torch.bfloat16
 # The `precision` setting: the (actor, critic) precision of the hidden layers' products.
@@ -496,6 +496,7 @@ def _compile(function: Callable[..., Any]) -> Callable[..., Any]:
     os.environ.setdefault(
         "TORCHINDUCTOR_CACHE_DIR", str(Path.home() / ".cache" / "mddpg" / "inductor")
     )
+    threads_constant()
     # Each population size (and thread count) is a compile of its own; past the limit
     # torch would run the eager code instead, silently: a process that plans a grid
     # measures many sizes.

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import multiprocessing as mp
 import signal
 import time
 from collections.abc import Callable
@@ -119,11 +118,11 @@ class _Running:
     def __init__(
         self, opt: Any, trial: Any, result: TrialResult, jobs: list[Any], db: str, reported: int
     ) -> None:
-        from mddpg_cli.grid import run_in_child
+        from mddpg_cli.grid import run_in_child, worker_context
 
         self.opt, self.trial, self.result, self.jobs = opt, trial, result, jobs
         self.reported = reported  # evaluations reported to the pruner (before a restart too)
-        self.process = mp.get_context("spawn").Process(
+        self.process = worker_context().Process(
             target=run_in_child, args=(jobs, db, result.group), name=result.group
         )
         self.process.start()
@@ -138,6 +137,10 @@ def tune(
 ) -> list[TrialResult]:
     """Run (or resume) every env's tuning; returns every trial's result."""
     import optuna
+
+    from mddpg_cli.grid import warm_workers
+
+    warm_workers()
 
     from mddpg_cli.config import field_type
     from mddpg_cli.database import database_url

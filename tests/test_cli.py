@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sqlite3
 from pathlib import Path
 from typing import Any
@@ -124,6 +125,26 @@ def test_bf16_precision_trains_and_is_stored_with_the_run(tmp_path: Path) -> Non
     ((status, steps),) = rows(db, "select status, env_steps from runs")
     assert (status, steps) == ("finished", 900)
     assert Store(str(db)).get_run(1).config["precision"] == "bf16"
+
+
+def test_train_takes_no_more_threads_than_the_free_cores_and_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With the cores busy (a load average as high as the cores), `--threads` more than
+    the free cores trains on the cores there are, says so, and stores what it used."""
+    db = tmp_path / "runs.db"
+    cores = os.cpu_count() or 1
+    monkeypatch.setattr(os, "getloadavg", lambda: (float(cores), 0.0, 0.0))
+    args = ["train", "--db", str(db), *TINY_ARGS, "--steps", "300", "--threads", "2"]
+    busy = runner.invoke(app, args)
+    assert busy.exit_code == 0, busy.output
+    assert f"--threads 2 asks for 2 cores and 1 of {cores} are free now" in busy.stderr
+    assert Store(str(db)).get_run(1).config["threads"] == 1
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    quiet = runner.invoke(app, [*args[:-1], str(cores)])
+    assert quiet.exit_code == 0, quiet.output
+    assert "free now" not in quiet.stderr
+    assert Store(str(db)).get_run(2).config["threads"] == cores
 
 
 def test_config_file_sets_values_and_cli_overrides_them(tmp_path: Path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sqlite3
@@ -11,7 +12,9 @@ from typing import Any
 import pytest
 from typer.testing import CliRunner
 
+from mddpg_cli import cost, grid
 from mddpg_cli.cli import app
+from mddpg_cli.runner import resolve
 from mddpg_cli.stats import iqm, mean_ci, probability_of_improvement
 from tests.conftest import GRID_ARGS
 
@@ -116,7 +119,7 @@ def test_dry_run_prints_the_packs_and_an_estimate_and_creates_nothing(
 
 def test_a_grid_of_hours_says_so_before_it_starts(tmp_path: Path) -> None:
     args = ["compare", "--envs", "HalfCheetah-v5", "--seeds", "5", "--steps", "1000000"]
-    args += ["--set", "compile=off"]  # the wording is the point, not a compile
+    args += ["--set", "compile=off", "--pack", "none"]  # the wording is the point
     result = runner.invoke(app, [*args, "--dry-run", "--db", str(tmp_path / "new.db")])
     assert result.exit_code == 0, result.output
     assert "hours (several hours) for 15 pack(s), 2 at once" in result.stdout.replace("\n", " ")
@@ -127,16 +130,46 @@ def test_the_grid_prints_its_estimate_when_it_starts(grid_db: tuple[Path, str, A
     assert "estimate: under a minute for 4 pack(s), 2 at once" in result.stderr
 
 
-def test_the_plan_says_when_auto_does_not_pack_wide_networks(tmp_path: Path) -> None:
-    args = ["compare", "--envs", "Pendulum-v1", "--seeds", "2", "--dry-run"]
-    wide = runner.invoke(app, [*args, "--db", str(tmp_path / "new.db")])  # default 256 wide
+def _wide_jobs(seeds: int) -> list[grid.Job]:
+    return grid.build_grid(["Pendulum-v1"], ["ddpg"], seeds, 900, {"hidden": 256})
+
+
+@pytest.mark.parametrize(("pack_s", "packed"), [(0.5e-3, True), (2e-3, False)])
+def test_auto_packs_wide_networks_where_a_pack_measured_faster_on_this_machine(
+    pack_s: float, packed: bool
+) -> None:
+    """The measured rates decide: kept rates that price an agent step at 1 ms alone and
+    `pack_s` in a pack of 3 pack the runs (or not), and the note says why."""
+    (config,) = (resolve(job.settings) for job in _wide_jobs(1))
+    one = dataclasses.replace(config, algo="ddpg", agents=0).resolved()
+    cost.keep_rates([one], cost.Measured(cost.Rates(1e-3, 0.0, 0.0, 1e-5), 1, 1))
+    trio = [dataclasses.replace(one, seed=k) for k in range(3)]
+    cost.keep_rates(trio, cost.Measured(cost.Rates(pack_s, 0.0, 0.0, 1e-5), 1, 3))
+    notes: list[str] = []
+    packs = grid.into_packs(_wide_jobs(6), None, workers=2, notes=notes)
+    assert [len(p) for p in packs] == ([3, 3] if packed else [1] * 6)
+    (note,) = notes
+    speed = f"{1e-3 / pack_s:.2f}x"
+    assert note == (
+        "Pendulum-v1, networks 256 wide: "
+        + ("packed" if packed else "one process per run")
+        + f" (a pack of 3 runs trained {speed} as fast per agent step as one run alone, "
+        "measured on this machine)"
+    )
+    narrow = grid.build_grid(["Pendulum-v1"], ["ddpg"], 6, 900, {"hidden": 64})
+    notes.clear()
+    assert [len(p) for p in grid.into_packs(narrow, None, 2, notes)] == [3, 3] and not notes
+
+
+def test_the_plan_says_what_auto_chose_for_wide_networks(tmp_path: Path) -> None:
+    args = ["compare", "--envs", "Pendulum-v1", "--seeds", "2", "--steps", "900", "--dry-run"]
+    wide = runner.invoke(app, [*args, "--jobs", "1", "--db", str(tmp_path / "new.db")])
     assert wide.exit_code == 0, wide.output
-    assert "one process per run: networks 256 wide do not pack" in wide.stdout
-    narrow = runner.invoke(app, [*args, "--db", str(tmp_path / "new.db"), "--set", "hidden=64"])
-    assert "do not pack" not in narrow.stdout
-    assert sum(line.startswith("pack ") for line in narrow.stdout.splitlines()) == 2
+    (note,) = [line for line in wide.stdout.splitlines() if "networks 256 wide" in line]
+    packs = [line for line in wide.stdout.splitlines() if line.startswith("pack ")]
+    assert len(packs) == (6 if "one process per run" in note else 1)  # 3 methods x 2 seeds
     helped = runner.invoke(app, ["compare", "--help"], env={"COLUMNS": "200"})
-    assert "wider ones, such as the default 256, run one process per run" in helped.stdout
+    assert "pack only where a pack measured faster than one run alone" in helped.stdout
 
 
 def test_per_method_settings_and_first_seed_reach_only_their_runs(tmp_path: Path) -> None:

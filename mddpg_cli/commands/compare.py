@@ -147,10 +147,10 @@ def compare(
         typer.Option(
             "--pack",
             help="Runs trained together as one batched population per process: auto "
-            "(each env's runs split evenly over the --jobs workers, for networks up to "
-            "128 wide; wider ones, such as the default 256, run one process per run, "
-            "which measured faster), none (every run in a process of its own), or at "
-            "most N runs per pack.",
+            "(each env's runs split evenly over the --jobs workers; networks wider than "
+            "128, such as the default 256, pack only where a pack measured faster than "
+            "one run alone on this machine, measured once and kept), none (every run "
+            "in a process of its own), or at most N runs per pack.",
         ),
     ] = "auto",
     db: DbOption = DEFAULT_DB,
@@ -163,9 +163,11 @@ def compare(
     envs with a score range, the normalized IQM and P(multi > method) with stratified
     bootstrap intervals. An interval needs 3 seeds; below 5 it is marked rough.
     """
-    from mddpg_cli import grid, plots
+    from mddpg_cli import grid
 
     if out is not None:
+        from mddpg_cli import plots  # matplotlib loads only where a figure is asked for
+
         plots.check_output(out)
     if at is not None and not (math.isfinite(at) and at >= 0):
         raise MddpgError(f"--at must be a finite number of steps or seconds >= 0, got {at}.")
@@ -196,6 +198,8 @@ def compare(
             import ray  # noqa: F401
         except ImportError:
             raise MddpgError("--backend ray needs Ray: pip install 'mddpg[ray]'.") from None
+    if backend is Backend.local and not dry_run:
+        grid.warm_workers()
     env_ids = grid.parse_list(envs, PAPER_ENVS, "envs")
     algo_names = grid.parse_list(algos, tuple(a.value for a in Algo), "algos")
     job_list = grid.build_grid(
@@ -207,7 +211,9 @@ def compare(
         plan_store = Store(db, create=False) if existing else None
         if resume and plan_store is not None and group is not None:
             job_list, _ = grid.plan_resume(plan_store, group, job_list)
-        print_plan(grid.into_packs(job_list, pack_size, jobs or cores()), plan_store, jobs)
+        notes: list[str] = []
+        packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes)
+        print_plan(packs, plan_store, jobs, notes=notes)
         return
     store = Store(db, create=not resume)  # only now: a refused grid leaves no new file
     kept = 0
@@ -224,7 +230,8 @@ def compare(
             "or --report it."
         )
     workers = jobs or cores()
-    packs = grid.into_packs(job_list, pack_size, workers)
+    notes = []
+    packs = grid.into_packs(job_list, pack_size, workers, notes)
     err = Console(stderr=True)
     resumed = sum(job.resume_id is not None for job in job_list)
     err.print(
@@ -233,6 +240,8 @@ def compare(
         + (f"; {kept} kept, {resumed} resumed" if resume else "")
         + f") in {len(packs)} pack(s), {workers} at once, {backend.value} backend -> {db}"
     )
+    for note in notes:
+        err.print(note)
     err.print(estimate_line(grid_estimate(packs, store, workers), workers, len(packs)))
     errors = train_packs(
         store, url, group, packs, len(job_list) + kept, workers, backend, address, err

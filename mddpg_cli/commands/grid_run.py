@@ -198,31 +198,28 @@ def estimate_line(estimate: Estimate, workers: int, packs: int) -> str:
 
 
 def print_plan(
-    packs: list[Any], store: Store | None, jobs: int | None, also: Store | None = None
+    packs: list[Any],
+    store: Store | None,
+    jobs: int | None,
+    also: Store | None = None,
+    notes: list[str] | None = None,
 ) -> None:
     """`--dry-run`: every pack with its runs and budgets and the time it should take,
-    then the grid's time on its workers."""
-    from mddpg_cli.grid import PACK_UP_TO_HIDDEN
-
+    what `--pack auto` chose for wide networks and why, then the grid's time on its
+    workers."""
     out = stdout_console()
     workers = jobs or cores()
     all_configs, done = _planned(packs, store)
     found = _estimate(all_configs, done, [store, also], workers)
-    hidden: set[int] = set()
     for k, (pack, configs, seconds) in enumerate(zip(packs, all_configs, found.packs, strict=True)):
-        hidden |= {config.hidden for config in configs}
         cells = ", ".join(f"{job.method or job.algo} seed {job.seed}" for job in pack)
         steps = sorted({c.steps for c in configs})
         out.print(
             f"pack {k + 1}: {pack[0].env}, {len(pack)} run(s) ({cells}), "
             f"{'/'.join(map(str, steps))} env steps each, {duration(seconds)}"
         )
-    wide = sorted(h for h in hidden if h > PACK_UP_TO_HIDDEN)
-    if wide and all(len(p) == 1 for p in packs):
-        out.print(
-            f"one process per run: networks {'/'.join(map(str, wide))} wide do not pack "
-            f"(--pack auto packs up to {PACK_UP_TO_HIDDEN} wide, where a batched update pays)"
-        )
+    for note in notes or []:
+        out.print(note)
     total = sum(len(p) for p in packs)
     out.print(f"{total} run(s); " + estimate_line(found, workers, len(packs)))
 

@@ -136,9 +136,9 @@ def run(
         str,
         typer.Option(
             "--pack",
-            help="auto (each env's runs split over the --jobs workers, for networks up to "
-            "128 wide; wider ones, such as the default 256, run one process per run), "
-            "none (a process per run), or at most N runs per pack.",
+            help="auto (each env's runs split over the --jobs workers; networks wider "
+            "than 128 pack where a pack measured faster than one run alone on this "
+            "machine), none (a process per run), or at most N runs per pack.",
         ),
     ] = "auto",
     backend: Annotated[
@@ -188,6 +188,8 @@ def run(
         raise MddpgError(f"--jobs must be at least 1, got {jobs}.")
     pack_size = runs_per_pack(pack)
     workers = jobs or study.jobs or cores()
+    if backend is Backend.local and not dry_run:
+        grid.warm_workers()
     check_envs(chosen_envs, [])  # the cells are checked by `load`
     tuned = studies.read_tuned(study)
     err = Console(stderr=True)
@@ -201,7 +203,8 @@ def run(
         if store is not None:
             store.mark_gone_runs()
         laid = studies.plan(store, group, cells)
-        packs = grid.into_packs(laid.todo, pack_size, workers)
+        notes: list[str] = []
+        packs = grid.into_packs(laid.todo, pack_size, workers, notes)
         head = (
             f"{env}: group {group} in {path}: {len(cells)} cells, {len(laid.kept)} kept, "
             f"{sum(j.resume_id is not None for j in laid.todo)} resumed, "
@@ -215,9 +218,11 @@ def run(
         if dry_run:
             stdout_console().print(head)
             if packs:  # each pack, and the time from the rates of finished runs in its db
-                print_plan(packs, store, workers, tuning)
+                print_plan(packs, store, workers, tuning, notes)
             continue
         err.print(head)
+        for note in notes:
+            err.print(note)
         if not laid.todo:
             continue
         found = grid_estimate(packs, store, workers, tuning)

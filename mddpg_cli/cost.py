@@ -218,14 +218,18 @@ def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Mea
         )
 
     pack = Pack([probe(c) for c in configs])
+    # A compiled pack gathers its live agents once it has met their number 100 times,
+    # which a training run soon has; the few loop steps timed here would not, and would
+    # time every agent computed where the run computes the live ones: gather at once.
+    pack.gather_after = 0
     loops_to_budget = [math.ceil(c.steps / c.agents) for c in configs]
     ends = sorted(set(loops_to_budget))
     stages: list[tuple[int, int, float, float]] = []  # agent steps, loops, step s, update s
     try:
         pack.begin([NullSink() for _ in configs])
-        for _ in range(3):  # warm up: first calls allocate
-            pack.step()
         for k, end in enumerate(ends):
+            for _ in range(3):  # untimed: first calls allocate (and compile a gathered size)
+                pack.step()
             share = seconds / 2 if k == 0 else seconds / 2 / max(len(ends) - 1, 1)
             before = dict(pack.clock.totals)
             stepped = sum(r.env_steps for r in pack.runs)
@@ -244,21 +248,22 @@ def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Mea
             if not any(r.training for r in pack.runs):
                 break
         env_time = pack.clock.totals.get("env", 0.0)
-        act_time = pack.clock.totals.get("act", 0.0)
+        episodes = max(c.eval_episodes for c in configs)
+        forward = _evaluation_forward(pack, episodes)
     finally:
         pack.close()
     agent_steps = sum(s[0] for s in stages)
-    loops_all = sum(s[1] for s in stages)
     # The update line a + b * U through each stage's updating time per loop step, at
     # the stage's mean number of agents that stepped (and so updated) per loop step.
     points = [(s[0] / s[1], s[3] / s[1]) for s in stages]
     update, agent_update = _line(points)
-    episodes = max(c.eval_episodes for c in configs)
     rates = Rates(
         step=sum(s[2] for s in stages) / agent_steps,
         update=update,
         agent_update=agent_update,
-        eval_step=env_time / agent_steps + act_time / loops_all / episodes,
+        # An evaluation env step: an env step, and its share of one run's actor forward
+        # over the evaluation's episodes side by side.
+        eval_step=env_time / agent_steps + forward / episodes,
     )
     return Measured(rates, min(p[0] for p in points), max(p[0] for p in points))
 
@@ -274,6 +279,23 @@ class Measured:
 
     def covers(self, agents: int) -> bool:
         return 0.7 * self.fewest <= agents <= 1.3 * self.most
+
+
+def _evaluation_forward(pack: Any, episodes: int, repeats: int = 50) -> float:
+    """Seconds of the forward pass an evaluation does at each of its steps: one run's
+    actor on its `episodes` observations (an evaluation's cost does not grow with the
+    pack: each run evaluates alone)."""
+    import torch
+
+    actor = pack.runs[0].distributor()
+    obs = torch.zeros(1, episodes, pack.obs.shape[1], device=pack.device)
+    with torch.no_grad():
+        for _ in range(3):
+            pack.population.actor_net(actor, obs)
+        started = time.perf_counter()
+        for _ in range(repeats):
+            pack.population.actor_net(actor, obs)
+    return (time.perf_counter() - started) / repeats
 
 
 # ------------------------------------------------------------------ kept rates
@@ -303,9 +325,13 @@ def machine() -> str:
     return f"{model} [{units}] x{os.cpu_count()}, torch {torch.__version__}, mddpg {__version__}"
 
 
+# Kept rates measured another way (a change to `measure`) are not reused: bump this.
+MEASURE_VERSION = 3
+
+
 def _rates_key(configs: list[TrainConfig]) -> str:
     c = configs[0]
-    return json.dumps([machine(), *shape_key(c), c.compile])
+    return json.dumps([MEASURE_VERSION, machine(), *shape_key(c), c.compile])
 
 
 def kept_rates(configs: list[TrainConfig]) -> Measured | None:

@@ -213,6 +213,7 @@ class Pack:
         self.started = time.perf_counter()  # the session's clock (a resumed run adds its own)
         self.clock = Stopwatch()  # where the time goes
         self.sizes_met: Counter[int] = Counter()  # compiled: live-agent sizes met so far
+        self.gather_after = GATHER_AFTER  # meetings before a compiled size is gathered
 
     def request_stop(self) -> None:
         """Every run finishes its current episode, saves a checkpoint and stops."""
@@ -343,7 +344,7 @@ class Pack:
                 else:
                     size = graph = max(2, 1 << (updated.size - 1).bit_length())
                 self.sizes_met[graph] += 1
-                gathered = size < self.agents and self.sizes_met[graph] > GATHER_AFTER
+                gathered = size < self.agents and self.sizes_met[graph] > self.gather_after
                 if gathered and size > updated.size:
                     idle = np.setdiff1d(np.arange(self.agents), updated)[: size - updated.size]
                     passengers = idle.size

@@ -78,7 +78,8 @@ class TrainConfig:
     threads: int = _f(
         1,
         "Torch CPU threads (0: torch's default, every core). More than one speeds up a "
-        "single run on an idle machine, but collapses beside another CPU-heavy process.",
+        "single run on an idle machine, but collapses beside another CPU-heavy process, "
+        "so a new run or grid takes no more than the cores free at its start (and says so).",
         minimum=0,
     )
     precision: str = _f(

@@ -172,6 +172,31 @@ def test_the_plan_says_what_auto_chose_for_wide_networks(tmp_path: Path) -> None
     assert "pack only where a pack measured faster than one run alone" in helped.stdout
 
 
+def test_a_grid_takes_no_more_threads_than_the_free_cores_share_out(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two packs at once asking for every core each get the cores shared out between
+    them, and say so; the stored runs hold the threads they trained on."""
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    cores = os.cpu_count() or 1
+    db = tmp_path / "runs.db"
+    result = runner.invoke(
+        app,
+        [
+            "compare", "--envs", "Pendulum-v1", "--algos", "ddpg", "--seeds", "2",
+            "--steps", "300", "--jobs", "2", "--pack", "1", "--db", str(db),
+            "--set", "hidden=16", "--set", "batch_size=8", "--set", "threads=0",
+        ],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    fit = max(1, cores // 2)
+    said = f"--threads 0 asks for {2 * cores} cores and {cores} of {cores} are free now"
+    assert said in result.stderr.replace("\n", " ")
+    with sqlite3.connect(db) as con:
+        stored = [json.loads(c)["threads"] for (c,) in con.execute("select config from runs")]
+    assert stored == [fit, fit]
+
+
 def test_per_method_settings_and_first_seed_reach_only_their_runs(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
     result = runner.invoke(

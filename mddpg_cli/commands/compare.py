@@ -16,6 +16,7 @@ from mddpg_cli.commands.grid_run import (
     check_envs,
     cores,
     estimate_line,
+    fit_grid_threads,
     grid_estimate,
     parse_sets,
     print_plan,
@@ -242,6 +243,8 @@ def compare(
     )
     for note in notes:
         err.print(note)
+    if backend is Backend.local:
+        packs = fit_grid_threads(packs, workers, err)
     err.print(estimate_line(grid_estimate(packs, store, workers), workers, len(packs)))
     errors = train_packs(
         store, url, group, packs, len(job_list) + kept, workers, backend, address, err

@@ -5,6 +5,7 @@ under a live progress table (`train` reads its --set here too).
 
 from __future__ import annotations
 
+import os
 import time
 from enum import StrEnum
 from typing import Any
@@ -24,6 +25,56 @@ from mddpg_cli.tables import Column, fitted_table
 class Backend(StrEnum):
     local = "local"
     ray = "ray"
+
+
+def machine_load() -> tuple[int, float]:
+    """This machine's cores and its 1-minute load average (0 where there is none)."""
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    return os.cpu_count() or 1, load
+
+
+def threads_that_fit(threads: int, processes: int, cores: int, load: float) -> int:
+    """Torch threads per process (`threads`, 0: every core) for `processes` processes
+    at once, no more than the cores other work leaves free share out (at least one).
+    Threads that outnumber the free cores collapse: one HalfCheetah run on 2 threads
+    trained at 125 env steps/s on a quiet machine and at 15 beside two other trainings."""
+    free = max(1, cores - round(load))
+    return min(threads or cores, max(1, free // processes))
+
+
+def fewer_threads(threads: int, fit: int, processes: int, cores: int, load: float) -> str:
+    """The line that says a run or a grid trains on fewer threads than it asked for."""
+    wanted = (threads or cores) * processes
+    who = "each run" if processes == 1 else f"each of the {processes} packs at once"
+    return (
+        f"--threads {threads} asks for {wanted} cores and "
+        f"{max(1, cores - round(load))} of {cores} are free now (load {load:.1f}): "
+        f"{who} trains on {fit} thread(s), which the stored runs say; threads beyond "
+        "the free cores wait on the other work"
+    )
+
+
+def fit_grid_threads(packs: list[Any], workers: int, err: Console) -> list[Any]:
+    """A grid's packs with no more threads than the free cores share out over the packs
+    that train at once (a resumed run keeps its own)."""
+    import dataclasses
+
+    cores, load = machine_load()
+    at_once = min(workers, len(packs)) or 1
+    fitted, said = [], set()
+    for pack in packs:
+        asked = pack[0].settings.get("threads", 1)
+        fit = threads_that_fit(asked, at_once, cores, load)
+        if pack[0].resume_id is not None or fit >= (asked or cores):
+            fitted.append(pack)
+            continue
+        if asked not in said:
+            err.print(fewer_threads(asked, fit, at_once, cores, load))
+            said.add(asked)
+        fitted.append(
+            [dataclasses.replace(job, settings={**job.settings, "threads": fit}) for job in pack]
+        )
+    return fitted
 
 
 def train_packs(

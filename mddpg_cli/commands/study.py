@@ -14,6 +14,7 @@ from mddpg_cli.commands.grid_run import (
     check_envs,
     cores,
     estimate_line,
+    fit_grid_threads,
     grid_estimate,
     parse_sets,
     print_plan,
@@ -223,6 +224,8 @@ def run(
         err.print(head)
         for note in notes:
             err.print(note)
+        if backend is Backend.local:
+            packs = fit_grid_threads(packs, workers, err)
         if not laid.todo:
             continue
         found = grid_estimate(packs, store, workers, tuning)

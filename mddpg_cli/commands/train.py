@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -17,13 +16,12 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from mddpg_cli.commands.grid_run import parse_sets
+from mddpg_cli.commands.grid_run import fewer_threads, machine_load, parse_sets, threads_that_fit
 from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
 from mddpg_cli.config import FIELDS, field_type
 from mddpg_cli.errors import MddpgError
 
 if TYPE_CHECKING:
-    from mddpg_cli.config import TrainConfig
     from mddpg_cli.records import Progress as Progress_
     from mddpg_cli.records import TrainResult
 
@@ -220,23 +218,6 @@ def _given(ctx: typer.Context, name: str) -> bool:
     return source is not None and source.name == "COMMANDLINE"
 
 
-def fit_threads(config: TrainConfig, cores: int, load: float) -> tuple[TrainConfig, str | None]:
-    """A new run's torch threads, no more than the cores other work leaves free (`load`:
-    the 1-minute load average), and the line that says so when it takes fewer. Threads
-    that outnumber the free cores collapse: one HalfCheetah run on 2 threads trained at
-    125 env steps/s on a quiet machine and at 15 beside two other trainings."""
-    wanted = config.threads or cores
-    free = max(1, cores - round(load))
-    if wanted <= free:
-        return config, None
-    line = (
-        f"--threads {config.threads} asks for {wanted} cores and {free} of {cores} are free "
-        f"now (load {load:.1f}): training on {free} thread(s), which the stored run says; "
-        "threads beyond the free cores wait on the other work"
-    )
-    return dataclasses.replace(config, threads=free), line
-
-
 def run_train(
     settings: dict[str, Any],
     *,
@@ -265,10 +246,12 @@ def run_train(
         config = runner.resolve(chosen.values)
         sources = f", settings: {chosen.sources()}"
     err = Console(stderr=True)
-    if resume is None and hasattr(os, "getloadavg"):  # a resumed run keeps its own threads
-        config, fewer = fit_threads(config, os.cpu_count() or 1, os.getloadavg()[0])
-        if fewer:
-            err.print(fewer)
+    if resume is None:  # a resumed run keeps its own threads (its bits depend on them)
+        cores, load = machine_load()
+        fit = threads_that_fit(config.threads, 1, cores, load)
+        if fit < (config.threads or cores):
+            err.print(fewer_threads(config.threads, fit, 1, cores, load))
+            config = dataclasses.replace(config, threads=fit)
     columns = (
         TextColumn("[bold]{task.description}"),
         BarColumn(),

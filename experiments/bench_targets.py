@@ -14,7 +14,8 @@ machine (the CPU is named with each):
 - how a pack scales (bench_scale.json): a pack's env steps/s never falls as its runs
   grow (within 5%, the sitting's noise), a 64-64 pack at 40% of the fp32 matmul peak
   measured in the same run, and per-run speed at 48 runs 2x that at 3 (which no pack
-  can reach: every env step of every run is one agent update);
+  can reach: every env step of every run is one agent update), read also as a run's
+  cost at 48 runs half its cost at 3 (twice the pack's speed);
 - start-up (bench_startup.json): a small grid's first step within 5 s of the command.
 
     .venv/bin/python experiments/bench_targets.py
@@ -92,6 +93,10 @@ def main() -> None:
             if 3 in rows and 48 in rows:
                 per_run = rows[48]["per_run"] / rows[3]["per_run"]
                 print(line(f"{env} per-run speed at 48 runs vs 3", per_run, 2))
+                # A run's cost at a fixed budget is budget / pack speed: half the cost
+                # per run at 48 runs is twice the pack's speed.
+                cheaper = rows[48]["env_steps_per_s"] / rows[3]["env_steps_per_s"]
+                print(line(f"{env} cost per run at 3 runs over at 48", cheaper, 2))
     startup = read("bench_startup.json")
     if startup:
         print(f"start-up, {startup['cpu']}:")

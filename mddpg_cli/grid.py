@@ -216,22 +216,38 @@ def run_in_child(jobs: PackJobs, db: str, group: str) -> None:
         raise SystemExit(1)
 
 
-def worker_context() -> Any:
+WORKER_IMPORTS = ["mddpg_cli.grid", "mddpg_cli.runner"]
+COMPILER_IMPORTS = ["torch._dynamo", "torch._inductor.compile_fx"]  # 3.5 s, compiled packs
+
+
+def worker_context(compiler: bool = False) -> Any:
     """Where workers come from: forked from a server process that has imported the
-    trainer once (forkserver, where the platform has it), so a worker trains within
-    milliseconds instead of importing torch for 2 s; elsewhere a fresh interpreter
-    each (spawn). Either way a worker starts from a process that never trained, so no
-    thread pool is forked. The server keeps the environment it started with."""
+    trainer once (forkserver, where the platform has it), and with `compiler` torch's
+    compiler too, so a worker trains within milliseconds instead of importing for 2 s
+    (5 s with the compiler); elsewhere a fresh interpreter each (spawn). Either way a
+    worker starts from a process that never trained, so no thread pool is forked. The
+    server keeps the environment it started with."""
     if "forkserver" in mp.get_all_start_methods():
         context = mp.get_context("forkserver")
-        context.set_forkserver_preload(["mddpg_cli.grid", "mddpg_cli.runner"])
+        context.set_forkserver_preload(WORKER_IMPORTS + (COMPILER_IMPORTS if compiler else []))
         return context
     return mp.get_context("spawn")
 
 
-def warm_workers() -> None:
-    """Start the server workers fork from now, so its imports overlap the planning."""
-    if worker_context().get_start_method() == "forkserver":
+def compiles_any(jobs: list[Job]) -> bool:
+    """Whether any of the jobs will compile its update (on a CPU)."""
+    from mddpg_cli.config import COMPILE_FROM, build_config
+
+    configs = [build_config(job.settings) for job in jobs]
+    return any(
+        c.compile == "on" or (c.compile == "auto" and c.steps >= COMPILE_FROM) for c in configs
+    )
+
+
+def warm_workers(compiler: bool) -> None:
+    """Start the server workers fork from now, so its imports overlap the planning (with
+    torch's compiler where the workers will compile their updates)."""
+    if worker_context(compiler).get_start_method() == "forkserver":
         from multiprocessing import forkserver
 
         forkserver.ensure_running()

@@ -140,7 +140,7 @@ def tune(
 
     from mddpg_cli.grid import warm_workers
 
-    warm_workers()
+    warm_workers(compiler=True)  # tuning budgets are long enough to compile, mostly
 
     from mddpg_cli.config import field_type
     from mddpg_cli.database import database_url

@@ -199,13 +199,13 @@ def compare(
             import ray  # noqa: F401
         except ImportError:
             raise MddpgError("--backend ray needs Ray: pip install 'mddpg[ray]'.") from None
-    if backend is Backend.local and not dry_run:
-        grid.warm_workers()
     env_ids = grid.parse_list(envs, PAPER_ENVS, "envs")
     algo_names = grid.parse_list(algos, tuple(a.value for a in Algo), "algos")
     job_list = grid.build_grid(
         env_ids, algo_names, seeds, steps, parse_sets(overrides or []), first_seed=first_seed
     )
+    if backend is Backend.local and not dry_run:
+        grid.warm_workers(grid.compiles_any(job_list))
     check_envs(env_ids, job_list)
     if dry_run:
         existing = Path(db).exists() if "://" not in db else True

@@ -189,10 +189,17 @@ def run(
         raise MddpgError(f"--jobs must be at least 1, got {jobs}.")
     pack_size = runs_per_pack(pack)
     workers = jobs or study.jobs or cores()
-    if backend is Backend.local and not dry_run:
-        grid.warm_workers()
     check_envs(chosen_envs, [])  # the cells are checked by `load`
     tuned = studies.read_tuned(study)
+    if backend is Backend.local and not dry_run:
+        cells = [
+            job
+            for env in chosen_envs
+            for job in studies.jobs_for(
+                study, env, list(study.methods), study.seeds, tuned, extra=extra
+            )
+        ]
+        grid.warm_workers(grid.compiles_any(cells))
     err = Console(stderr=True)
     tuning = _tuning_store(study)
     for env in chosen_envs:

@@ -27,6 +27,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -383,13 +384,23 @@ def rates_of(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Me
     return found
 
 
-def packing_pays(config: TrainConfig, runs: int, seconds: float = 1.0) -> float:
+def packing_pays(
+    config: TrainConfig,
+    runs: int,
+    seconds: float = 1.0,
+    say: Callable[[str], None] | None = None,
+) -> float:
     """How much faster (> 1) or slower (< 1) `runs` one-agent runs of `config`'s shapes
     train as one pack than one process each: the seconds of an agent's env step with
     its update, alone against in a pack of `runs`, at rates measured on this machine
-    (kept, so a machine measures each shape once)."""
+    (kept, so a machine measures each shape once; `say` hears when it measures)."""
     one = dataclasses.replace(config, algo="ddpg", agents=0).resolved()
     pack = [dataclasses.replace(one, seed=one.seed + k) for k in range(runs)]
+    if say is not None and (kept_rates([one]) is None or kept_rates(pack) is None):
+        say(
+            f"measuring whether {config.hidden}-wide {config.env} runs train faster packed "
+            "on this machine (once: the rates are kept)..."
+        )
 
     def per_agent_step(configs: list[TrainConfig]) -> float:
         r = rates_of(configs, seconds).rates

@@ -54,7 +54,11 @@ PROBE_RUNS = 6  # at most this many runs in the pack that decides whether wider 
 
 
 def into_packs(
-    jobs: list[Job], size: int | None, workers: int, notes: list[str] | None = None
+    jobs: list[Job],
+    size: int | None,
+    workers: int,
+    notes: list[str] | None = None,
+    say: Callable[[str], None] | None = None,
 ) -> list[PackJobs]:
     """Group cells into packs of at most `size` runs (1: every run alone; None, auto: one
     pack per worker and pack key, as even as can be, where a pack trains faster than
@@ -65,7 +69,8 @@ def into_packs(
     Networks up to PACK_UP_TO_HIDDEN wide always pack (every machine measured so far ran
     64-wide packs 1.3-1.6x the grid one process per run). For wider ones auto measures
     once per machine and shape (the rates are kept) whether a pack of as many runs
-    beats one run alone per agent step, and says in `notes` what it chose and why.
+    beats one run alone per agent step (`say` hears when it measures), and says in
+    `notes` what it chose and why.
     """
     from mddpg_cli import cost
     from mddpg_cli.runner import resolve
@@ -85,7 +90,7 @@ def into_packs(
         together = True
         if size is None and key[0] != "resume" and config.hidden > PACK_UP_TO_HIDDEN:
             runs = min(-(-len(members) // count), PROBE_RUNS)
-            speedup = cost.packing_pays(config, runs) if runs > 1 else 0.0
+            speedup = cost.packing_pays(config, runs, say=say) if runs > 1 else 0.0
             together = speedup > 1.0
             if notes is not None and runs > 1:
                 notes.append(

@@ -168,6 +168,10 @@ def test_the_plan_says_what_auto_chose_for_wide_networks(tmp_path: Path) -> None
     (note,) = [line for line in wide.stdout.splitlines() if "networks 256 wide" in line]
     packs = [line for line in wide.stdout.splitlines() if line.startswith("pack ")]
     assert len(packs) == (6 if "one process per run" in note else 1)  # 3 methods x 2 seeds
+    measuring = "measuring whether 256-wide Pendulum-v1 runs train faster packed"
+    assert measuring in wide.stderr.replace("\n", " ")
+    again = runner.invoke(app, [*args, "--jobs", "1", "--db", str(tmp_path / "new.db")])
+    assert note in again.stdout and "measuring" not in again.stderr  # measured once, kept
     helped = runner.invoke(app, ["compare", "--help"], env={"COLUMNS": "200"})
     assert "pack only where a pack measured faster than one run alone" in helped.stdout
 

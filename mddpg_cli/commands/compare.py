@@ -213,7 +213,8 @@ def compare(
         if resume and plan_store is not None and group is not None:
             job_list, _ = grid.plan_resume(plan_store, group, job_list)
         notes: list[str] = []
-        packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes)
+        say = Console(stderr=True).print
+        packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes, say)
         print_plan(packs, plan_store, jobs, notes=notes)
         return
     store = Store(db, create=not resume)  # only now: a refused grid leaves no new file
@@ -232,8 +233,8 @@ def compare(
         )
     workers = jobs or cores()
     notes = []
-    packs = grid.into_packs(job_list, pack_size, workers, notes)
     err = Console(stderr=True)
+    packs = grid.into_packs(job_list, pack_size, workers, notes, err.print)
     resumed = sum(job.resume_id is not None for job in job_list)
     err.print(
         f"group {group}: {len(job_list)} runs to do ({len(env_ids)} env(s) x "

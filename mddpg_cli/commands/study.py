@@ -212,7 +212,7 @@ def run(
             store.mark_gone_runs()
         laid = studies.plan(store, group, cells)
         notes: list[str] = []
-        packs = grid.into_packs(laid.todo, pack_size, workers, notes)
+        packs = grid.into_packs(laid.todo, pack_size, workers, notes, err.print)
         head = (
             f"{env}: group {group} in {path}: {len(cells)} cells, {len(laid.kept)} kept, "
             f"{sum(j.resume_id is not None for j in laid.todo)} resumed, "

@@ -221,11 +221,16 @@ def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Mea
     pack = Pack([probe(c) for c in configs])
     # A compiled pack gathers its live agents once it has met their number 100 times,
     # which a training run soon has; the few loop steps timed here would not, and would
-    # time every agent computed where the run computes the live ones: gather at once.
+    # time every agent computed where the run computes the live ones: gather at once,
+    # with every gathered size compiled first (a compile inside a timed stage would be
+    # priced as training).
+    if pack.population.compiled:
+        pack.population.warm_up(configs[0].batch_size, gathered=True)
     pack.gather_after = 0
     loops_to_budget = [math.ceil(c.steps / c.agents) for c in configs]
     ends = sorted(set(loops_to_budget))
     stages: list[tuple[int, int, float, float]] = []  # agent steps, loops, step s, update s
+    env_time = 0.0  # of the timed loop steps
     try:
         pack.begin([NullSink() for _ in configs])
         for k, end in enumerate(ends):
@@ -239,6 +244,7 @@ def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Mea
                 pack.step()
                 loops += 1
             spent = {n: t - before.get(n, 0.0) for n, t in pack.clock.totals.items()}
+            env_time += spent.get("env", 0.0)
             updating = spent.get("sample", 0.0) + spent.get("update", 0.0)
             stepping = sum(spent.values()) - updating
             stepped = sum(r.env_steps for r in pack.runs) - stepped
@@ -248,7 +254,6 @@ def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Mea
                     run.end("finished")
             if not any(r.training for r in pack.runs):
                 break
-        env_time = pack.clock.totals.get("env", 0.0)
         episodes = max(c.eval_episodes for c in configs)
         forward = _evaluation_forward(pack, episodes)
     finally:
@@ -327,25 +332,34 @@ def machine() -> str:
 
 
 # Kept rates measured another way (a change to `measure`) are not reused: bump this.
-MEASURE_VERSION = 3
+MEASURE_VERSION = 4
 
 
 def _rates_key(configs: list[TrainConfig]) -> str:
+    """Rates hold for packs of these shapes, this update path, these methods and this many
+    evaluation episodes (an evaluation step's forward is shared by its episodes)."""
     c = configs[0]
-    return json.dumps([MEASURE_VERSION, machine(), *shape_key(c), c.compile])
+    methods = sorted({x.algo for x in configs})
+    episodes = max(x.eval_episodes for x in configs)
+    return json.dumps([MEASURE_VERSION, machine(), *shape_key(c), c.compile, methods, episodes])
 
 
 def kept_rates(configs: list[TrainConfig]) -> Measured | None:
     """Rates measured earlier on this machine for a pack of these shapes and about this
     many agents, or None."""
-    try:
-        kept = json.loads(rates_file().read_text()).get(_rates_key(configs), [])
-    except (OSError, ValueError, AttributeError):  # none yet, or a damaged file
-        return None
     agents = sum(c.agents for c in configs)
-    for entry in kept:
-        found = Measured(Rates(*entry["rates"]), entry["fewest"], entry["most"])
-        if found.covers(agents):
+    try:
+        entries = json.loads(rates_file().read_text()).get(_rates_key(configs), [])
+        entries = list(entries)
+    except (OSError, ValueError, AttributeError, TypeError):  # none yet, or damaged
+        return None
+    for entry in entries:
+        try:
+            found = Measured(Rates(*entry["rates"]), entry["fewest"], entry["most"])
+            covered = found.covers(agents)
+        except (KeyError, TypeError, ValueError):  # a damaged entry: the others may hold
+            continue
+        if covered:
             return found
     return None
 
@@ -356,10 +370,12 @@ def keep_rates(configs: list[TrainConfig], measured: Measured) -> None:
     path = rates_file()
     try:
         kept = json.loads(path.read_text()) if path.exists() else {}
-        if not isinstance(kept, dict):
-            kept = {}
     except (OSError, ValueError):
         kept = {}
+    if not isinstance(kept, dict):
+        kept = {}
+    if not isinstance(kept.get(_rates_key(configs), []), list):
+        kept.pop(_rates_key(configs))
     entry = {
         "rates": list(dataclasses.astuple(measured.rates)),
         "fewest": measured.fewest,

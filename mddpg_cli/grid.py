@@ -223,24 +223,26 @@ def run_in_child(jobs: PackJobs, db: str, group: str) -> None:
 
 WORKER_IMPORTS = ["mddpg_cli.grid", "mddpg_cli.runner"]
 COMPILER_IMPORTS = ["torch._dynamo", "torch._inductor.compile_fx"]  # 3.5 s, compiled packs
+_preload = list(WORKER_IMPORTS)  # what the worker server imports once it starts
 
 
-def worker_context(compiler: bool = False) -> Any:
+def worker_context() -> Any:
     """Where workers come from: forked from a server process that has imported the
-    trainer once (forkserver, where the platform has it), and with `compiler` torch's
-    compiler too, so a worker trains within milliseconds instead of importing for 2 s
-    (5 s with the compiler); elsewhere a fresh interpreter each (spawn). Either way a
-    worker starts from a process that never trained, so no thread pool is forked. The
-    server keeps the environment it started with."""
+    trainer once (forkserver, where the platform has it), and torch's compiler too where
+    `warm_workers` asked for it, so a worker trains within milliseconds instead of
+    importing for 2 s (5 s with the compiler); elsewhere a fresh interpreter each
+    (spawn). Either way a worker starts from a process that never trained, so no thread
+    pool is forked. The server keeps the environment it started with."""
     if "forkserver" in mp.get_all_start_methods():
         context = mp.get_context("forkserver")
-        context.set_forkserver_preload(WORKER_IMPORTS + (COMPILER_IMPORTS if compiler else []))
+        context.set_forkserver_preload(_preload)
         return context
     return mp.get_context("spawn")
 
 
 def compiles_any(jobs: list[Job]) -> bool:
-    """Whether any of the jobs will compile its update (on a CPU)."""
+    """Whether any of the jobs asks to compile its update (`compile auto` on a CPU would;
+    on a CUDA machine the compiler's imports are preloaded for nothing)."""
     from mddpg_cli.config import COMPILE_FROM, build_config
 
     configs = [build_config(job.settings) for job in jobs]
@@ -252,7 +254,9 @@ def compiles_any(jobs: list[Job]) -> bool:
 def warm_workers(compiler: bool) -> None:
     """Start the server workers fork from now, so its imports overlap the planning (with
     torch's compiler where the workers will compile their updates)."""
-    if worker_context(compiler).get_start_method() == "forkserver":
+    if compiler and COMPILER_IMPORTS[0] not in _preload:
+        _preload.extend(COMPILER_IMPORTS)
+    if worker_context().get_start_method() == "forkserver":
         from multiprocessing import forkserver
 
         forkserver.ensure_running()

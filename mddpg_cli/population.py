@@ -52,7 +52,8 @@ ACT_ROWS = 8  # see `Population.act`
 # A compiled update of more agents than this runs them in blocks of at most this many,
 # each block one call of the compiled graph: a block's activations stay nearer the CPU
 # from its forward pass to its backward pass (measured: 3-5% on a 48-run pack, 14% on
-# the update alone), and a big pack compiles one block size only.
+# the update alone), and a big pack compiles one block size only (and its gathered
+# variant).
 BLOCK = 16
 
 # The per-agent tensors that make up an agent; `select`/`broadcast` move all of them.
@@ -429,20 +430,33 @@ class Population:
         self.actor_net.backward(actor, pi_tape, d_pi, actor_grad)
         return critic_loss, actor_loss
 
-    def warm_up(self, batch_size: int) -> float:
+    def gathered_sizes(self) -> list[int]:
+        """The numbers of live agents a compiled update of this population gathers: whole
+        blocks where it runs in blocks, else the powers of two (at least 2) below it."""
+        if self.block < self.agents:
+            return [self.block]
+        return [n for n in (2**k for k in range(1, self.agents.bit_length())) if n < self.agents]
+
+    def warm_up(self, batch_size: int, gathered: bool = False) -> float:
         """Compile the update for this population's shapes now (its first update would),
-        on a batch of zeros that only touches the gradient buffers; returns the seconds."""
+        and with `gathered` every gathered update it can meet, on batches of zeros that
+        only touch the gradient buffers; returns the seconds."""
         import time
 
         started = time.perf_counter()
         e, obs, act = self.agents, self.actor_net.sizes[0], self.actor_net.sizes[-1]
 
-        def zeros(width: int) -> Tensor:
-            return torch.zeros(e, batch_size, width, device=self.actor.device)
+        def zeros(members: int, width: int) -> Tensor:
+            return torch.zeros(members, batch_size, width, device=self.actor.device)
 
-        batch = Batch(zeros(obs), zeros(act), zeros(1), zeros(obs), zeros(1))
+        def batch(members: int) -> Batch:
+            return Batch(*(zeros(members, n) for n in (obs, act, 1, obs, 1)))
+
         try:
-            self._every_agents_gradients(batch)
+            self._every_agents_gradients(batch(e))
+            for size in self.gathered_sizes() if gathered else []:
+                live = torch.arange(size, device=self.actor.device)
+                self._gathered_blocks(live, batch(size), stepping=size)
         except Exception as exc:  # no C++ compiler, an unwritable cache, ...
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
             raise MddpgError(

@@ -194,7 +194,7 @@ def test_a_grid_takes_no_more_threads_than_the_free_cores_share_out(
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     fit = max(1, cores // 2)
-    said = f"--threads 0 asks for {2 * cores} cores and {cores} of {cores} are free now"
+    said = f"--set threads=0 asks for {2 * cores} cores and {cores} of {cores} are free now"
     assert said in result.stderr.replace("\n", " ")
     with sqlite3.connect(db) as con:
         stored = [json.loads(c)["threads"] for (c,) in con.execute("select config from runs")]

@@ -3,6 +3,7 @@ the database's packs that scale them, and the words a plan is said in."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -127,12 +128,27 @@ def test_rates_are_measured_once_per_machine_and_shape_and_kept(
         cost.estimate([configs * 8], workers=1, seconds=0.2)
 
 
-def test_a_damaged_rates_file_is_measured_over(fresh_rates: Path) -> None:
-    (fresh_rates / "rates.json").write_text("{not json")
+@pytest.mark.parametrize("damaged", ["{not json", "[1, 2]", '{"key": 3}', "KEY"])
+def test_a_damaged_rates_file_is_measured_over(fresh_rates: Path, damaged: str) -> None:
     configs = [TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved()]
+    key = cost._rates_key(configs)
+    text = json.dumps({key: [{"rates": "x"}]}) if damaged == "KEY" else damaged
+    (fresh_rates / "rates.json").write_text(text)
     found = cost.estimate([configs], workers=1, seconds=0.2)
     assert "rates measured over 0.2 s" in found.sources["Pendulum-v1"]
-    assert len(json.loads((fresh_rates / "rates.json").read_text())) == 1
+    kept = json.loads((fresh_rates / "rates.json").read_text())
+    assert cost.kept_rates(configs) is not None and key in kept
+
+
+def test_kept_rates_hold_for_the_methods_and_evaluation_episodes_they_were_measured_on(
+    fresh_rates: Path,
+) -> None:
+    ddpg = [TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved()]
+    cost.keep_rates(ddpg, cost.Measured(cost.Rates(1e-3, 0.0, 0.0, 1e-5), 1, 1))
+    assert cost.kept_rates(ddpg) is not None
+    multi = [dataclasses.replace(ddpg[0], algo="multi", agents=1)]
+    more_episodes = [dataclasses.replace(ddpg[0], eval_episodes=10)]
+    assert cost.kept_rates(multi) is None and cost.kept_rates(more_episodes) is None
 
 
 def test_packs_are_placed_on_the_workers_longest_first() -> None:

@@ -234,6 +234,8 @@ def compare(
     workers = jobs or cores()
     notes = []
     err = Console(stderr=True)
+    if backend is Backend.local:  # before packing: a wide pack is measured as it will train
+        job_list = fit_grid_threads(job_list, workers, err)
     packs = grid.into_packs(job_list, pack_size, workers, notes, err.print)
     resumed = sum(job.resume_id is not None for job in job_list)
     err.print(
@@ -244,8 +246,6 @@ def compare(
     )
     for note in notes:
         err.print(note)
-    if backend is Backend.local:
-        packs = fit_grid_threads(packs, workers, err)
     err.print(estimate_line(grid_estimate(packs, store, workers), workers, len(packs)))
     errors = train_packs(
         store, url, group, packs, len(job_list) + kept, workers, backend, address, err

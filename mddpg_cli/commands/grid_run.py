@@ -29,7 +29,10 @@ class Backend(StrEnum):
 
 def machine_load() -> tuple[int, float]:
     """This machine's cores and its 1-minute load average (0 where there is none)."""
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # no load average on this platform
+        load = 0.0
     return os.cpu_count() or 1, load
 
 
@@ -42,38 +45,42 @@ def threads_that_fit(threads: int, processes: int, cores: int, load: float) -> i
     return min(threads or cores, max(1, free // processes))
 
 
-def fewer_threads(threads: int, fit: int, processes: int, cores: int, load: float) -> str:
+def fewer_threads(
+    threads: int, fit: int, processes: int, cores: int, load: float, option: str = "--threads"
+) -> str:
     """The line that says a run or a grid trains on fewer threads than it asked for."""
     wanted = (threads or cores) * processes
     who = "each run" if processes == 1 else f"each of the {processes} packs at once"
+    asked = f"{option} {threads}" if option.startswith("--threads") else f"{option}={threads}"
     return (
-        f"--threads {threads} asks for {wanted} cores and "
+        f"{asked} asks for {wanted} cores and "
         f"{max(1, cores - round(load))} of {cores} are free now (load {load:.1f}): "
         f"{who} trains on {fit} thread(s), which the stored runs say; threads beyond "
         "the free cores wait on the other work"
     )
 
 
-def fit_grid_threads(packs: list[Any], workers: int, err: Console) -> list[Any]:
-    """A grid's packs with no more threads than the free cores share out over the packs
-    that train at once (a resumed run keeps its own)."""
+def fit_grid_threads(
+    jobs: list[Any], workers: int, err: Console, load: tuple[int, float] | None = None
+) -> list[Any]:
+    """A grid's jobs with no more threads than the free cores share out over the packs
+    that train at once (a resumed run keeps its own). `load`: the cores and load
+    average to go by (default: now; a study takes them once, before its first grid)."""
     import dataclasses
 
-    cores, load = machine_load()
-    at_once = min(workers, len(packs)) or 1
+    cores, busy = load or machine_load()
+    at_once = min(workers, len(jobs)) or 1
     fitted, said = [], set()
-    for pack in packs:
-        asked = pack[0].settings.get("threads", 1)
-        fit = threads_that_fit(asked, at_once, cores, load)
-        if pack[0].resume_id is not None or fit >= (asked or cores):
-            fitted.append(pack)
+    for job in jobs:
+        asked = job.settings.get("threads", 1)
+        fit = threads_that_fit(asked, at_once, cores, busy)
+        if job.resume_id is not None or fit >= (asked or cores):
+            fitted.append(job)
             continue
         if asked not in said:
-            err.print(fewer_threads(asked, fit, at_once, cores, load))
+            err.print(fewer_threads(asked, fit, at_once, cores, busy, "--set threads"))
             said.add(asked)
-        fitted.append(
-            [dataclasses.replace(job, settings={**job.settings, "threads": fit}) for job in pack]
-        )
+        fitted.append(dataclasses.replace(job, settings={**job.settings, "threads": fit}))
     return fitted
 
 

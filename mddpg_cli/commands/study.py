@@ -16,6 +16,7 @@ from mddpg_cli.commands.grid_run import (
     estimate_line,
     fit_grid_threads,
     grid_estimate,
+    machine_load,
     parse_sets,
     print_plan,
     runs_per_pack,
@@ -202,6 +203,7 @@ def run(
         grid.warm_workers(grid.compiles_any(cells))
     err = Console(stderr=True)
     tuning = _tuning_store(study)
+    load = machine_load()  # once: a later env's grid must not read the earlier one's load
     for env in chosen_envs:
         path = study.db_path(env, db)
         group = study.group_name(env)
@@ -212,7 +214,10 @@ def run(
             store.mark_gone_runs()
         laid = studies.plan(store, group, cells)
         notes: list[str] = []
-        packs = grid.into_packs(laid.todo, pack_size, workers, notes, err.print)
+        todo = laid.todo
+        if backend is Backend.local and not dry_run:  # before packing, as for compare
+            todo = fit_grid_threads(todo, workers, err, load)
+        packs = grid.into_packs(todo, pack_size, workers, notes, err.print)
         head = (
             f"{env}: group {group} in {path}: {len(cells)} cells, {len(laid.kept)} kept, "
             f"{sum(j.resume_id is not None for j in laid.todo)} resumed, "
@@ -231,8 +236,6 @@ def run(
         err.print(head)
         for note in notes:
             err.print(note)
-        if backend is Backend.local:
-            packs = fit_grid_threads(packs, workers, err)
         if not laid.todo:
             continue
         found = grid_estimate(packs, store, workers, tuning)

@@ -176,11 +176,17 @@ class TrainConfig:
         if config.agents == 0:
             config = dataclasses.replace(config, agents=3 if config.algo == Algo.MULTI else 1)
         if config.compile == "auto":
-            compiles = config.steps >= COMPILE_FROM and (
+            compiles = config.asks_to_compile and (
                 config.device == "cpu" or (config.device == "auto" and not _cuda())
             )
             config = dataclasses.replace(config, compile="on" if compiles else "off")
         return config
+
+    @property
+    def asks_to_compile(self) -> bool:
+        """`compile on`, or `compile auto` with a budget long enough to earn the compile
+        back (which then compiles on a CPU: see `resolved`)."""
+        return self.compile == "on" or (self.compile == "auto" and self.steps >= COMPILE_FROM)
 
     @property
     def param_noise(self) -> bool:

@@ -21,6 +21,7 @@ takes `Work . Rates`; the packs of a grid go to the workers longest first.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -313,6 +314,7 @@ def rates_file() -> Path:
     )
 
 
+@functools.cache
 def machine() -> str:
     """This machine as the rates know it: its CPU model, vector units and cores, and the
     versions of torch and mddpg (either may change the speed)."""
@@ -391,10 +393,17 @@ def keep_rates(configs: list[TrainConfig], measured: Measured) -> None:
         pass
 
 
-def rates_of(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Measured:
-    """The rates of a pack like `configs`: kept ones, or measured now (and kept)."""
+def rates_of(
+    configs: list[TrainConfig],
+    seconds: float = MEASURE_SECONDS,
+    measuring: Callable[[], None] | None = None,
+) -> Measured:
+    """The rates of a pack like `configs`: kept ones, or measured now (and kept), after
+    calling `measuring`."""
     found = kept_rates(configs)
     if found is None:
+        if measuring is not None:
+            measuring()
         found = measure(configs, seconds)
         keep_rates(configs, found)
     return found
@@ -412,14 +421,19 @@ def packing_pays(
     (kept, so a machine measures each shape once; `say` hears when it measures)."""
     one = dataclasses.replace(config, algo="ddpg", agents=0).resolved()
     pack = [dataclasses.replace(one, seed=one.seed + k) for k in range(runs)]
-    if say is not None and (kept_rates([one]) is None or kept_rates(pack) is None):
-        say(
-            f"measuring whether {config.hidden}-wide {config.env} runs train faster packed "
-            "on this machine (once: the rates are kept)..."
-        )
+    said = False
+
+    def measuring() -> None:
+        nonlocal said
+        if say is not None and not said:
+            said = True
+            say(
+                f"measuring whether {config.hidden}-wide {config.env} runs train faster "
+                "packed on this machine (once: the rates are kept)..."
+            )
 
     def per_agent_step(configs: list[TrainConfig]) -> float:
-        r = rates_of(configs, seconds).rates
+        r = rates_of(configs, seconds, measuring).rates
         return r.step + r.update / len(configs) + r.agent_update
 
     return per_agent_step([one]) / per_agent_step(pack)
@@ -477,9 +491,7 @@ def estimate(
         agents = sum(c.agents for c in configs)
         known = [m for m in measured.setdefault(key, []) if m.covers(agents)]
         if not known:
-            if kept_rates(configs) is None:
-                fresh.add(configs[0].env)
-            known = [rates_of(configs, seconds)]
+            known = [rates_of(configs, seconds, lambda: fresh.add(configs[0].env))]
             measured[key] += known
         return known[0].rates
 

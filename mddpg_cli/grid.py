@@ -243,12 +243,9 @@ def worker_context() -> Any:
 def compiles_any(jobs: list[Job]) -> bool:
     """Whether any of the jobs asks to compile its update (`compile auto` on a CPU would;
     on a CUDA machine the compiler's imports are preloaded for nothing)."""
-    from mddpg_cli.config import COMPILE_FROM, build_config
+    from mddpg_cli.config import build_config
 
-    configs = [build_config(job.settings) for job in jobs]
-    return any(
-        c.compile == "on" or (c.compile == "auto" and c.steps >= COMPILE_FROM) for c in configs
-    )
+    return any(build_config(job.settings).asks_to_compile for job in jobs)
 
 
 def warm_workers(compiler: bool) -> None:

@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mddpg_cli.cli import app
+from mddpg_cli.commands import grid_run
 from mddpg_cli.settings import SETTINGS_DIR
 from mddpg_cli.store import Store
 from tests.conftest import TINY_CLI
@@ -133,7 +134,7 @@ def test_train_takes_no_more_threads_than_the_free_cores_and_says_so(
     """With the cores busy (a load average as high as the cores), `--threads` more than
     the free cores trains on the cores there are, says so, and stores what it used."""
     db = tmp_path / "runs.db"
-    cores = os.cpu_count() or 1
+    cores = grid_run.cores()
     monkeypatch.setattr(os, "getloadavg", lambda: (float(cores), 0.0, 0.0))
     args = ["train", "--db", str(db), *TINY_ARGS, "--steps", "300", "--threads", "2"]
     busy = runner.invoke(app, args)

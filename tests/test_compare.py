@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from mddpg_cli import cost, grid
 from mddpg_cli.cli import app
+from mddpg_cli.commands import grid_run
 from mddpg_cli.runner import resolve
 from mddpg_cli.stats import iqm, mean_ci, probability_of_improvement
 from tests.conftest import GRID_ARGS
@@ -182,7 +183,7 @@ def test_a_grid_takes_no_more_threads_than_the_free_cores_share_out(
     """Two packs at once asking for every core each get the cores shared out between
     them, and say so; the stored runs hold the threads they trained on."""
     monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
-    cores = os.cpu_count() or 1
+    cores = grid_run.cores()
     db = tmp_path / "runs.db"
     result = runner.invoke(
         app,

@@ -33,28 +33,32 @@ def machine_load() -> tuple[int, float]:
         load = os.getloadavg()[0]
     except (AttributeError, OSError):  # no load average on this platform
         load = 0.0
-    return os.cpu_count() or 1, load
+    return cores(), load
+
+
+def free_cores(cores: int, load: float) -> int:
+    """The cores that other work (`load`: the 1-minute load average) leaves free, at least 1."""
+    return max(1, cores - round(load))
 
 
 def threads_that_fit(threads: int, processes: int, cores: int, load: float) -> int:
     """Torch threads per process (`threads`, 0: every core) for `processes` processes
-    at once, no more than the cores other work leaves free share out (at least one).
-    Threads that outnumber the free cores collapse: one HalfCheetah run on 2 threads
-    trained at 125 env steps/s on a quiet machine and at 15 beside two other trainings."""
-    free = max(1, cores - round(load))
-    return min(threads or cores, max(1, free // processes))
+    at once, no more than the free cores share out (at least one). Threads that
+    outnumber the free cores collapse: one HalfCheetah run on 2 threads trained at 125
+    env steps/s on a quiet machine and at 15 beside two other trainings."""
+    return min(threads or cores, max(1, free_cores(cores, load) // processes))
 
 
 def fewer_threads(
-    threads: int, fit: int, processes: int, cores: int, load: float, option: str = "--threads"
+    asked: str, threads: int, fit: int, processes: int, cores: int, load: float
 ) -> str:
-    """The line that says a run or a grid trains on fewer threads than it asked for."""
+    """The line that says a run or a grid trains on fewer threads than it `asked` for
+    (the option as the user gave it, e.g. `--threads 2`)."""
     wanted = (threads or cores) * processes
     who = "each run" if processes == 1 else f"each of the {processes} packs at once"
-    asked = f"{option} {threads}" if option.startswith("--threads") else f"{option}={threads}"
     return (
         f"{asked} asks for {wanted} cores and "
-        f"{max(1, cores - round(load))} of {cores} are free now (load {load:.1f}): "
+        f"{free_cores(cores, load)} of {cores} are free now (load {load:.1f}): "
         f"{who} trains on {fit} thread(s), which the stored runs say; threads beyond "
         "the free cores wait on the other work"
     )
@@ -78,7 +82,8 @@ def fit_grid_threads(
             fitted.append(job)
             continue
         if asked not in said:
-            err.print(fewer_threads(asked, fit, at_once, cores, busy, "--set threads"))
+            line = fewer_threads(f"--set threads={asked}", asked, fit, at_once, cores, busy)
+            err.print(line)
             said.add(asked)
         fitted.append(dataclasses.replace(job, settings={**job.settings, "threads": fit}))
     return fitted
@@ -233,8 +238,6 @@ def _row(store: Store | None, job: Any) -> Any:
 def estimate_line(estimate: Estimate, workers: int, packs: int) -> str:
     """The grid's time in one line, with where its rates came from and whether other
     processes share the cores now."""
-    import os
-
     by_source: dict[str, list[str]] = {}
     for env, source in estimate.sources.items():
         by_source.setdefault(source, []).append(env)
@@ -246,10 +249,10 @@ def estimate_line(estimate: Estimate, workers: int, packs: int) -> str:
         f"estimate: {duration(estimate.seconds)} for {packs} pack(s), "
         f"{min(workers, packs)} at once ({'; '.join(said)})"
     )
-    busy = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    count, busy = machine_load()
     if busy >= 1.0:
         line += (
-            f"; the machine is busy now (load {busy:.1f} on {cores()} cores): while that "
+            f"; the machine is busy now (load {busy:.1f} on {count} cores): while that "
             "lasts the grid runs slower"
         )
     return line
@@ -295,8 +298,6 @@ def runs_per_pack(text: str) -> int | None:
 
 
 def cores() -> int:
-    import os
-
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 

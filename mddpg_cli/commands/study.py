@@ -192,22 +192,19 @@ def run(
     workers = jobs or study.jobs or cores()
     check_envs(chosen_envs, [])  # the cells are checked by `load`
     tuned = studies.read_tuned(study)
+    cells_of = {
+        env: studies.jobs_for(study, env, list(study.methods), study.seeds, tuned, extra=extra)
+        for env in chosen_envs
+    }
     if backend is Backend.local and not dry_run:
-        cells = [
-            job
-            for env in chosen_envs
-            for job in studies.jobs_for(
-                study, env, list(study.methods), study.seeds, tuned, extra=extra
-            )
-        ]
-        grid.warm_workers(grid.compiles_any(cells))
+        grid.warm_workers(grid.compiles_any([job for jobs in cells_of.values() for job in jobs]))
     err = Console(stderr=True)
     tuning = _tuning_store(study)
     load = machine_load()  # once: a later env's grid must not read the earlier one's load
     for env in chosen_envs:
         path = study.db_path(env, db)
         group = study.group_name(env)
-        cells = studies.jobs_for(study, env, list(study.methods), study.seeds, tuned, extra=extra)
+        cells = cells_of[env]
         exists = "://" in path or Path(path).exists()
         store = Store(path, create=False) if exists else None
         if store is not None:

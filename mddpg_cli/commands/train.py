@@ -250,7 +250,9 @@ def run_train(
         cores, load = machine_load()
         fit = threads_that_fit(config.threads, 1, cores, load)
         if fit < (config.threads or cores):
-            err.print(fewer_threads(config.threads, fit, 1, cores, load))
+            err.print(
+                fewer_threads(f"--threads {config.threads}", config.threads, fit, 1, cores, load)
+            )
             config = dataclasses.replace(config, threads=fit)
     columns = (
         TextColumn("[bold]{task.description}"),

@@ -179,7 +179,10 @@ def tune(
                 direction="maximize", load_if_exists=True,
             )  # fmt: skip
             taken = []  # the Optuna values of trials that are done or still running
+            current = {p.name for p in params}
             for frozen in opt.get_trials(deepcopy=False):
+                if frozen.params and set(frozen.params) != current:
+                    continue  # a trial of an earlier space: its runs are read by settings
                 if frozen.state == optuna.trial.TrialState.RUNNING:
                     trial = optuna.trial.Trial(opt, frozen._trial_id)
                     resumed.append((env, method, opt, trial, len(frozen.intermediate_values)))

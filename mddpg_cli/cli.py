@@ -183,6 +183,7 @@ def _register() -> None:
     schema = typer.Typer(help=db.HELP, no_args_is_help=True)
     schema.command("current", cls=Command)(guarded(db.current))
     schema.command("upgrade", help=db.UPGRADE_HELP, cls=Command)(guarded(db.upgrade))
+    schema.command("backfill", help=db.BACKFILL_HELP, cls=Command)(guarded(db.backfill))
     app.add_typer(schema, name="db")
     studies = typer.Typer(help=study.HELP, no_args_is_help=True)
     studies.command("tune", cls=Command)(guarded(study.tune))

@@ -315,6 +315,33 @@ def rates_file() -> Path:
 
 
 @functools.cache
+def _cpuinfo() -> dict[str, str]:
+    """The fields of /proc/cpuinfo (the last CPU's; empty where there is none)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        text = ""
+    pairs = (line.split(":", 1) for line in text.splitlines() if ":" in line)
+    return {key.strip(): value.strip() for key, value in pairs}
+
+
+def cpu() -> str:
+    """This CPU's model and widest vector units in words, e.g. "AMD EPYC (AVX2)"."""
+    fields = _cpuinfo()
+    flags = set(fields.get("flags", "").split())
+    units = [name for flag, name in VECTOR_UNITS if flag in flags]
+    model = fields.get("model name", "unknown CPU")
+    return f"{model} ({', '.join(units) or 'no AVX'})"
+
+
+VECTOR_UNITS = (
+    ("avx2", "AVX2"),
+    ("avx512f", "AVX-512"),
+    ("avx512_bf16", "bf16"),
+    ("amx_tile", "AMX"),
+)
+
+
 def machine() -> str:
     """This machine as the rates know it: its CPU model, vector units and cores, and the
     versions of torch and mddpg (either may change the speed)."""
@@ -322,12 +349,7 @@ def machine() -> str:
 
     from mddpg_cli import __version__
 
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        text = ""
-    pairs = (line.split(":", 1) for line in text.splitlines() if ":" in line)
-    fields = {key.strip(): value.strip() for key, value in pairs}
+    fields = _cpuinfo()
     units = hashlib.sha256(fields.get("flags", "").encode()).hexdigest()[:12]
     model = fields.get("model name", "unknown CPU")
     return f"{model} [{units}] x{os.cpu_count()}, torch {torch.__version__}, mddpg {__version__}"

@@ -6,14 +6,18 @@ store's engine); any SQLAlchemy URL works. The schema is versioned by Alembic
 (`mddpg_cli/migrations`): a new database is made by running every migration, an older one
 is refused until `mddpg db upgrade` has migrated it (after a backup copy of an SQLite file).
 Opening never creates a file unless asked (`create=True`: train, compare), and never writes
-to a file that is not an SQLite database: it is checked before SQLite touches it.
+to a file that is not an SQLite database: it is checked before SQLite touches it. Every
+engine is closed when the process exits, so SQLite removes a WAL file's `-wal` and `-shm`
+companions behind a command that only read it.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import sqlite3
 import time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,7 +31,7 @@ from mddpg_cli import migrations
 from mddpg_cli.errors import MddpgError
 
 # The newest migration in mddpg_cli/migrations/versions (a test keeps the two equal).
-SCHEMA_REVISION = "2"
+SCHEMA_REVISION = "3"
 SQLITE_HEADER = b"SQLite format 3\x00"
 
 
@@ -74,7 +78,19 @@ def open_database(target: str, *, create: bool) -> tuple[str, Engine]:
     engine = _engine(url, target)
     if engine.dialect.name == "sqlite":
         event.listen(engine, "connect", _on_sqlite_connect)
+    _OPEN.add(engine)
     return url, engine
+
+
+# Engines still open, closed at exit (a pooled SQLite connection left open at exit leaves
+# the database's -wal and -shm files behind).
+_OPEN: weakref.WeakSet[Engine] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:
+    for engine in list(_OPEN):
+        engine.dispose()
 
 
 def _engine(url: str, target: str, **options: Any) -> Engine:

@@ -10,8 +10,10 @@ that versioned id, the one stored with a run.
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
+from collections.abc import Callable
 
 # Headless MuJoCo rendering: without a display, use EGL (Mesa's software renderer from
 # the Debian packages libegl1 libegl-mesa0 libgl1-mesa-dri). Must precede `import mujoco`.
@@ -130,3 +132,13 @@ def resolve_env_id(env_id: str) -> str:
     env, info = make_env(env_id)
     env.close()
     return info.env_id
+
+
+def upside_down_probe(env: gym.Env) -> Callable[[Any], bool] | None:
+    """For a HalfCheetah body (Gymnasium's HalfCheetahEnv or a subclass, such as
+    mddpg/SparseHalfCheetah-v5): a test of the unwrapped env's state, true while the torso
+    is pitched past 90 degrees (qpos[2], the torso's angle, has a negative cosine), the
+    cheetah on its back. None for any other env."""
+    if not any(c.__name__ == "HalfCheetahEnv" for c in type(env.unwrapped).__mro__):
+        return None
+    return lambda unwrapped: math.cos(float(unwrapped.data.qpos[2])) < 0

@@ -1,5 +1,6 @@
 """The run database's tables as SQLAlchemy 2.0 ORM models: runs, their episodes (and
-each agent's), evaluations and stored policies; Alembic migrations keep databases in step."""
+each agent's), evaluations (and each of their episodes) and stored policies; Alembic
+migrations keep databases in step."""
 
 from __future__ import annotations
 
@@ -111,6 +112,27 @@ class Evaluation(Base):
     episodes: Mapped[int] = mapped_column(Integer)
 
 
+class EvalEpisode(Base):
+    """One episode of an evaluation: what a claim about the policy's episodes needs
+    (revision 3). `upside_down` is recorded for HalfCheetah bodies only. A row written
+    after training, by re-simulating the run's stored final policy, names the CPU that
+    simulated it in `backfill_cpu` (NULL: recorded as the run evaluated)."""
+
+    __tablename__ = "eval_episodes"
+    __table_args__ = (
+        ForeignKeyConstraint(
+            ["run_id", "evaluation"], ["evaluations.run_id", "evaluations.idx"], ondelete="CASCADE"
+        ),
+    )
+    run_id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    evaluation: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode_return: Mapped[float] = mapped_column(Float)
+    length: Mapped[int] = mapped_column(Integer)
+    upside_down: Mapped[float | None] = mapped_column(Float)  # share of the episode's steps
+    backfill_cpu: Mapped[str | None] = mapped_column(String(200), default=None)
+
+
 class Policy(Base):
     """An unperturbed actor, stored as raw float32 with its layout (no pickle)."""
 
@@ -132,4 +154,5 @@ TABLES: dict[str, type[Base]] = {
     "episodes": Episode,
     "agents": AgentEpisode,
     "evals": Evaluation,
+    "eval_episodes": EvalEpisode,
 }

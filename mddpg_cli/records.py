@@ -31,12 +31,23 @@ class EpisodeRecord:
 
 
 @dataclass(frozen=True)
+class EvalEpisodes:
+    """The episodes of one evaluation, side by side."""
+
+    returns: list[float]
+    lengths: list[int]
+    upside_down: list[float] | None = None  # share of each episode's steps (HalfCheetah bodies)
+
+
+@dataclass(frozen=True)
 class EvalRecord:
     index: int
     env_steps: int
     agent_steps: int
     wall_s: float
     returns: list[float]
+    lengths: list[int] | None = None  # per episode; None: not recorded
+    upside_down: list[float] | None = None
 
     @property
     def mean(self) -> float:

@@ -41,6 +41,11 @@ def _seeds(seed: int, count: int) -> list[int]:
     return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(count)]
 
 
+def eval_seed_of(seed: int) -> int:
+    """The first reset seed of a run's evaluations (the k-th episode resets with it + k)."""
+    return _seeds(seed, 6)[4]
+
+
 class Run:
     """One run of a pack. Its agents are the population's members `members`; its buffer
     is ring `ring`."""
@@ -285,8 +290,11 @@ class Run:
     def evaluate(self, actor: Tensor | None = None) -> EvalRecord:
         """Deterministic episodes of the distributor (or `actor`) on the pack's eval envs."""
         params = self.distributor() if actor is None else actor
-        returns = self.pack.evaluate(params, self.eval_seed, self.config.eval_episodes)
-        record = EvalRecord(self.evals, self.env_steps, self.agent_steps, self.wall(), returns)
+        episodes = self.pack.evaluate(params, self.eval_seed, self.config.eval_episodes)
+        record = EvalRecord(
+            self.evals, self.env_steps, self.agent_steps, self.wall(), episodes.returns,
+            episodes.lengths, episodes.upside_down,
+        )  # fmt: skip
         self.evals += 1
         self.eval_history.append(record.mean)
         if self.sink is not None:

@@ -1,4 +1,5 @@
-"""The run store: reads and writes of runs, episodes, evaluations and policies, and
+"""The run store: reads and writes of runs, episodes, evaluations (and their episodes)
+and policies, and
 `RunSink`, the metrics sink a training run writes through; also which runs' processes died.
 
 Writes are batched: one short transaction per flush of queued episodes (their rows and
@@ -27,8 +28,16 @@ from sqlalchemy.orm import Session, sessionmaker
 from mddpg_cli import checkpoints
 from mddpg_cli.database import open_database
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.models import TABLES, AgentEpisode, Episode, Evaluation, Policy, RunRow
-from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
+from mddpg_cli.models import (
+    TABLES,
+    AgentEpisode,
+    Episode,
+    EvalEpisode,
+    Evaluation,
+    Policy,
+    RunRow,
+)
+from mddpg_cli.records import EpisodeRecord, EvalEpisodes, EvalRecord, PolicySnapshot
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -263,6 +272,11 @@ class Store:
                 delete(Episode).where(Episode.run_id == run_id, Episode.index >= episodes)
             )
             session.execute(
+                delete(EvalEpisode).where(
+                    EvalEpisode.run_id == run_id, EvalEpisode.evaluation >= evals
+                )
+            )
+            session.execute(
                 delete(Evaluation).where(Evaluation.run_id == run_id, Evaluation.index >= evals)
             )
             session.execute(delete(Policy).where(Policy.run_id == run_id))
@@ -324,6 +338,36 @@ class Store:
                 )
             )
 
+    def eval_episodes(self, run_id: int) -> list[EvalEpisode]:
+        """The run's evaluation episodes, by evaluation and episode (none before revision 3
+        unless backfilled)."""
+        with self.session() as session:
+            return list(
+                session.scalars(
+                    select(EvalEpisode)
+                    .where(EvalEpisode.run_id == run_id)
+                    .order_by(EvalEpisode.evaluation, EvalEpisode.episode)
+                )
+            )
+
+    def runs_with_eval_episodes(self) -> set[int]:
+        with self.session() as session:
+            return set(session.scalars(select(EvalEpisode.run_id).distinct()))
+
+    def has_policy(self, run_id: int, kind: str) -> bool:
+        with self.session() as session:
+            return (
+                session.scalar(select(Policy.run_id).filter_by(run_id=run_id, kind=kind))
+                is not None
+            )
+
+    def add_eval_episodes(
+        self, run_id: int, evaluation: int, episodes: EvalEpisodes, backfill_cpu: str
+    ) -> None:
+        """Episodes re-simulated after training for the run's evaluation `evaluation`."""
+        with self.sessions.begin() as session:
+            session.add_all(_episode_rows(run_id, evaluation, episodes, backfill_cpu))
+
     def policy(self, run_id: int, kind: str = "final") -> Policy:
         with self.session() as session:
             row = session.get(Policy, (run_id, kind))
@@ -334,6 +378,28 @@ class Store:
                 f"finished an evaluation (try --checkpoint {other} or another run)."
             )
         return row
+
+
+def _episode_rows(
+    run_id: int, evaluation: int, episodes: EvalEpisodes, backfill_cpu: str | None
+) -> list[EvalEpisode]:
+    shares: list[float | None] = [None] * len(episodes.returns)
+    if episodes.upside_down is not None:
+        shares = list(episodes.upside_down)
+    return [
+        EvalEpisode(
+            run_id=run_id,
+            evaluation=evaluation,
+            episode=k,
+            episode_return=float(ret),
+            length=int(length),
+            upside_down=share,
+            backfill_cpu=backfill_cpu,
+        )
+        for k, (ret, length, share) in enumerate(
+            zip(episodes.returns, episodes.lengths, shares, strict=True)
+        )
+    ]
 
 
 def read_frame(store: Store, table: str, run_ids: list[int]) -> pd.DataFrame:
@@ -390,6 +456,10 @@ class RunSink:
                     episodes=len(r),
                 )
             )
+            if record.lengths is not None:
+                episodes = EvalEpisodes(record.returns, record.lengths, record.upside_down)
+                session.flush()  # the evaluation row first: its episodes refer to it
+                session.add_all(_episode_rows(self.run_id, record.index, episodes, None))
             run = session.get_one(RunRow, self.run_id)
             run.final_return = float(r.mean())
             if run.best_return is None or r.mean() > run.best_return:

@@ -180,7 +180,7 @@ def method_of_runs(study: Study, env: str, tuned: Tuned, runs: list[Any]) -> dic
 
     found: dict[int, str] = {}
     for method in study.methods:
-        for seed in study.seeds:
+        for seed in study.seeds_of(env):
             (job,) = jobs_for(study, env, [method], (seed,), tuned)
             wanted = resolve(job.settings).to_dict()
             for run in runs:

@@ -111,6 +111,7 @@ class ReportPlan:
 class EnvPlan:
     steps: int
     settings: dict[str, Any]
+    seeds: tuple[int, ...] | None = None  # the env's own study seeds, over the file's
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,10 @@ class Study:
     report: ReportPlan
     jobs: int = 0  # packs at once (0: one per core)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def seeds_of(self, env: str) -> tuple[int, ...]:
+        """The study seeds of `env`: its own (`seeds` in its table) or the file's."""
+        return self.envs[env].seeds or self.seeds
 
     def db_path(self, env: str, override: str | None = None) -> str:
         """The run database of `env`'s group: `override` (--db) or the file's template."""
@@ -254,8 +259,9 @@ def read(path: Path) -> Study:
         steps = table["steps"]
         if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
             raise file_error(path, f"{key}.steps", "must be a whole number of env steps >= 1.")
-        rest = {k: v for k, v in table.items() if k != "steps"}
-        envs[env_id] = EnvPlan(steps, _settings(path, key, rest))
+        own = _seeds(path, f"{key}.seeds", table["seeds"]) if "seeds" in table else None
+        rest = {k: v for k, v in table.items() if k not in ("steps", "seeds")}
+        envs[env_id] = EnvPlan(steps, _settings(path, key, rest), own)
     methods = _methods(path, data["methods"])
     challenger, baselines, clocks = _compare(path, data.get("compare", {}), methods)
     db = data.get("db", "{study}.db")
@@ -274,7 +280,8 @@ def read(path: Path) -> Study:
     jobs = data.get("jobs", 0)
     if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 0:
         raise file_error(path, "jobs", "must be a whole number of packs at once (0: one per core).")
-    tune = _tuning(path, data["tune"], seeds, envs, methods) if "tune" in data else None
+    every_seed = tuple(sorted(set(seeds).union(*(e.seeds or () for e in envs.values()))))
+    tune = _tuning(path, data["tune"], every_seed, envs, methods) if "tune" in data else None
     report = _report(path, data.get("report", {}), envs)
     return Study(
         path, name, seeds, settings, envs, methods, challenger, baselines, clocks, db, group,

@@ -308,6 +308,11 @@ def _seeds_text(seeds: tuple[int, ...]) -> str:
     return ", ".join(map(str, seeds))
 
 
+def _own_seeds_text(study: Study) -> str:
+    own = [f"{env}: {_seeds_text(p.seeds)}" for env, p in study.envs.items() if p.seeds]
+    return f" ({'; '.join(own)})" if own else ""
+
+
 def markdown(
     study: Study, reports: dict[str, dict[str, Report]], extra: list[str]
 ) -> tuple[str, list[dict[str, Any]]]:
@@ -316,7 +321,8 @@ def markdown(
         f"# Study {study.name}: the report",
         "",
         f"Written by `mddpg study report {study.path.name}` from the study's databases. "
-        f"Deterministic evaluation returns over seeds {_seeds_text(study.seeds)}; a verdict "
+        f"Deterministic evaluation returns over seeds {_seeds_text(study.seeds)}"
+        f"{_own_seeds_text(study)}; a verdict "
         f'is "{c} better" or "{c} worse" only where the 95% interval of P({c} > method) '
         "excludes 0.5. Intervals are percentile bootstraps, counted exactly over every "
         f"distinct resample up to {stats.EXACT_VALUES} seeds (else {stats.RESAMPLES:,} "
@@ -326,16 +332,16 @@ def markdown(
         "over the last quarter of its evaluations (less noisy than the final one).",
     ]
     missing = [
-        f"{env} {row.algo} {row.seeds} of {len(study.seeds)}"
+        f"{env} {row.algo} {row.seeds} of {len(study.seeds_of(env))}"
         for env, by_view in reports.items()
         for row in next(iter(by_view.values())).rows
-        if row.seeds < len(study.seeds)
+        if row.seeds < len(study.seeds_of(env))
     ]
     if missing:
         md += [
             "",
-            "In progress: these methods have fewer finished seeds than the study's "
-            f"{len(study.seeds)} so far: {'; '.join(missing)}.",
+            "In progress: these methods have fewer finished seeds than their env's study "
+            f"seeds so far: {'; '.join(missing)}.",
         ]
     aggregates = {
         view: aggregate([row for by_view in reports.values() for row in by_view[view].rows], c)

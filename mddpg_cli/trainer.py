@@ -51,11 +51,11 @@ from torch import Tensor
 
 from mddpg_cli.buffer import ReplayBuffers
 from mddpg_cli.config import TrainConfig
-from mddpg_cli.envs import make_env
+from mddpg_cli.envs import make_env, upside_down_probe
 from mddpg_cli.errors import DivergedError, MddpgError
 from mddpg_cli.memory import keep_freed_memory
 from mddpg_cli.population import PRECISIONS, Hyper, Population
-from mddpg_cli.records import MetricsSink, Progress, TrainResult
+from mddpg_cli.records import EvalEpisodes, MetricsSink, Progress, TrainResult
 from mddpg_cli.run import Run
 
 # A compiled pack gathers a size of live agents (compiling its graph: 1-4 s on a warm
@@ -415,14 +415,18 @@ class Pack:
             run.end("diverged", str(exc))
             return None
 
-    def evaluate(self, actor: Tensor, seed: int, episodes: int) -> list[float]:
-        """Deterministic returns of the one-member `actor` on `episodes` eval envs, the
-        k-th reset with `seed + k`; the episodes run side by side, one batched act per step."""
+    def evaluate(self, actor: Tensor, seed: int, episodes: int) -> EvalEpisodes:
+        """Deterministic episodes of the one-member `actor` on `episodes` eval envs, the
+        k-th reset with `seed + k`; the episodes run side by side, one batched act per step.
+        On a HalfCheetah body each episode's share of steps upside down is counted too."""
         envs = self.eval_envs[:episodes]
         obs = np.stack([env.reset(seed=seed + k)[0] for k, env in enumerate(envs)])
         obs = obs.astype(np.float32)
         info = self.runs[0].info
         returns = np.zeros(episodes)
+        lengths = np.zeros(episodes, dtype=np.int64)
+        probe = upside_down_probe(envs[0])
+        flipped = np.zeros(episodes, dtype=np.int64)
         going = np.ones(episodes, dtype=bool)
         while going.any():
             idx = np.flatnonzero(going)
@@ -433,5 +437,9 @@ class Pack:
                 o, r, term, trunc, _ = envs[k].step(info.to_env(actions[j]))
                 obs[k] = o
                 returns[k] += float(r)
+                lengths[k] += 1
+                if probe is not None:
+                    flipped[k] += probe(envs[k].unwrapped)
                 going[k] = not (term or trunc)
-        return returns.tolist()
+        shares = (flipped / lengths).tolist() if probe is not None else None
+        return EvalEpisodes(returns.tolist(), lengths.tolist(), shares)

@@ -137,14 +137,15 @@ def test_upgrade_keeps_every_run_episode_evaluation_and_policy(release_1_db: Pat
     assert _store_rows(Store(str(release_1_db), create=False), columns) == before
 
 
-def test_upgrade_adds_the_revision_2_columns_empty(release_1_db: Path) -> None:
+def test_upgrade_adds_the_later_columns_and_tables_empty(release_1_db: Path) -> None:
     assert runner.invoke(app, ["db", "upgrade", "--db", str(release_1_db)]).exit_code == 0
     store = Store(str(release_1_db), create=False)
-    assert {run.pack for run in store.runs()} == {None}
+    assert {run.pack for run in store.runs()} == {None}  # revision 2
     assert {e.complete for e in store.episodes(19)} == {None}
+    assert store.runs_with_eval_episodes() == set()  # revision 3
     with sqlite3.connect(release_1_db) as con:
-        assert con.execute("select version_num from alembic_version").fetchall() == [("2",)]
-        assert con.execute("select value from meta").fetchall() == [("2",)]
+        assert con.execute("select version_num from alembic_version").fetchall() == [("3",)]
+        assert con.execute("select value from meta").fetchall() == [("3",)]
 
 
 def test_an_upgraded_database_has_the_schema_of_a_new_one(release_1_db: Path) -> None:
@@ -172,7 +173,7 @@ def test_upgrading_twice_changes_nothing_the_second_time(release_1_db: Path) -> 
     files = _files(release_1_db.parent)
     again = runner.invoke(app, ["db", "upgrade", "--db", str(release_1_db)])
     assert again.exit_code == 0, again.output
-    assert "already at revision 2" in again.stdout
+    assert f"already at revision {SCHEMA_REVISION}" in again.stdout
     assert _files(release_1_db.parent).keys() == files.keys()  # no second backup
 
 

@@ -271,12 +271,14 @@ def test_trained_on_from_an_episode_end_it_is_as_if_trained_in_one_go(tmp_path: 
     queries = [
         "select idx, env_steps, episode_return, sigma from episodes order by idx",
         "select idx, env_steps, mean_return from evaluations order by idx",  # none extra
+        "select evaluation, episode, episode_return, length from eval_episodes order by 1, 2",
         "select kind, env_steps, eval_return, params from policies order by kind",
     ]
     with sqlite3.connect(split) as a, sqlite3.connect(whole) as b:
         for query in queries:
             assert a.execute(query).fetchall() == b.execute(query).fetchall(), query
         assert [e for (_, e, _) in a.execute(queries[1])] == [400, 800, 1200, 1600]
+        assert len(a.execute(queries[2]).fetchall()) == 4  # one episode per evaluation
 
 
 def test_training_on_a_run_whose_budget_cut_an_episode_is_refused(tmp_path: Path) -> None:

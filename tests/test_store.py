@@ -191,3 +191,23 @@ def test_filters_select_runs(db_url: str) -> None:
     assert [r.algo for r in store.runs()] == ["ddpg", "multi", "multi"]
     assert len(store.runs(RunFilter(algo="multi"))) == 2
     assert [r.id for r in store.runs(RunFilter(limit=2))] == [2, 3]
+
+
+def test_an_evaluation_keeps_each_episode_and_a_resume_rewrites_them(db_url: str) -> None:
+    store, run_id = _store(db_url)
+    sink = store.sink(run_id)
+    sink.evaluation(EvalRecord(0, 300, 100, 1.0, [-500.0, -300.0], [200, 150]))
+    sink.evaluation(EvalRecord(1, 600, 200, 2.0, [-900.0, -700.0], [200, 200]))
+    rows = [
+        (e.evaluation, e.episode, e.episode_return, e.length) for e in store.eval_episodes(run_id)
+    ]
+    assert rows == [
+        (0, 0, -500.0, 200),
+        (0, 1, -300.0, 150),
+        (1, 0, -900.0, 200),
+        (1, 1, -700.0, 200),
+    ]
+    assert {(e.upside_down, e.backfill_cpu) for e in store.eval_episodes(run_id)} == {(None, None)}
+    counters = {"episodes": 0, "evals": 1, "eval_history": [-400.0], "env_steps": 300}
+    store.rewind(run_id, {**counters, "agent_steps": 100}, None)
+    assert [e.evaluation for e in store.eval_episodes(run_id)] == [0, 0]

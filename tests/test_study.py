@@ -168,6 +168,13 @@ def test_settings_come_from_defaults_env_file_study_file_then_cli_in_that_order(
 
 TUNE_SPACE = "[tune.space.ddpg]\nou_dt = [0.01, 1.0]"
 PENDULUM_BUDGET = 'steps = 600\neval_every = 200\n\n[env."Inv'
+
+
+def _own_seeds(seeds: str) -> str:
+    """Pendulum's table with seeds of its own."""
+    return PENDULUM_BUDGET.replace("\n\n", f"\nseeds = {seeds}\n\n")
+
+
 BAD_STUDIES = [
     (('name = "small"', 'nmae = "small"'), "study.toml: nmae: unknown key; did you mean name?"),
     (('algo = "ddpg" }', 'algo = "sac" }'), "methods.ddpg.algo: unknown algo 'sac'"),
@@ -179,6 +186,8 @@ BAD_STUDIES = [
     (("[settings]", "[settings]\nlr = 1e-3"), "settings.lr: unknown setting; did you mean"),
     (("seeds = [100, 101, 102]", "seeds = [2, 100]"), "tune.seeds: seed 2 is also a study seed"),
     ((TUNE_SPACE, "[tune.space.ddpg]"), "tune.space.ddpg: is an empty search space"),
+    ((PENDULUM_BUDGET, _own_seeds("[0, 100]")), "tune.seeds: seed 100 is also a study seed"),
+    ((PENDULUM_BUDGET, _own_seeds("0")), 'env."Pendulum-v1".seeds: must be a count'),
     ((PENDULUM_BUDGET, PENDULUM_BUDGET.replace("600", "80")), "is not above learning_starts (100)"),
     (('budget = "1/2"', 'budget = "1/10"'), "tune.budget: 60 tuning steps on Pendulum-v1"),
     ((TUNE_SPACE, TUNE_SPACE.replace("[0.01, 1.0]", "{low = 0.01, high = 1.0}")), "needs sampler"),
@@ -208,6 +217,15 @@ def test_run_dry_run_plans_every_cell_and_creates_nothing(tmp_path: Path) -> Non
     assert "Pendulum-v1: group small-pendulum" in out and "6 cells, 0 kept, 0 resumed, 6 new" in out
     assert "multi-n2 seed 2" in out and "600 env steps each" in out
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study-tuned.toml", "study.toml"]
+
+
+def test_an_env_of_its_own_seeds_gets_them_and_the_other_envs_the_files(tmp_path: Path) -> None:
+    path = _write(tmp_path, SMALL.replace(PENDULUM_BUDGET, _own_seeds("5")))
+    (tmp_path / "study-tuned.toml").write_text("")
+    out = _invoke("study", "run", str(path), "--dry-run").stdout
+    assert "small-pendulum" in out and "10 cells, 0 kept, 0 resumed, 10 new" in out
+    assert "multi-n2 seed 4" in out
+    assert "small-inverted_pendulum" in out and "6 cells, 0 kept, 0 resumed, 6 new" in out
 
 
 def test_run_refuses_a_study_whose_tuning_has_not_run(tmp_path: Path) -> None:

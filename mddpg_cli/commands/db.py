@@ -45,3 +45,25 @@ def upgrade(db: DbOption = DEFAULT_DB) -> None:
     if done.backup is not None:
         typer.echo(f"backup of revision {done.before}: {done.backup}", err=True)
     typer.echo(f"upgraded {db} from revision {done.before} to {done.after}")
+
+
+BACKFILL_HELP = (
+    "Give runs trained before the database kept evaluation episodes (revision 3) their "
+    "final evaluation's episodes: each finished run's stored final policy is played on "
+    "its evaluation episodes (the same reset seeds), and the rows are marked with this "
+    "CPU, since a re-simulated episode can differ from the one the run evaluated on "
+    "another CPU. Runs that have episodes already are left as they are."
+)
+
+
+def backfill(db: DbOption = DEFAULT_DB) -> None:
+    """Re-simulate the final evaluation of runs without evaluation episodes (BACKFILL_HELP)."""
+    from mddpg_cli.backfill import backfill as fill
+    from mddpg_cli.cost import cpu
+    from mddpg_cli.store import Store
+
+    done = fill(Store(db, create=False), cpu(), lambda line: typer.echo(line, err=True))
+    typer.echo(
+        f"backfilled {done.runs} run(s) of {db}: {done.episodes} evaluation episode(s) "
+        f"simulated on {done.cpu}"
+    )

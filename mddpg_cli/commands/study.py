@@ -193,7 +193,9 @@ def run(
     check_envs(chosen_envs, [])  # the cells are checked by `load`
     tuned = studies.read_tuned(study)
     cells_of = {
-        env: studies.jobs_for(study, env, list(study.methods), study.seeds, tuned, extra=extra)
+        env: studies.jobs_for(
+            study, env, list(study.methods), study.seeds_of(env), tuned, extra=extra
+        )
         for env in chosen_envs
     }
     if backend is Backend.local and not dry_run:

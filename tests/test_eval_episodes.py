@@ -1,0 +1,87 @@
+"""Evaluation episodes: every evaluation keeps each episode's return and length (and, on
+a HalfCheetah body, its share of steps upside down) as the run evaluates; runs trained
+before that get their final evaluation's episodes from `mddpg db backfill`, marked with
+the CPU that re-simulated them."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from mddpg_cli import runner as training
+from mddpg_cli.cli import app
+from mddpg_cli.cost import cpu
+from mddpg_cli.store import Store
+from tests.conftest import tiny_config
+
+cli = CliRunner()
+
+
+def _trained(db: Path, env: str, **settings: object) -> int:
+    config = tiny_config(algo="ddpg", env=env, **settings)
+    run_id, _ = training.execute(config, str(db))
+    return run_id
+
+
+def test_each_evaluation_episode_is_kept_with_the_evaluation_it_belongs_to(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    run_id = _trained(db, "Pendulum-v1", steps=400, eval_every=200, eval_episodes=3)
+    store = Store(str(db))
+    episodes = store.eval_episodes(run_id)
+    for evaluation in store.evaluations(run_id):
+        mine = [e for e in episodes if e.evaluation == evaluation.index]
+        assert [e.episode for e in mine] == [0, 1, 2]
+        assert np.mean([e.episode_return for e in mine]) == pytest.approx(evaluation.mean_return)
+        assert {e.length for e in mine} == {200}  # Pendulum's own time limit
+    assert {(e.upside_down, e.backfill_cpu) for e in episodes} == {(None, None)}
+
+
+def test_a_halfcheetah_evaluation_records_the_share_of_steps_on_its_back(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    run_id = _trained(db, "HalfCheetah-v5", steps=300, eval_episodes=2)
+    (first, second) = Store(str(db)).eval_episodes(run_id)
+    for episode in (first, second):
+        assert episode.length == 1000
+        assert episode.upside_down is not None and 0.0 <= episode.upside_down <= 1.0
+        assert (episode.upside_down * 1000) == pytest.approx(round(episode.upside_down * 1000))
+
+
+def _forget_episodes(db: Path) -> None:
+    """The database as a run trained before revision 3 left it: no evaluation episodes."""
+    with sqlite3.connect(db) as con:
+        con.execute("delete from eval_episodes")
+
+
+def test_backfill_replays_each_final_policy_on_its_evaluation_seeds_once(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    run_id = _trained(db, "Pendulum-v1", steps=400, eval_every=200, eval_episodes=2)
+    recorded = [e.episode_return for e in Store(str(db)).eval_episodes(run_id)[-2:]]
+    _forget_episodes(db)
+    result = cli.invoke(app, ["db", "backfill", "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    assert (
+        f"backfilled 1 run(s) of {db}: 2 evaluation episode(s) simulated on {cpu()}"
+        in result.stdout
+    )
+    (first, second) = Store(str(db)).eval_episodes(run_id)
+    last = Store(str(db)).evaluations(run_id)[-1].index
+    assert (first.evaluation, second.evaluation) == (last, last)
+    assert {first.backfill_cpu, second.backfill_cpu} == {cpu()}
+    # One episode at a time instead of side by side: the same seeds, the same policy.
+    assert [first.episode_return, second.episode_return] == pytest.approx(recorded, rel=1e-3)
+    again = cli.invoke(app, ["db", "backfill", "--db", str(db)])
+    assert "backfilled 0 run(s)" in again.stdout
+    assert len(Store(str(db)).eval_episodes(run_id)) == 2
+
+
+def test_backfill_records_a_halfcheetah_policys_share_on_its_back(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    run_id = _trained(db, "HalfCheetah-v5", steps=300, eval_episodes=1)
+    _forget_episodes(db)
+    assert cli.invoke(app, ["db", "backfill", "--db", str(db)]).exit_code == 0
+    (episode,) = Store(str(db)).eval_episodes(run_id)
+    assert episode.length == 1000 and episode.upside_down is not None

@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed-stamp
 # inductor builds the compiled update with.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql g++
 
-.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 check-bf16-parts sample paper paper-report paper-adapt tune bench study-rates bench-update bench-grid bench-scale bench-install clean
+.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 check-bf16-parts check-reports sample paper paper-report paper-adapt tune bench study-rates bench-update bench-grid bench-scale bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -66,6 +66,11 @@ check-bf16: install
 # bf16 in the actor alone and in the critic alone, multi on HalfCheetah-v5 (about 1.5 h).
 check-bf16-parts: install
 	$(BIN)/python experiments/check_bf16_parts.py
+
+# Every shipped study report regenerated into a temporary folder and compared with the
+# shipped one (a stale report fails), and the tree checked unchanged by the reads.
+check-reports: install
+	$(BIN)/python experiments/check_reports.py
 
 sample: install
 	$(BIN)/python experiments/make_sample.py

@@ -13,9 +13,14 @@ class Clock:
     words: str  # in text: "at 60,000 env steps"
 
 
+# The agent-step clock is each agent's own experience, env steps / agents (a column the
+# readers add); the loop-step clock is the stored loop counter, which a multi-agent run
+# advances once per step of its slowest agent (equal to the agent clock while every
+# agent steps in lockstep, ahead of it on envs whose episodes end early).
 CLOCKS = {
     "env_steps": Clock("env_steps", "environment steps (all agents)", "env steps"),
-    "agent_steps": Clock("agent_steps", "steps per agent", "agent steps"),
+    "agent_steps": Clock("steps_per_agent", "steps per agent (env steps / agents)", "agent steps"),
+    "loop_steps": Clock("agent_steps", "loop steps (the pack loop's counter)", "loop steps"),
     "wall": Clock("wall_s", "wall time (s)", "s of wall time"),
 }
 Y_AXES = {  # name -> (table, column, label)

@@ -189,6 +189,7 @@ def _register() -> None:
     studies.command("tune", cls=Command)(guarded(study.tune))
     studies.command("run", cls=Command)(guarded(study.run))
     studies.command("report", cls=Command)(guarded(study.report))
+    studies.command("plan", help=study.PLAN_HELP, cls=Command)(guarded(study.plan))
     app.add_typer(studies, name="study")
 
 

@@ -127,7 +127,7 @@ def evaluated(store: Store, run_ids: list[int], env: str | None = None) -> Evalu
     runs = read_frame(store, "runs", run_ids)
     if env is not None:
         runs = runs[runs["env_id"] == env]
-    evals = read_frame(store, "evals", run_ids).sort_values(["run_id", "idx"])
+    evals = read_frame(store, "evals", run_ids, clocks=True).sort_values(["run_id", "idx"])
     # numpy's default sort, as each table sorted before: runs of one seed (of different
     # methods) keep the order it gives them, which sets the order of a table's methods
     finished = runs[runs["status"] == "finished"].sort_values("seed")
@@ -178,7 +178,7 @@ def series(store: Store, run_ids: list[int], y: str, x: str) -> pd.DataFrame:
     runs = read_frame(store, "runs", run_ids)[
         ["run_id", "env_id", "algo", "seed", "agents", "config"]
     ]
-    points = read_frame(store, table, run_ids)
+    points = read_frame(store, table, run_ids, clocks=True)
     if y == "train":
         points = _complete(points)
     frame = points[["run_id", x_column, column]].rename(columns={x_column: "x", column: "y"})
@@ -361,7 +361,7 @@ def agent_curves(
     if agents["agent"].nunique() < 2:
         return ()
     column = CLOCKS[x].column
-    episodes = _complete(read_frame(store, "episodes", [run_id]))
+    episodes = _complete(read_frame(store, "episodes", [run_id], clocks=True))
     merged = agents.merge(episodes[["idx", column]], left_on="episode", right_on="idx")
     return tuple(
         (g[column].to_numpy(), smooth(g["episode_return"].to_numpy(float), window))

@@ -33,6 +33,7 @@ FIELDS = [
     "seeds",
     "x",
     "at",
+    "scored_at",
     "final_mean",
     "ci_low",
     "ci_high",
@@ -71,6 +72,7 @@ class Aggregate:
     p_improvement: float | None  # P(multi > algo) averaged over the envs
     p_low: float | None
     p_high: float | None
+    p_value: float | None = None  # its exact stratified permutation test
 
 
 # The aggregate's columns in CSV beyond the per-env ones (algo, iqm, p_improvement).
@@ -147,6 +149,7 @@ def compare_runs(
                 "seeds": row.seeds,
                 "x": x,
                 "at": row.at,
+                "scored_at": list(row.scored_at),
                 "final_mean": row.final_mean,
                 "ci_low": row.ci_low,
                 "ci_high": row.ci_high,
@@ -222,9 +225,10 @@ def _row(rows: list[Row], env: str, algo: str) -> Row | None:
 def aggregate(rows: list[Row], challenger: str = CHALLENGER) -> list[Aggregate]:
     """Per method, over the envs whose settings file gives a score range: the IQM of the
     normalized scores and P(multi > method), both with stratified bootstrap intervals
-    (Agarwal et al., 2021). The IQM pools the runs, so an env weighs by its seeds (equal
-    where the grid gave every cell the same seeds). Empty unless at least 2 such envs
-    have the method, every one with at least MIN_SEEDS seeds."""
+    (Agarwal et al., 2021), and P's exact stratified permutation p. The IQM pools the
+    runs, so an env weighs by its seeds (equal where the grid gave every cell the same
+    seeds). Empty unless at least 2 such envs have the method, every one with at least
+    MIN_SEEDS seeds."""
     ranges = {r.env: score_range(r.env) for r in rows}
     result = []
     for algo in dict.fromkeys(r.algo for r in rows):
@@ -239,6 +243,7 @@ def aggregate(rows: list[Row], challenger: str = CHALLENGER) -> list[Aggregate]:
             if (c := _row(rows, r.env, challenger)) is not None and c.seeds >= stats.MIN_SEEDS
         ]
         p = stats.aggregate_improvement(pairs) if algo != challenger and pairs else None
+        exact = stats.stratified_permutation_p_value(pairs) if p is not None else None  # type: ignore[arg-type]
         result.append(
             Aggregate(
                 algo,
@@ -247,7 +252,10 @@ def aggregate(rows: list[Row], challenger: str = CHALLENGER) -> list[Aggregate]:
                 value,
                 low,
                 high,
-                *(p if p is not None else (None, None, None)),
+                p_improvement=p[0] if p is not None else None,
+                p_low=p[1] if p is not None else None,
+                p_high=p[2] if p is not None else None,
+                p_value=exact,
             )
         )
     return result

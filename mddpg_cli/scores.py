@@ -1,6 +1,7 @@
 """A run's scores on its evaluation curve (its return at a point of a clock, AUC, steps to
-a threshold, the last-quarter mean) and the comparison table's rows: per env and method,
-those scores over seeds with the statistics of `stats`."""
+a threshold, the last-quarter mean), every one made of returns its evaluations had, and
+the comparison table's rows: per env and method, those scores over seeds with the
+statistics of `stats`."""
 
 from __future__ import annotations
 
@@ -23,10 +24,11 @@ def last_quarter_mean(y: np.ndarray) -> float:
 
 
 def area_under_curve(x: np.ndarray, y: np.ndarray) -> float:
-    """The curve's mean height over its x-range (trapezoids): the return averaged over training."""
+    """The curve's mean height over its x-range, each evaluation's return held until the
+    next one (a step curve: no height between evaluations that no policy had)."""
     if len(x) < 2:
         return float(y[0]) if len(y) else math.nan
-    return float(np.trapezoid(y, x) / (x[-1] - x[0]))
+    return float(np.sum(y[:-1] * np.diff(x)) / (x[-1] - x[0]))
 
 
 def steps_to_threshold(x: np.ndarray, y: np.ndarray, threshold: float) -> float | None:
@@ -36,13 +38,23 @@ def steps_to_threshold(x: np.ndarray, y: np.ndarray, threshold: float) -> float 
 
 
 def until(x: np.ndarray, y: np.ndarray, at: float) -> tuple[np.ndarray, np.ndarray]:
-    """The curve up to x = `at`, ending on its value there (linear between evaluations).
+    """The curve's evaluations up to x = `at`, ending at `at` on the last evaluation at or
+    before it: a run's score at a point is a return its policy had there, never a blend
+    of two evaluations.
 
     `at` must lie within the curve's range: a curve is never extrapolated."""
     if not x[0] <= at <= x[-1]:
         raise ValueError(f"{at} is outside the curve's range [{x[0]}, {x[-1]}]")
-    keep = x < at
-    return np.append(x[keep], at), np.append(y[keep], np.interp(at, x, y))
+    keep = x <= at
+    xs, ys = x[keep], y[keep]
+    if xs[-1] < at:
+        xs, ys = np.append(xs, at), np.append(ys, ys[-1])
+    return xs, ys
+
+
+def scored_at(x: np.ndarray, at: float) -> float:
+    """Where on the clock the evaluation that `until` scores a run by was taken."""
+    return float(x[x <= at][-1])
 
 
 def shared_range(
@@ -64,7 +76,8 @@ class Row:
     algo: str
     seeds: int
     at: float  # where on the clock the runs are compared
-    scores: tuple[float, ...]  # each run's evaluation return at `at`, by seed
+    scores: tuple[float, ...]  # each run's last evaluation return at or before `at`, by seed
+    scored_at: tuple[float, float]  # the earliest and latest of those evaluations' points
     final_mean: float
     ci_low: float | None  # None below MIN_SEEDS seeds
     ci_high: float | None
@@ -85,15 +98,15 @@ def summarize(
     """One row per env x algo over its seeds, from the `runs` and `evals` frames.
 
     Every run of an env is cut at the same point of the clock `x` (env steps, agent
-    steps or wall time): `at[env]`. Its score is its evaluation return there, its AUC
-    and steps to the threshold are over the curve up to there. Every run's evaluations
-    must cover that point (`shared_range`).
+    steps or wall time): `at[env]`. Its score is its last evaluation return at or before
+    there, its AUC and steps to the threshold are over the curve up to there. Every
+    run's evaluations must cover that point (`shared_range`).
     """
     rows = []
     column = CLOCKS[x].column
     evals = evals.sort_values(["run_id", column])
     for (env, algo), group in runs.sort_values("seed").groupby(["env_id", "algo"], sort=True):
-        finals, aucs, hits = [], [], []
+        finals, aucs, hits, points = [], [], [], []
         threshold = thresholds.get(str(env))
         for run_id in group["run_id"]:
             curve = evals[evals["run_id"] == run_id]
@@ -102,6 +115,7 @@ def summarize(
             x_all, y_all = curve[column].to_numpy(float), curve["mean_return"].to_numpy(float)
             xs, ys = until(x_all, y_all, at[str(env)])
             finals.append(ys[-1])
+            points.append(scored_at(x_all, at[str(env)]))
             aucs.append(area_under_curve(xs, ys))
             inside = x_all <= at[str(env)]
             if threshold is not None:
@@ -119,6 +133,7 @@ def summarize(
                 len(final),
                 at[str(env)],
                 tuple(float(v) for v in final),
+                (min(points), max(points)),
                 float(final.mean()),
                 low,
                 high,

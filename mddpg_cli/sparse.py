@@ -18,7 +18,8 @@ observation shows). Exactly:
     in [-0.6, -0.4], velocity 0; time limit 999 steps. With actions in the Box bounds
     [-1, 1] (mddpg rescales to them) the action cost of an episode is at most
     0.1 * 999 = 99.9 < 100, so its return is positive (> 0) if and only if the car
-    reached the goal: `[compare] success_above = 0`.
+    reached the goal: `[compare] success_above = 0`. Solved (`[compare] solved_at = 90`):
+    a return of 90 or more, Gymnasium's own reward_threshold for the env.
 
 `mddpg/SparseMountainCar-v0` (`SparseMountainCarEnv`):
     MountainCarContinuous-v0's dynamics, observation (position, velocity) and start
@@ -27,6 +28,7 @@ observation shows). Exactly:
     start left of the goal the crossing step always has velocity > 0, so this is
     position >= 0.45), and 0.0 on every other step: no action cost. Terminates at the
     goal; time limit 999 steps, as the original. An episode's return is 1 (goal) or 0.
+    Solved (`solved_at = 1`): the goal reached.
 
 `mddpg/SparsePendulum-v1` (`SparsePendulumEnv`):
     Pendulum-v1's dynamics (max torque 2, g = 10, m = l = 1, dt = 0.05, max speed 8)
@@ -35,7 +37,9 @@ observation shows). Exactly:
     [-0.1, 0.1], drawn with the env's own `np_random` (reset options are ignored).
     Reward 1.0 on each step after which cos(theta) > 0.95 (within about 18.2 degrees of
     upright), else 0.0: no torque or velocity cost. Never terminates; time limit 200
-    steps. An episode's return counts its upright steps (0 to 200).
+    steps. An episode's return counts its upright steps (0 to 200). Solved
+    (`solved_at = 100`): upright on half the episode's steps or more, which takes a
+    swing-up held upright, not a swing through the top (one upright step pays too).
 
 `mddpg/SparseHalfCheetah-v5` (`SparseHalfCheetahEnv`):
     HalfCheetah-v5's dynamics, observation (17 numbers: the torso's x is excluded, the
@@ -45,7 +49,9 @@ observation shows). Exactly:
     (`data.qpos[0]`) is at least 5.0, else 0.0: no control cost, no forward-velocity
     reward (5.0 is mddpg's choice of VIME's kind of distance threshold). Never
     terminates; time limit 1000 steps. An episode's return counts its steps at or past
-    x = 5 (0 to 1000). The info dict keeps HalfCheetah-v5's entries (x_position,
+    x = 5 (0 to 1000). Solved (`solved_at = 500`): past the line on half the episode's
+    steps or more, so there within 500 steps (25 s) and not back behind it (one step
+    past it pays too). The info dict keeps HalfCheetah-v5's entries (x_position,
     x_velocity and the dense reward's terms, not part of this reward).
 
 Each keeps its parent's rendering (`render_mode="rgb_array"`), and the time limits are

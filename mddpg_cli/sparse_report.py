@@ -1,38 +1,20 @@
 """Sparse-reward tasks: success rates and the steps to the first reward, per env and method.
 
 An env is a sparse task here when its settings file has `[compare] success_above` (s, see
-`success_above`): an episode whose return is above s reached the goal (mddpg_cli/sparse.py
+`success_above`): an episode whose return is above s found the reward (mddpg_cli/sparse.py
 says why, env by env). Every quantity is over the *finished* runs of each env's group
 (`EnvGroup.methods`: run id -> method), one run per seed; runs that did not finish
 (running, interrupted, failed, diverged, pruned), or finished without an evaluation,
 are left out and counted as left out.
 
-Success. A run succeeds when its final evaluation (its last, at the end of its budget)
-reached the goal in at least half of its n deterministic episodes: k >= ceil(n / 2), with
-k the episodes whose return is above s. The store keeps only n and the mean, the
-population std (ddof 0), the min and the max of the n returns, which bound k but do not
-always fix it. With y = return - s, Y1 = sum y = n (mean - s), Y2 = sum y^2 =
-n (std^2 + (mean - s)^2), ymin = min - s, ymax = max - s (`success_bounds`):
-
-* ymin > 0: k = n; ymax <= 0: k = 0.
-* otherwise the min episode failed and the max one succeeded, 1 <= k <= n - 1, and
-  - the successes' sum P = Y1 - (failures' sum) >= P0 = max(ymax, Y1 - ymin) (the
-    failures' sum is at most ymin, the min episode's y; the others are <= 0), and their
-    sum of squares Q <= Y2 - ymin^2; Cauchy-Schwarz (P^2 <= k Q) and y <= ymax give
-    k >= max(P0^2 / (Y2 - ymin^2), P0 / ymax);
-  - symmetrically the failures' |sum| Z >= Z0 = max(-ymin, ymax - Y1) and their sum of
-    squares <= Y2 - ymax^2, so n - k >= max(Z0^2 / (Y2 - ymax^2), Z0 / -ymin) (the
-    second where ymin < 0).
-  Each bound is rounded to the whole number of episodes it proves, after a relative
-  slack of 1e-9 against the stored floats' rounding (the slack only weakens a bound).
-
-The final evaluation counts as a success only when the lower bound proves
-k >= ceil(n / 2); it counts as no success when the upper bound proves k < ceil(n / 2),
-and as *undecided* otherwise. Undecided evaluations count as no success, so the success
-rate is exact where nothing is undecided and a lower bound of the at-least-half rate
-where something is (the tables say how many). Where every failed episode returns exactly
-s and every successful one the same value (SparseMountainCar-v0's 0 or 1) the lower bound
-is k itself, so no success is missed there.
+Success. A run succeeds when its final policy solved the task: at least half of its
+final evaluation's episodes (its last evaluation, at the end of its budget) returned at
+least the env's `[compare] solved_at` (`solved_at`: a milestone that means the task was
+done, not one rewarded step; mddpg_cli/sparse.py gives each task's and why), counted from
+the evaluation's stored episodes. A run whose final evaluation has no stored episodes
+(trained before the database kept them, and not backfilled by `mddpg db backfill`)
+counts as no success, and the tables say how many (`no episodes`); the tables also say
+how many final evaluations were re-simulated by a backfill rather than recorded.
 
 success rate = successes / seeds, with its Wilson 95% interval (`stats.wilson_interval`)
 and, against the challenger's, Fisher's exact two-sided test (`stats.fisher_exact_p`).
@@ -40,11 +22,11 @@ and, against the challenger's, Fisher's exact two-sided test (`stats.fisher_exac
 First reward. A run's first rewarded training episode is its first episode (by index) in
 which some agent's training return (the agent episodes table: one row per agent that
 stepped, length > 0) is above s; its time on a clock is the episode row's env_steps
-(all agents) or agent_steps (steps of one agent) at the episode's end: for a
+(all agents) or its steps per agent (env steps / agents) at the episode's end: for a
 multi-agent episode that is when the slowest agent ended, so a time is never early. The
 clocks: equal env steps, and equal agent steps (the paper's x-axis), as in
 `study_report`. On each clock the env's horizon H is the least budget of its runs there
-(a run's env-step budget; its agent steps at its end), so every run is watched for the
+(a run's env-step budget; that over its agents), so every run is watched for the
 same stretch; with one budget per env (a study) H is that budget on the env-step clock
 and the challenger's steps per agent on the agent-step clock. A run that found no reward
 by H is censored: its time is H. Per method and clock:
@@ -78,71 +60,41 @@ from mddpg_cli.curves import EnvGroup, evaluated, method_order
 from mddpg_cli.settings import compare_table
 from mddpg_cli.store import Store, read_frame
 from mddpg_cli.study_file import CLOCKS as STUDY_CLOCKS
+from mddpg_cli.verdicts import fields as verdict_fields
+from mddpg_cli.verdicts import power_text
 
 if TYPE_CHECKING:
     from mddpg_cli.study_file import Study
+    from mddpg_cli.verdicts import Comparison
 
-SLACK = 1e-9  # relative: what the stored floats' rounding may have moved a bound by
-# The columns a run's clock budget is read from: env steps are its budget, agent steps
-# its count at its end (a finished run has spent its budget).
-BUDGETS = {"env_steps": "budget", "agent_steps": "agent_steps"}
+
+def clock_budget(runs: pd.DataFrame, clock: str) -> pd.Series:
+    """Each run's budget on a clock: its env-step budget, that over its agents, or its
+    loop counter at its end (a finished run has spent its budget)."""
+    if clock == "env_steps":
+        return runs["budget"]
+    if clock == "agent_steps":
+        return runs["budget"] / runs["agents"]
+    return runs["agent_steps"]
 
 
 def success_above(env_id: str) -> float | None:
     """The `[compare] success_above` of the env's settings file: an episode whose return
-    is above it reached the goal; None where the file or the key is missing."""
+    is above it found the reward; None where the file or the key is missing."""
     value = compare_table(env_id).get("success_above")
     return float(value) if value is not None else None
 
 
-# ------------------------------------------------------------- the final evaluation
-def _proved(value: float) -> int:
-    """The whole number of episodes a bound `value` proves, after the rounding slack."""
-    return math.ceil(value - SLACK * max(1.0, abs(value)))
+def solved_at(env_id: str) -> float | None:
+    """The `[compare] solved_at` of the env's settings file: an evaluation episode that
+    returns at least this solved the task; None where the file or the key is missing."""
+    value = compare_table(env_id).get("solved_at")
+    return float(value) if value is not None else None
 
 
-def success_bounds(
-    episodes: int, mean: float, std: float, low: float, high: float, above: float
-) -> tuple[int, int]:
-    """(least, most) episodes of an evaluation whose return is above `above`, as far as
-    its stored n, mean, population std, min and max prove (module docstring)."""
-    n = episodes
-    if low > above:
-        return n, n
-    if high <= above:
-        return 0, 0
-    ymin, ymax = low - above, high - above
-    y1 = n * (mean - above)
-    y2 = n * (std * std + (mean - above) ** 2)
-    slack = SLACK * (abs(y2) + ymin * ymin + ymax * ymax)  # never tighten a bound
-    p0 = max(ymax, y1 - ymin) - SLACK * (abs(y1) + abs(ymin) + ymax)
-    q_most = y2 - ymin * ymin + slack
-    least = max(1, _proved(p0 / ymax))
-    if p0 > 0 and q_most > 0:
-        least = max(least, _proved(p0 * p0 / q_most))
-    z0 = max(-ymin, ymax - y1) - SLACK * (abs(y1) + abs(ymin) + ymax)
-    zq_most = y2 - ymax * ymax + slack
-    failed = 1
-    if z0 > 0 and zq_most > 0:
-        failed = max(failed, _proved(z0 * z0 / zq_most))
-    if z0 > 0 and ymin < 0:
-        failed = max(failed, _proved(z0 / -ymin))
-    most = n - failed
-    return min(least, most), most  # (crossed bounds would mean rows that lie: keep sound)
-
-
-def final_success(
-    episodes: int, mean: float, std: float, low: float, high: float, above: float
-) -> bool | None:
-    """Whether at least half of the evaluation's episodes are proved above `above`
-    (True), proved not (False), or neither (None: undecided)."""
-    need = math.ceil(episodes / 2)
-    least, most = success_bounds(episodes, mean, std, low, high, above)
-    if least >= need:
-        return True
-    if most < need:
-        return False
-    return None
+def final_success(returns: Sequence[float], solved: float) -> bool:
+    """Whether at least half of a final evaluation's episodes returned `solved` or more."""
+    return sum(r >= solved for r in returns) >= math.ceil(len(returns) / 2)
 
 
 # ------------------------------------------------------------------ the rows
@@ -169,10 +121,12 @@ class SparseRow:
     env: str
     method: str
     above: float  # success_above
+    solved: float  # solved_at
     seeds: tuple[int, ...]  # of the finished runs
     left_out: int  # runs of the method that did not finish
     successes: int
-    undecided: int  # final evaluations the stored statistics leave undecided (no success)
+    undecided: int  # final evaluations without stored episodes (counted as no success)
+    backfilled: int  # final evaluations whose episodes a backfill re-simulated
     rate_low: float  # Wilson 95%
     rate_high: float
     fisher_p: float | None  # against the challenger's rate; None for the challenger
@@ -186,7 +140,7 @@ class SparseRow:
 def _first_rewards(store: Store, run_ids: list[int], above: float) -> dict[int, dict[str, float]]:
     """run id -> clock -> the clock at the end of its first rewarded training episode
     (empty for a run without one)."""
-    episodes = read_frame(store, "episodes", run_ids)
+    episodes = read_frame(store, "episodes", run_ids, clocks=True)
     agents = read_frame(store, "agents", run_ids)
     agents = agents[agents["length"] > 0]
     with_agents = set(agents["run_id"].unique())
@@ -226,31 +180,40 @@ class _Method:
 
     seeds: tuple[int, ...]
     left_out: int
-    verdicts: tuple[bool | None, ...]  # final_success of each run
+    verdicts: tuple[bool | None, ...]  # final_success of each run (None: no episodes)
+    backfilled: int
     times: dict[str, np.ndarray]  # clock -> first-reward times by seed, censored ones H
     censored: dict[str, np.ndarray]
     horizon: dict[str, float]  # clock -> H, the same for every method of the env
 
 
-def _methods(g: EnvGroup, above: float, clocks: Sequence[str]) -> dict[str, _Method]:
+def _final_episodes(store: Store, finals: pd.DataFrame) -> pd.DataFrame:
+    """The stored episodes of each run's final evaluation (`finals`: indexed by run id)."""
+    episodes = read_frame(store, "eval_episodes", [int(r) for r in finals.index])
+    last = episodes["run_id"].map(finals["idx"])
+    return episodes[episodes["evaluation"] == last]
+
+
+def _methods(g: EnvGroup, above: float, solved: float, clocks: Sequence[str]) -> dict[str, _Method]:
     found = evaluated(g.store, list(g.methods), g.env)
     if found.runs.empty:
         return {}
     done = found.runs.assign(method=found.runs["run_id"].map(g.methods))
     unfinished = found.others["run_id"].map(g.methods)  # the method of each run left out
-    finals = found.finals()
+    finals = _final_episodes(g.store, found.finals())
+    by_run = {int(r): e for r, e in finals.groupby("run_id")}
     firsts = _first_rewards(g.store, [int(i) for i in done["run_id"]], above)
-    horizon = {c: float(done[BUDGETS[c]].min()) for c in clocks}
+    horizon = {c: float(clock_budget(done, c).min()) for c in clocks}
     out = {}
     for method, mine in done.groupby("method", sort=False):
         mine_ids = [int(r) for r in mine["run_id"]]
         verdicts = tuple(
-            final_success(
-                int(f["episodes"]), float(f["mean_return"]), float(f["std_return"]),
-                float(f["min_return"]), float(f["max_return"]), above,
-            )
-            for f in (finals.loc[r] for r in mine_ids)
-        )  # fmt: skip
+            final_success(by_run[r]["episode_return"].tolist(), solved) if r in by_run else None
+            for r in mine_ids
+        )
+        backfilled = sum(
+            bool(r in by_run and by_run[r]["backfill_cpu"].notna().any()) for r in mine_ids
+        )
         times, censored = {}, {}
         for clock in clocks:
             h = horizon[clock]
@@ -261,6 +224,7 @@ def _methods(g: EnvGroup, above: float, clocks: Sequence[str]) -> dict[str, _Met
             tuple(int(s) for s in mine["seed"]),
             int((unfinished == method).sum()),
             verdicts,
+            backfilled,
             times,
             censored,
             horizon,
@@ -280,7 +244,10 @@ def sparse_rows(
         above = success_above(env)
         if above is None:
             continue
-        methods = _methods(g, above, clocks)
+        solved = solved_at(env)
+        if solved is None:  # no milestone stated: any rewarded episode (above s) counts
+            solved = float(np.nextafter(above, math.inf))
+        methods = _methods(g, above, solved, clocks)
         ours = methods.get(challenger) if challenger is not None else None
         for method, m in methods.items():
             n, successes = len(m.seeds), sum(v is True for v in m.verdicts)
@@ -307,10 +274,12 @@ def sparse_rows(
                     env,
                     method,
                     above,
+                    solved,
                     m.seeds,
                     m.left_out,
                     successes,
                     undecided,
+                    m.backfilled,
                     low,
                     high,
                     fisher,
@@ -330,72 +299,111 @@ def _median_text(first: FirstReward) -> str:
     return f">= {text}" if first.median_censored else text
 
 
-def sparse_lines(study: Study, groups: Mapping[str, EnvGroup]) -> list[str]:
+Judged = Mapping[tuple[str, str, str], "Comparison"]  # (env, method, what) -> its verdict
+
+
+def sparse_lines(
+    study: Study, rows: Sequence[SparseRow], judged: Judged | None = None
+) -> list[str]:
     """report.md's section on the sparse envs: one table per env with success_above (none,
-    and no section, without one)."""
-    rows = sparse_rows(groups, study.challenger, study.clocks)
+    and no section, without one); `judged` gives each comparison's verdict and power."""
     if not rows:
         return []
     c = study.challenger
+    judged = judged or {}
     lines = [
         "## Sparse rewards: success and the first reward",
         "",
-        "Over the finished runs, one per seed. Success: the run's final evaluation reached "
-        "the goal (a return above the env's success_above) in at least half of its episodes, "
-        "as far as its stored mean, std, min and max prove it (an evaluation they leave "
-        "undecided counts as no success; the column says how many), with the Wilson 95% "
-        f"interval and Fisher's exact two-sided p against {c}'s rate. First reward: the env "
-        "or agent steps at the end of a run's first training episode in which some agent's "
-        "return is above success_above; a run without one by the horizon (the runs' least "
-        "budget on that clock) counts as the horizon. Median: over seeds (>=: a censored run "
-        f"is among the middle ones); P({c} sooner): over all pairs of seeds, ties half; "
-        "exact p: the two-sided exact permutation test of that P = 0.5.",
+        "Over the finished runs, one per seed. Success: the run's final policy solved the "
+        "task: at least half of its final evaluation's episodes returned at least the "
+        "env's solved_at (a milestone, below each table), counted from the stored "
+        "episodes, with the Wilson 95% interval and Fisher's exact two-sided p against "
+        f"{c}'s rate. First reward: the env or agent steps at the end of a run's first "
+        "training episode in which some agent's return is above success_above; a run "
+        "without one by the horizon (the runs' least budget on that clock) counts as the "
+        "horizon. Median: over seeds (>=: a censored run is among the middle ones); "
+        f"P({c} sooner): over all pairs of seeds, ties half; exact p: the two-sided exact "
+        "permutation test of that P = 0.5. Verdicts: Holm over this section's comparisons.",
     ]
     order = [m for m in method_order(study) if any(r.method == m for r in rows)]
     for env in dict.fromkeys(r.env for r in rows):
-        mine = {r.method: r for r in rows if r.env == env}
-        first = next(iter(mine.values()))
-        head = [
-            "method", "seeds", "success rate [95% CI]", "undecided", f"Fisher p vs {c}",
-        ]  # fmt: skip
-        for clock in study.clocks:
-            words, h = CLOCKS[clock].words, first.first_reward[clock].horizon
-            head += [
-                f"found by {h:,.0f} {words}", f"median {words} to first reward",
-                f"P({c} sooner), {words}", "exact p",
-            ]  # fmt: skip
-        lines += [
-            "",
-            f"### {env}: success above {first.above:g}",
-            "",
-            "| " + " | ".join(head) + " |",
-            "|---|" + "---:|" * (len(head) - 1),
-        ]
-        for method in order:
-            r = mine.get(method)
-            if r is None:
-                continue
-            n = len(r.seeds)
-            cells = [
-                method,
-                str(n) + (f" ({r.left_out} unfinished left out)" if r.left_out else ""),
-                f"{r.successes}/{n} = {r.rate:.2f} [{r.rate_low:.2f}, {r.rate_high:.2f}]",
-                str(r.undecided),
-                _p(r.fisher_p),
-            ]
-            for clock in study.clocks:
-                f = r.first_reward[clock]
-                sooner = "-" if f.p_sooner is None else f"{f.p_sooner:.2f}"
-                cells += [f"{f.found}/{n}", _median_text(f), sooner, _p(f.p_value)]
-            lines.append("| " + " | ".join(cells) + " |")
+        lines += _env_lines(study, [r for r in rows if r.env == env], order, judged)
     return lines
 
 
-def sparse_records(study: Study, groups: Mapping[str, EnvGroup]) -> list[dict[str, Any]]:
+def _verdict_cell(judged: Judged, key: tuple[str, str, str]) -> str:
+    found = judged.get(key)
+    if found is None or found.adjusted is None:
+        return "-"
+    return f"{found.word} (Holm p {found.adjusted:.3f})"
+
+
+def _env_lines(study: Study, rows: list[SparseRow], order: list[str], judged: Judged) -> list[str]:
+    c = study.challenger
+    mine = {r.method: r for r in rows}
+    first = rows[0]
+    head = ["method", "seeds", "success rate [95% CI]", f"Fisher p vs {c}", "verdict"]
+    for clock in study.clocks:
+        words, h = CLOCKS[clock].words, first.first_reward[clock].horizon
+        head += [
+            f"found by {h:,.0f} {words}", f"median {words} to first reward",
+            f"P({c} sooner), {words}", "exact p", "verdict",
+        ]  # fmt: skip
+    lines = [
+        "",
+        f"### {first.env}: solved at {first.solved:g}, reward above {first.above:g}",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|---|" + "---:|" * (len(head) - 1),
+    ]
+    notes: list[str] = []
+    for method in order:
+        r = mine.get(method)
+        if r is None:
+            continue
+        n = len(r.seeds)
+        cells = [
+            method,
+            str(n) + (f" ({r.left_out} unfinished left out)" if r.left_out else ""),
+            f"{r.successes}/{n} = {r.rate:.2f} [{r.rate_low:.2f}, {r.rate_high:.2f}]",
+            _p(r.fisher_p),
+            _verdict_cell(judged, (r.env, method, "success")),
+        ]
+        for clock in study.clocks:
+            f = r.first_reward[clock]
+            sooner = "-" if f.p_sooner is None else f"{f.p_sooner:.2f}"
+            verdict = _verdict_cell(judged, (r.env, method, clock))
+            cells += [f"{f.found}/{n}", _median_text(f), sooner, _p(f.p_value), verdict]
+        lines.append("| " + " | ".join(cells) + " |")
+        if r.undecided:
+            notes.append(
+                f"{method}: {r.undecided} final evaluation(s) without stored episodes, "
+                "counted as no success (`mddpg db backfill` re-simulates them)."
+            )
+        if r.backfilled:
+            notes.append(
+                f"{method}: {r.backfilled} final evaluation(s) re-simulated from the stored "
+                "final policy after training (a backfill; a re-simulated episode may differ "
+                "from the one the run evaluated)."
+            )
+        for what in ("success", *study.clocks):
+            found = judged.get((r.env, method, what))
+            text = power_text(found) if found is not None else ""
+            if text:
+                label = "success" if what == "success" else f"first reward, {CLOCKS[what].words}"
+                notes.append(f"{method}, {label}: {text}.")
+    return lines + (["", *(f"- {note}" for note in notes)] if notes else [])
+
+
+def sparse_records(
+    study: Study, rows: Sequence[SparseRow], judged: Judged | None = None
+) -> list[dict[str, Any]]:
     """report.json's records of the sparse envs: one per env and method (`table`:
-    "sparse"; `algo`: the study method, as the other records)."""
+    "sparse"; `algo`: the study method, as the other records), with each comparison's
+    verdict fields (`success_...`, `CLOCK_...`)."""
+    judged = judged or {}
     records = []
-    for r in sparse_rows(groups, study.challenger, study.clocks):
+    for r in rows:
         record: dict[str, Any] = {
             "table": "sparse",
             "env_id": r.env,
@@ -405,8 +413,10 @@ def sparse_records(study: Study, groups: Mapping[str, EnvGroup]) -> list[dict[st
             "seeds": len(r.seeds),
             "seed_list": list(r.seeds),
             "left_out": r.left_out,
+            "solved_at": r.solved,
             "successes": r.successes,
             "undecided": r.undecided,
+            "backfilled": r.backfilled,
             "success_rate": r.rate,
             "success_ci_low": r.rate_low,
             "success_ci_high": r.rate_high,
@@ -423,5 +433,9 @@ def sparse_records(study: Study, groups: Mapping[str, EnvGroup]) -> list[dict[st
                 f"{clock}_p_sooner": f.p_sooner,
                 f"{clock}_p_value": f.p_value,
             }
+        for what in ("success", *r.first_reward):
+            found = judged.get((r.env, r.method, what))
+            if found is not None:
+                record |= {f"{what}_{k}": v for k, v in verdict_fields(found).items()}
         records.append(record)
     return records

@@ -319,14 +319,45 @@ def permutation_p_value(x: ArrayLike, y: ArrayLike) -> float:
     total, top = exact_split_count(n, m), 2 * n * (n + m)
     if total > EXACT_SPLITS or (n + m) * (n + 1) * (top + 1) > 200 * CELLS:  # work bound
         return _monte_carlo_p_value(ranks, n, centre, observed)
+    counts = _rank_sum_counts(ranks, n, top)
+    sums = np.arange(top + 1)
+    extreme = int(counts[np.abs(sums - centre) >= observed].sum())
+    return extreme / total
+
+
+def _rank_sum_counts(ranks: np.ndarray, n: int, top: int) -> np.ndarray:
+    """How many n-subsets of the doubled `ranks` have each doubled rank sum 0..top."""
     # ways[k, t]: subsets of k of the values seen so far with doubled rank sum t
     ways = np.zeros((n + 1, top + 1), dtype=np.int64)
     ways[0, 0] = 1
     for r in ranks:
         ways[1:, r:] += ways[:-1, : top + 1 - r].copy()
-    sums = np.arange(top + 1)
-    extreme = int(ways[n][np.abs(sums - centre) >= observed].sum())
-    return extreme / total
+    return ways[n]
+
+
+def stratified_permutation_p_value(pairs: list[tuple[ArrayLike, ArrayLike]]) -> float:
+    """Two-sided exact p of the mean over envs of P(X > Y) - 0.5, X's and Y's runs
+    exchangeable within each env (a stratified permutation test): each env's null law of
+    its P is counted as `permutation_p_value` counts it, and the mean's law is their
+    convolution on the common grid of 1 / lcm(2 n m) (as `aggregate_improvement`)."""
+    strata = [(np.asarray(x, float), np.asarray(y, float)) for x, y in pairs]
+    observed = np.mean([probability_of_improvement(x, y) for x, y in strata])
+    steps = [2 * x.size * y.size for x, y in strata]
+    grid = math.lcm(*steps)
+    law = np.ones(1)
+    for (x, y), step in zip(strata, steps, strict=True):
+        n, m = x.size, y.size
+        ranks = np.rint(2 * sps.rankdata(np.concatenate([x, y]))).astype(np.int64)
+        counts = _rank_sum_counts(ranks, n, 2 * n * (n + m))
+        doubled_u = np.arange(counts.size) - n * (n + 1)  # 2 U = doubled rank sum - n (n + 1)
+        keep = (counts > 0) & (doubled_u >= 0)
+        spread = np.zeros(grid + 1)
+        np.add.at(spread, doubled_u[keep] * (grid // step), counts[keep] / math.comb(n + m, n))
+        law = np.convolve(law, spread)
+    means = np.arange(law.size) / (len(strata) * grid)
+    tolerance = 0.5 / (len(strata) * grid)  # half a grid step: the grid is exact
+    far = np.abs(means - 0.5) >= abs(observed - 0.5) - tolerance
+    return float(min(1.0, law[far].sum()))
 
 
 def _monte_carlo_p_value(ranks: np.ndarray, n: int, centre: int, observed: int) -> float:

@@ -402,8 +402,13 @@ def _episode_rows(
     ]
 
 
-def read_frame(store: Store, table: str, run_ids: list[int]) -> pd.DataFrame:
-    """One table's rows of `run_ids` as a DataFrame (column names as in the database)."""
+def read_frame(
+    store: Store, table: str, run_ids: list[int], *, clocks: bool = False
+) -> pd.DataFrame:
+    """One table's rows of `run_ids` as a DataFrame (column names as in the database).
+    With `clocks`, the episodes and evaluations get `steps_per_agent` too: each agent's
+    own experience, env steps / agents (the stored `agent_steps` is the pack loop's
+    counter, which counts a step of the slowest agent as one of every agent's)."""
     import pandas as pd  # only the readers need it
 
     model = TABLES[table]
@@ -411,6 +416,12 @@ def read_frame(store: Store, table: str, run_ids: list[int]) -> pd.DataFrame:
     query = select(model.__table__).where(key.in_(run_ids))
     with store.engine.connect() as con:
         frame = pd.read_sql(query, con)
+        if clocks and "env_steps" in frame and table != "runs":
+            agents = pd.read_sql(
+                select(RunRow.id, RunRow.agents).where(RunRow.id.in_(run_ids)), con
+            )
+            per_run = frame["run_id"].map(agents.set_index("id")["agents"])
+            frame["steps_per_agent"] = frame["env_steps"] / per_run
     if table == "runs":
         for column in ("config", "versions"):
             frame[column] = frame[column].map(lambda v: json.dumps(v, sort_keys=True))

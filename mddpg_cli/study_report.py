@@ -16,16 +16,16 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mddpg_cli import figures, playback, scores, sparse_report, stats, variance
+from mddpg_cli import figures, scores, sparse_report, stats, variance, verdicts
 from mddpg_cli.axes import CLOCKS
 from mddpg_cli.curves import EnvGroup, evaluated, method_order
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.models import Policy
 from mddpg_cli.report import (
     ROUGH,
     ROUGH_WHY,
@@ -36,9 +36,11 @@ from mddpg_cli.report import (
     compare_runs,
 )
 from mddpg_cli.settings import score_range
+from mddpg_cli.sparse_report import SparseRow
 from mddpg_cli.store import RunFilter, Store
 from mddpg_cli.study import method_of_runs, read_tuned
 from mddpg_cli.study_file import Study
+from mddpg_cli.verdicts import Comparison
 
 VIEWS = {
     "env_steps": "equal total env steps: every method at the same env steps, up to the budget",
@@ -68,17 +70,6 @@ def groups(study: Study, db: str | None = None) -> dict[str, EnvGroup]:
             f"no env of {study.path} has runs yet; run `mddpg study run {study.path}` first."
         )
     return found
-
-
-def verdict(p: float | None, low: float | None, high: float | None, name: str) -> str:
-    """What P(challenger > method) and its interval say, in words."""
-    if p is None or low is None or high is None:
-        return "-"
-    if low > 0.5:
-        return f"{name} better"
-    if high < 0.5:
-        return f"{name} worse"
-    return "no clear difference"
 
 
 def _num(value: float | None, digits: int = 1) -> str:
@@ -136,11 +127,13 @@ def enrich(store: Store, report: Report, challenger: str) -> None:
             record["p_last_quarter_ci_low"] = record["p_last_quarter_ci_high"] = None
 
 
-def build(study: Study, found: dict[str, EnvGroup]) -> dict[str, dict[str, Report]]:
+def build(
+    study: Study, found: dict[str, EnvGroup], clocks: tuple[str, ...] | None = None
+) -> dict[str, dict[str, Report]]:
     reports: dict[str, dict[str, Report]] = {}
     for env, g in found.items():
         reports[env] = {}
-        for clock in study.clocks:
+        for clock in clocks or study.clocks:
             report = compare_runs(
                 g.store, g.group, g.methods, clock,
                 challenger=study.challenger, thresholds=study.report.thresholds,
@@ -159,9 +152,11 @@ def env_table(study: Study, report: Report, env: str) -> list[str]:
     c = study.challenger
     lines = [
         f"| method | seeds | final mean [95% CI] | IQM | AUC | {to} | P({c} > method) [95% CI] "
-        f"| exact p | last-quarter mean | P({c} > method), last quarter | exact p | verdict |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        f"| exact p | Holm p | last-quarter mean | P({c} > method), last quarter | exact p "
+        "| verdict |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
+    notes: list[str] = []
     for method in method_order(study):
         r = records.get(method)
         if r is None:
@@ -177,15 +172,26 @@ def env_table(study: Study, report: Report, env: str) -> list[str]:
         robust = _p_text(
             r["p_last_quarter"], r["p_last_quarter_ci_low"], r["p_last_quarter_ci_high"]
         )
-        word = verdict(r["p_improvement"], r["p_ci_low"], r["p_ci_high"], c)
+        word = r.get("verdict", "-")
+        if r.get("loop_verdict"):
+            word += (
+                f" (on the loop counter: {r['loop_verdict']}, Holm p {r['loop_p_adjusted']:.3f})"
+            )
         lines.append(
             f"| {method} | {r['seeds']}{ROUGH if r['ci_quality'] == 'rough' else ''} "
             f"| {_num(r['final_mean'])} {ci} | {_num(r['iqm'])} "
             f"| {_num(r['auc'])} | {reach} | {p} | {_num(r['p_value'], 3)} "
+            f"| {_num(r.get('p_adjusted'), 3)} "
             f"| {_num(r['last_quarter_mean'])} | {robust} | {_num(r['p_value_last_quarter'], 3)} "
             f"| {word} |"
         )
-    return lines
+        if r.get("power_text"):
+            notes.append(f"{method}: {r['power_text']}.")
+        low, high = r["scored_at"]
+        if high < r["at"]:
+            at = f"{low:,.0f}" if low == high else f"{low:,.0f} to {high:,.0f}"
+            notes.append(f"{method}: scored by each run's evaluation at {at} {clock}.")
+    return lines + (["", *(f"- {note}" for note in notes)] if notes else [])
 
 
 def per_env_scores(
@@ -225,7 +231,21 @@ def trimmed_envs(reports: dict[str, dict[str, Report]], clock: str) -> dict[str,
     return out
 
 
-def aggregate_lines(study: Study, result: list[Aggregate], reports: Any, clock: str) -> list[str]:
+def _aggregate_word(judged: dict[tuple[str, str], Comparison], clock: str, method: str) -> str:
+    found = judged.get((clock, method))
+    if found is None or found.adjusted is None:
+        return "-"
+    return f"{found.word} (Holm p {found.adjusted:.3f})"
+
+
+def aggregate_lines(
+    study: Study,
+    result: list[Aggregate],
+    reports: Any,
+    clock: str,
+    judged: dict[tuple[str, str], Comparison] | None = None,
+) -> list[str]:
+    judged = judged or {}
     if not result:
         return [
             "(no aggregate: it needs at least 2 envs with a score range in their settings "
@@ -235,10 +255,10 @@ def aggregate_lines(study: Study, result: list[Aggregate], reports: Any, clock: 
     per_env = per_env_scores(reports, clock)
     envs = list(dict.fromkeys(e for m in per_env.values() for e in m))
     lines = [
-        f"| method | envs | runs | IQM [95% CI] | P({c} > method) [95% CI] | verdict | "
+        f"| method | envs | runs | IQM [95% CI] | P({c} > method) [95% CI] | exact p | verdict | "
         + " | ".join(envs)
         + " |",
-        "|---|---:|---:|---:|---:|---|" + "---:|" * len(envs),
+        "|---|---:|---:|---:|---:|---:|---|" + "---:|" * len(envs),
     ]
     found = {a.algo: a for a in result}
     for method in method_order(study):
@@ -249,7 +269,8 @@ def aggregate_lines(study: Study, result: list[Aggregate], reports: Any, clock: 
         cells = [_num(per_env.get(method, {}).get(e), 2) for e in envs]
         lines.append(
             f"| {method} | {a.envs} | {a.runs} | {a.iqm:.2f} [{a.iqm_low:.2f}, {a.iqm_high:.2f}] "
-            f"| {p} | {verdict(a.p_improvement, a.p_low, a.p_high, c)} | {' | '.join(cells)} |"
+            f"| {p} | {_num(a.p_value, 3)} | {_aggregate_word(judged, clock, method)} "
+            f"| {' | '.join(cells)} |"
         )
     gone = trimmed_envs(reports, clock)
     lines.append("")
@@ -313,23 +334,107 @@ def _own_seeds_text(study: Study) -> str:
     return f" ({'; '.join(own)})" if own else ""
 
 
+@dataclass
+class Judged:
+    """A study's comparisons decided: every verdict word and power line of the report."""
+
+    comparisons: list[Comparison]
+    aggregates: dict[str, list[Aggregate]]  # clock -> the aggregate's rows
+    by_aggregate: dict[tuple[str, str], Comparison]  # (clock, method)
+    by_sparse: dict[tuple[str, str, str], Comparison]  # (env, method, success | clock)
+
+
+def judge(
+    study: Study,
+    reports: dict[str, dict[str, Report]],
+    sparse: list[SparseRow],
+    loops: dict[str, dict[str, Report]] | None = None,
+) -> Judged:
+    """Decide every comparison (`verdicts`): the score family and the sparse family, each
+    under Holm; each score record gets its verdict fields. With `loops` (the agent-step
+    reports on the loop counter), the same family is decided again with those in place
+    of the agent-step ones, and a record whose word differs there says so."""
+    c = study.challenger
+    aggregates = {view: _aggregate(reports, view, c) for view in study.clocks}
+    scores = verdicts.score_comparisons(reports, aggregates, c, study.clocks)
+    rare = verdicts.sparse_comparisons(sparse, c)
+    verdicts.decide(scores + rare, c)
+    for item in scores:
+        if "record" in item.extra:
+            record: dict[str, Any] = item.extra["record"]  # type: ignore[assignment]
+            record |= verdicts.fields(item)
+            record["power_text"] = verdicts.power_text(item)
+    if loops:
+        _note_loop_verdicts(study, reports, loops, aggregates)
+    by_aggregate = {(str(x.extra["clock"]), x.method): x for x in scores if "aggregate" in x.extra}
+    by_sparse = {
+        (x.extra["row"].env, x.method, str(x.extra["what"])): x  # type: ignore[attr-defined]
+        for x in rare
+    }
+    return Judged(scores + rare, aggregates, by_aggregate, by_sparse)
+
+
+def _aggregate(reports: dict[str, dict[str, Report]], view: str, c: str) -> list[Aggregate]:
+    return aggregate([row for by_view in reports.values() for row in by_view[view].rows], c)
+
+
+def _note_loop_verdicts(
+    study: Study,
+    reports: dict[str, dict[str, Report]],
+    loops: dict[str, dict[str, Report]],
+    aggregates: dict[str, list[Aggregate]],
+) -> None:
+    """Decide the score family with the loop counter as the agent-step clock; mark the
+    agent-step records whose word differs there."""
+    c = study.challenger
+    swapped = {
+        env: {**by_clock, "agent_steps": loops[env]["loop_steps"]}
+        for env, by_clock in reports.items()
+    }
+    swapped_aggregates = {**aggregates, "agent_steps": _aggregate(swapped, "agent_steps", c)}
+    shadow = verdicts.score_comparisons(swapped, swapped_aggregates, c, study.clocks)
+    verdicts.decide(shadow, c)
+    mine = verdicts.score_comparisons(reports, aggregates, c, study.clocks)
+    for ours, theirs in zip(mine, shadow, strict=True):
+        record = ours.extra.get("record")
+        if record is None or ours.question.endswith("env steps"):
+            continue
+        loop_record: dict[str, Any] = theirs.extra["record"]  # type: ignore[assignment]
+        record["loop_at"] = loop_record["at"]  # type: ignore[index]
+        record["loop_p_value"] = theirs.p_value  # type: ignore[index]
+        record["loop_p_adjusted"] = theirs.adjusted  # type: ignore[index]
+        same = theirs.word == record["verdict"]  # type: ignore[index]
+        record["loop_verdict"] = None if same else theirs.word  # type: ignore[index]
+
+
 def markdown(
-    study: Study, reports: dict[str, dict[str, Report]], extra: list[str]
+    study: Study, reports: dict[str, dict[str, Report]], judged: Judged, extra: list[str]
 ) -> tuple[str, list[dict[str, Any]]]:
     c = study.challenger
+    families = "; ".join(f"{name}: {what}" for name, what in verdicts.FAMILIES.items())
     md = [
         f"# Study {study.name}: the report",
         "",
         f"Written by `mddpg study report {study.path.name}` from the study's databases. "
         f"Deterministic evaluation returns over seeds {_seeds_text(study.seeds)}"
-        f"{_own_seeds_text(study)}; a verdict "
-        f'is "{c} better" or "{c} worse" only where the 95% interval of P({c} > method) '
-        "excludes 0.5. Intervals are percentile bootstraps, counted exactly over every "
+        f"{_own_seeds_text(study)}. A run's score at a point of a clock is its last "
+        "evaluation at or before it (a return its policy had, never a blend of two). "
+        f'A verdict is "{c} better" or "{c} worse" only where the exact test\'s p, after '
+        f"Holm's correction over its family, is below {verdicts.ALPHA} (the families, one "
+        f"per claim of the paper: {families}); the bootstrap interval of P({c} > method) "
+        "stays beside it as the effect size. Exact p is the two-sided exact permutation "
+        f"test of P({c} > method) = 0.5 (of the aggregate: stratified by env); Holm p is "
+        "it adjusted. Intervals are percentile bootstraps, counted exactly over every "
         f"distinct resample up to {stats.EXACT_VALUES} seeds (else {stats.RESAMPLES:,} "
-        "resamples), so their ends do not move in the second decimal; exact p is the "
-        f"two-sided exact permutation test of P({c} > method) = 0.5. The last-quarter mean "
-        "is each run's mean evaluation return "
-        "over the last quarter of its evaluations (less noisy than the final one).",
+        "resamples), so their ends do not move in the second decimal. An undecided "
+        f"comparison gets the seeds per method that would give it {verdicts.POWER:.0%} "
+        "power at its observed effect (the observed scores resampled with replacement, "
+        f"{verdicts.RESAMPLES:,} times per seed count, each tested with the Mann-Whitney "
+        "normal approximation at the level Holm would test it at next). Agent steps are "
+        "each agent's own experience, env steps / agents; where a verdict differs on the "
+        "loop counter (one step of the slowest agent counted for every agent), its row "
+        "says so. The last-quarter mean is each run's mean evaluation return over the last "
+        "quarter of its evaluations (less noisy than the final one).",
     ]
     missing = [
         f"{env} {row.algo} {row.seeds} of {len(study.seeds_of(env))}"
@@ -343,10 +448,7 @@ def markdown(
             "In progress: these methods have fewer finished seeds than their env's study "
             f"seeds so far: {'; '.join(missing)}.",
         ]
-    aggregates = {
-        view: aggregate([row for by_view in reports.values() for row in by_view[view].rows], c)
-        for view in study.clocks
-    }
+    aggregates = judged.aggregates
     md += ["", "## Summary", "", *summary(study, reports, aggregates)]
     records: list[dict[str, Any]] = []
     for view in study.clocks:
@@ -360,9 +462,11 @@ def markdown(
         md += [
             "### All envs: normalized score (0: a random policy, 1: the stated best return)",
             "",
-            *aggregate_lines(study, aggregates[view], reports, view),
+            *aggregate_lines(study, aggregates[view], reports, view, judged.by_aggregate),
         ]
-        records += aggregate_records(aggregates[view], view)
+        for record in aggregate_records(aggregates[view], view):
+            found = judged.by_aggregate.get((view, record["algo"]))
+            records.append(record | (verdicts.fields(found) if found is not None else {}))
     if any(r.get("ci_quality") == "rough" for r in records):
         md += ["", ROUGH_WHY.replace(ROUGH, "A seed count marked " + ROUGH + ":", 1)]
     if extra:
@@ -370,41 +474,47 @@ def markdown(
     return "\n".join(md) + "\n", records
 
 
-# ------------------------------------------------------------------- replays
+# ------------------------------------------------------------------- on its back
 def on_its_back(study: Study, g: EnvGroup) -> list[str]:
-    """HalfCheetah: the share of each run's final-policy episode (reset seed 0) spent
-    upside down (the torso pitched past 90 degrees: qpos[2] has a negative cosine); the
-    paper says the OU agent flips on its back while the others run."""
-    shares: dict[str, list[tuple[int, float]]] = {}
+    """HalfCheetah: the share of each run's final evaluation steps spent upside down (the
+    torso pitched past 90 degrees), read from the evaluation episodes stored with the run
+    (recorded as it evaluated, or by `mddpg db backfill`); the paper says the OU agent
+    flips on its back while the others run. No simulation here: the table is the same on
+    any CPU."""
+    shares: dict[str, list[tuple[int, float | None]]] = {}
+    backfilled: set[str] = set()
     for run in sorted(g.run_rows(), key=lambda r: r.seed):
-        share = _share_upside_down(g.store.policy(run.id, "final"), run.env_id)
+        episodes = g.store.eval_episodes(run.id)
+        last = [e for e in episodes if episodes and e.evaluation == episodes[-1].evaluation]
+        values = [e.upside_down for e in last if e.upside_down is not None]
+        share = float(np.mean(values)) if values else None
+        backfilled |= {e.backfill_cpu for e in last if e.backfill_cpu}
         shares.setdefault(g.methods[run.id], []).append((run.seed, share))
     seeds = sorted({seed for runs in shares.values() for seed, _ in runs})
+    source = (
+        "re-simulated after training on " + ", ".join(sorted(backfilled)) + " (`mddpg db "
+        "backfill`: the runs predate stored evaluation episodes)"
+        if backfilled
+        else "recorded as each run evaluated"
+    )
     lines = [
         f"## {g.env}: on its back",
         "",
         "The paper says the OU agent flips on its back while the parameter-noise agents run. "
-        "Share of the steps each run's final policy spends upside down (torso pitched past "
-        "90 degrees) in one episode from reset seed 0:",
+        "Share of the steps of each run's final evaluation (its episodes together) spent "
+        f"upside down (torso pitched past 90 degrees), {source}; a run is mostly on its "
+        "back above 50% (-: no episodes stored; `mddpg db backfill` adds them):",
         "",
         f"| method | {' | '.join(f'seed {s}' for s in seeds)} | runs mostly on its back |",
         f"|---|{'---:|' * len(seeds)}---:|",
     ]
     for method in [m for m in method_order(study) if m in shares]:
         by_seed = dict(shares[method])
-        cells = [f"{by_seed[s]:.0%}" if s in by_seed else "-" for s in seeds]
-        mostly = sum(share > 0.5 for _, share in shares[method])
-        lines.append(f"| {method} | {' | '.join(cells)} | {mostly}/{len(shares[method])} |")
+        cells = [f"{v:.0%}" if (v := by_seed.get(s)) is not None else "-" for s in seeds]
+        known = [v for _, v in shares[method] if v is not None]
+        mostly = sum(v > 0.5 for v in known)
+        lines.append(f"| {method} | {' | '.join(cells)} | {mostly}/{len(known)} |")
     return lines
-
-
-def _share_upside_down(policy: Policy, env_id: str) -> float:
-    flipped: list[bool] = []
-    playback.replay(
-        policy, env_id, episodes=1, seed=0,
-        watch=lambda env: flipped.append(math.cos(float(env.data.qpos[2])) < 0),
-    )  # fmt: skip
-    return sum(flipped) / len(flipped)
 
 
 def write(
@@ -414,18 +524,32 @@ def write(
     records and the files written."""
     out.mkdir(parents=True, exist_ok=True)
     reports = build(study, found)
+    loops = build(study, found, ("loop_steps",)) if "agent_steps" in study.clocks else None
+    rows = sparse_report.sparse_rows(found, study.challenger, study.clocks)
+    judged = judge(study, reports, rows, loops)
     strip_env = study.report.frames
     extra: list[str] = []
     if strip_env in found and strip_env is not None and strip_env.startswith("HalfCheetah"):
         extra = on_its_back(study, found[strip_env])
+    if strip_env in found and strip_env is not None:
+        from mddpg_cli.study_file import short
+
+        extra += [
+            "",
+            f"The frame strip ({short(strip_env)}_frames.png) is the one figure that "
+            "re-simulates: each method's first seed's final policy, played here, so on "
+            "another CPU its frames can differ; no table of this report comes from it.",
+        ]
     # The paper's other claims: sparse rewards (envs with a goal) and variance.
-    sparse = sparse_report.sparse_lines(study, found)
+    sparse = sparse_report.sparse_lines(study, rows, judged.by_sparse)
     extra += (["", *sparse] if extra and sparse else sparse) + [
         "",
         *variance.variance_lines(study, found),
     ]
-    text, records = markdown(study, reports, extra)
-    records += sparse_report.sparse_records(study, found) + variance.variance_records(study, found)
+    text, records = markdown(study, reports, judged, extra)
+    records = [{k: v for k, v in r.items() if k != "power_text"} for r in records]
+    records += sparse_report.sparse_records(study, rows, judged.by_sparse)
+    records += variance.variance_records(study, found)
     files = [out / "report.md", out / "report.json"]
     files[0].write_text(text)
     files[1].write_text(json.dumps(records, indent=1) + "\n")

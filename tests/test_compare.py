@@ -279,11 +279,43 @@ def test_a_curve_is_cut_at_a_point_of_its_clock_and_never_extrapolated() -> None
     from mddpg_cli.scores import until
 
     x, y = np.array([0.0, 10.0, 20.0]), np.array([0.0, 10.0, 30.0])
-    cut_x, cut_y = until(x, y, 15.0)
-    assert cut_x.tolist() == [0.0, 10.0, 15.0] and cut_y.tolist() == [0.0, 10.0, 20.0]
+    cut_x, cut_y = until(x, y, 15.0)  # held at the evaluation of 10, not halfway to 30
+    assert cut_x.tolist() == [0.0, 10.0, 15.0] and cut_y.tolist() == [0.0, 10.0, 10.0]
     assert [a.tolist() for a in until(x, y, 20.0)] == [x.tolist(), y.tolist()]
     with pytest.raises(ValueError):
         until(x, y, 25.0)
+
+
+def test_no_number_of_a_table_is_a_return_that_no_evaluation_had() -> None:
+    """A bimodal task (a policy scores about 90 or 1,000): every score, mean and AUC of a
+    row is made of the returns the evaluations had, at whatever point the rows are cut."""
+    import numpy as np
+    import pandas as pd
+
+    from mddpg_cli.scores import summarize
+
+    steps = [0, 1000, 2000, 3000]
+    curves = {1: [90.0, 1000.0, 90.0, 1000.0], 2: [90.0, 90.0, 1000.0, 1000.0]}
+    runs = pd.DataFrame(
+        {"run_id": [1, 2], "env_id": ["E", "E"], "algo": ["a", "a"], "seed": [0, 1]}
+    )
+    evals = pd.DataFrame(
+        [
+            {"run_id": r, "env_steps": x, "mean_return": y}
+            for r, ys in curves.items()
+            for x, y in zip(steps, ys, strict=True)
+        ]
+    )
+    for at in (1000.0, 1500.0, 2440.0, 3000.0):
+        (row,) = summarize(runs, evals, {"E": 500.0}, "env_steps", {"E": at})
+        assert set(row.scores) <= {90.0, 1000.0}, at
+        held = int(at // 1000)
+        assert row.scores == (curves[1][held], curves[2][held])
+        assert row.scored_at == (held * 1000.0, held * 1000.0)
+    (row,) = summarize(runs, evals, {"E": 500.0}, "env_steps", {"E": 1500.0})
+    # AUC: 90 held for 1,000 steps, then 1,000 (run 1) or 90 (run 2) for 500.
+    assert row.auc == pytest.approx(np.mean([(90 * 1000 + 1000 * 500) / 1500, 90.0]))
+    assert row.steps_to_threshold == 1000.0 and row.reached == 1
 
 
 def test_aggregates_over_envs_normalize_and_use_a_stratified_bootstrap() -> None:
@@ -313,7 +345,22 @@ def test_the_report_aggregates_envs_with_a_score_range_at_3_seeds_or_more() -> N
     from mddpg_cli.scores import Row
 
     def row(env: str, algo: str, scores: list[float]) -> Row:
-        return Row(env, algo, len(scores), 1.0, tuple(scores), 0, None, None, 0, 0, None, 0, None)
+        return Row(
+            env,
+            algo,
+            len(scores),
+            1.0,
+            tuple(scores),
+            (1.0, 1.0),
+            0,
+            None,
+            None,
+            0,
+            0,
+            None,
+            0,
+            None,
+        )
 
     rows = [
         row("Pendulum-v1", "ddpg", [-1207.6, -1207.6, -1207.6]),  # the random policy: 0
@@ -327,6 +374,8 @@ def test_the_report_aggregates_envs_with_a_score_range_at_3_seeds_or_more() -> N
     assert (ddpg.iqm, ddpg.iqm_low, ddpg.iqm_high) == pytest.approx((0.0, 0.0, 0.0))
     assert multi.iqm == pytest.approx(1.0) and multi.p_improvement is None
     assert (ddpg.p_improvement, ddpg.p_low, ddpg.p_high) == (1.0, 1.0, 1.0)
+    # both envs at P = 1 (or both at 0): 1 of the C(6, 3) = 20 splits of each, squared, twice
+    assert ddpg.p_value == pytest.approx(2 * (1 / 20) ** 2)
     assert aggregate([r for r in rows if r.env == "Pendulum-v1"]) == []  # one env: none
     two_seeds = [row(r.env, r.algo, list(r.scores[:2])) for r in rows]
     assert aggregate(two_seeds) == []  # below 3 seeds: no interval, so no aggregate
@@ -492,12 +541,10 @@ def test_report_json_matches_the_database(grid_db: tuple[Path, str, Any]) -> Non
             assert (r["p_ci_low"], r["p_ci_quality"]) == (None, "none")
 
 
-def test_the_agent_steps_view_compares_every_run_where_multi_s_agents_end(
+def test_the_agent_steps_view_compares_every_run_at_multi_s_experience_per_agent(
     grid_db: tuple[Path, str, Any],
 ) -> None:
     import json
-
-    import numpy as np
 
     db, group, _ = grid_db
     result = _report(db, group, "--format", "json", "--x", "agent_steps")
@@ -505,18 +552,17 @@ def test_the_agent_steps_view_compares_every_run_where_multi_s_agents_end(
     records = json.loads(result.stdout)
     with sqlite3.connect(db) as con:
         curves = con.execute(
-            "select r.env_id, r.algo, r.id, e.agent_steps, e.mean_return from runs r join "
-            "evaluations e on e.run_id = r.id where r.group_name = ? order by r.id, e.idx",
+            "select r.env_id, r.algo, r.id, 1.0 * e.env_steps / r.agents, e.mean_return "
+            "from runs r join evaluations e on e.run_id = r.id where r.group_name = ? "
+            "order by r.id, e.idx",
             (group,),
         ).fetchall()
     ends: dict[str, dict[int, float]] = {}
     for env, _, run_id, x, _ in curves:
         ends.setdefault(env, {})[run_id] = x
-    # multi's 3 agents step together and share the 600 env steps: at least 200 ticks
-    # each (agents whose episodes end early wait); every run is compared at the end of
-    # the shortest run on this clock: multi's
-    assert ends["Pendulum-v1"] and min(ends["Pendulum-v1"].values()) == 200
-    assert 200 < min(ends["InvertedPendulum-v5"].values()) < 600
+    # each agent's own experience: multi's 3 agents share the 600 env steps, 200 each,
+    # on InvertedPendulum too (its loop counter, where agents wait, would say more)
+    assert min(ends["Pendulum-v1"].values()) == min(ends["InvertedPendulum-v5"].values()) == 200
     assert {r["x"] for r in records} == {"agent_steps"}
     for r in records:
         at = min(ends[r["env_id"]].values())
@@ -524,8 +570,9 @@ def test_the_agent_steps_view_compares_every_run_where_multi_s_agents_end(
         for env, algo, run_id, x, y in curves:
             if (env, algo) == (r["env_id"], r["algo"]):
                 runs.setdefault(run_id, []).append((x, y))
-        there = [np.interp(at, *zip(*points, strict=True)) for points in runs.values()]
-        assert r["at"] == at and r["final_mean"] == pytest.approx(np.mean(there)), r
+        # each run's last evaluation at or before the point
+        there = [[y for x, y in points if x <= at][-1] for points in runs.values()]
+        assert r["at"] == at and r["final_mean"] == pytest.approx(sum(there) / len(there)), r
 
 
 def test_a_point_outside_some_run_s_evaluations_is_refused(

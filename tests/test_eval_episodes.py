@@ -85,3 +85,45 @@ def test_backfill_records_a_halfcheetah_policys_share_on_its_back(tmp_path: Path
     assert cli.invoke(app, ["db", "backfill", "--db", str(db)]).exit_code == 0
     (episode,) = Store(str(db)).eval_episodes(run_id)
     assert episode.length == 1000 and episode.upside_down is not None
+
+
+CHEETAH_STUDY = """
+name = "cheetah"
+seeds = 2
+
+[env."HalfCheetah-v5"]
+steps = 20000
+
+[methods]
+ddpg = { algo = "ddpg" }
+multi = { algo = "multi" }
+"""
+
+
+def test_the_on_its_back_table_reads_the_stored_shares_and_simulates_nothing(
+    tmp_path: Path,
+) -> None:
+    """The shares are the stored ones, so the table is the same on any CPU: here no
+    policy is stored at all, so a table that simulated anything could not be made."""
+    from mddpg_cli import study as studies
+    from mddpg_cli.curves import EnvGroup
+    from mddpg_cli.records import EvalRecord
+    from mddpg_cli.study_report import on_its_back
+
+    (tmp_path / "study.toml").write_text(CHEETAH_STUDY)
+    study = studies.load(tmp_path / "study.toml")
+    store = Store(str(tmp_path / "runs.db"))
+    shares = {("ddpg", 0): [0.9, 0.7], ("ddpg", 1): [0.1, 0.0], ("multi", 0): [0.0, 0.2]}
+    methods = {}
+    for (algo, seed), share in shares.items():
+        config = tiny_config(algo=algo, env="HalfCheetah-v5", seed=seed, steps=1000)
+        run_id = store.create_run(config.to_dict(), device="cpu", group="g")
+        sink = store.sink(run_id)
+        sink.evaluation(EvalRecord(0, 500, 500, 1.0, [1.0, 2.0], [1000, 1000], [0.5, 0.5]))
+        sink.evaluation(EvalRecord(1, 1000, 1000, 2.0, [1.0, 2.0], [1000, 1000], share))
+        sink.end("finished", None)
+        methods[run_id] = algo
+    lines = on_its_back(study, EnvGroup("HalfCheetah-v5", store, "g", methods))
+    assert "| ddpg | 80% | 5% | 1/2 |" in lines  # the last evaluation's episodes, averaged
+    assert "| multi | 10% | - | 0/1 |" in lines
+    assert any("recorded as each run evaluated" in line for line in lines)

@@ -262,7 +262,7 @@ def test_a_revision_1_database_upgrades_on_sqlite_and_postgresql(db_url: str) ->
     assert runner.invoke(app, ["db", "current", "--db", db_url]).stdout == "1\n"
     result = runner.invoke(app, ["db", "upgrade", "--db", db_url])
     assert result.exit_code == 0, result.output
-    assert runner.invoke(app, ["db", "current", "--db", db_url]).stdout == "2\n"
+    assert runner.invoke(app, ["db", "current", "--db", db_url]).stdout == f"{SCHEMA_REVISION}\n"
     store = Store(db_url, create=False)
     (run,) = store.runs()
     assert (run.algo, run.config, run.final_return, run.pack) == (
@@ -276,3 +276,4 @@ def test_a_revision_1_database_upgrades_on_sqlite_and_postgresql(db_url: str) ->
     assert (episode.episode_return, episode.complete) == (-1500.25, None)
     (evaluation,) = store.evaluations(1)
     assert (evaluation.mean_return, evaluation.episodes) == (-1234.5, 2)
+    assert store.eval_episodes(1) == []  # none stored before revision 3

@@ -8,7 +8,6 @@ tiny runs on mddpg/SparsePendulum-v1 and checks the tables read them as the stor
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -24,16 +23,16 @@ from mddpg_cli.runner import execute_pack
 from mddpg_cli.sparse_report import (
     SparseRow,
     final_success,
+    solved_at,
     sparse_lines,
     sparse_records,
     sparse_rows,
     success_above,
-    success_bounds,
 )
 from mddpg_cli.store import Store, read_frame
 from tests.conftest import tiny_config
 
-SPARSE = "mddpg/SparsePendulum-v1"  # success_above = 0: an upright step pays 1
+SPARSE = "mddpg/SparsePendulum-v1"  # success_above = 0 (an upright step pays 1), solved_at 100
 BUDGET = 3000  # env steps of every run
 EPISODE = 200  # steps per agent of an episode (the env's time limit)
 
@@ -71,9 +70,11 @@ def _run(
     env: str = SPARSE,
     agents: int = 1,
     status: str = "finished",
+    episodes: bool = True,
 ) -> int:
     """A run of BUDGET env steps written through the sink: episode e pays 150 to agent
-    rewarded[e] (0 to every other agent), then the evaluations' per-episode returns."""
+    rewarded[e] (0 to every other agent), then the evaluations' per-episode returns (not
+    stored per episode with `episodes=False`, as before revision 3)."""
     config = tiny_config(algo=algo, env=env, seed=seed, steps=BUDGET, agents=agents)
     run_id = store.create_run(config.to_dict(), device="cpu", group="g")
     sink = store.sink(run_id)
@@ -90,7 +91,8 @@ def _run(
         )  # fmt: skip
     for i, returns in enumerate(evals):
         at = BUDGET * (i + 1) // len(evals)
-        sink.evaluation(EvalRecord(i, at, at // agents, float(i), returns))
+        lengths = [EPISODE] * len(returns) if episodes else None
+        sink.evaluation(EvalRecord(i, at, at // agents, float(i), returns, lengths))
     sink.end(status, None)
     return run_id
 
@@ -107,8 +109,9 @@ def sparse_group(tmp_path_factory: pytest.TempPathFactory) -> EnvGroup:
     multi         1200, 2400, never (3000)    400, 800, never (1000)
     ddpg-param    1000, 2000, never (3000)    1000, 2000 -> censored, never (1000)
 
-    final evaluations: multi 2 proved of 3 (the third undecided), ddpg-param 0 of 3
-    (its first seed succeeded at an earlier evaluation, not at its final one); a fourth
+    final evaluations (solved at 100 on at least half the episodes): multi 2 of 3 (the
+    third has 2 of 5), ddpg-param 0 of 3 (its first seed solved it at an earlier
+    evaluation, not at its final one; its third has no stored episodes); a fourth
     ddpg-param seed was interrupted."""
     store = Store(str(tmp_path_factory.mktemp("sparse") / "runs.db"))
     methods = {
@@ -117,7 +120,7 @@ def sparse_group(tmp_path_factory: pytest.TempPathFactory) -> EnvGroup:
         _run(store, "multi", 2, {}, [NOTHING, [0, 0, 0, 100, 200]], agents=3): "multi",
         _run(store, "ddpg-param", 0, {4: 0}, [ALL_UP, NOTHING]): "ddpg-param",
         _run(store, "ddpg-param", 1, {9: 0}, [NOTHING, NOTHING]): "ddpg-param",
-        _run(store, "ddpg-param", 2, {}, [NOTHING, NOTHING]): "ddpg-param",
+        _run(store, "ddpg-param", 2, {}, [NOTHING, ALL_UP], episodes=False): "ddpg-param",
         _run(store, "ddpg-param", 3, {0: 0}, [ALL_UP], status="interrupted"): "ddpg-param",
     }
     return EnvGroup(SPARSE, store, "g", methods)
@@ -142,45 +145,19 @@ def test_success_above_is_read_from_the_env_settings_file_and_none_without_it() 
 
 
 @pytest.mark.parametrize(
-    ("returns", "verdict"),
+    ("returns", "solved"),
     [
-        ([120, 130, 140, 150, 160], True),  # min above: every episode
-        ([0, 0, 150, 150, 150], True),  # the sum alone: k >= 450 / 150 = 3
-        ([0, 0, 50, 50, 150], True),  # Cauchy-Schwarz: 250^2 / 27500 > 2; the sum: 250 / 150
-        ([1, 1, 1, 0, 0], True),  # two values: the bound is k itself
-        # k = 2 < 3, but the bounds only prove 2 <= k <= 4: undecided (counts as no success)
-        ([1, 1, 0, 0, 0], None),
-        ([0, 0, 0, 100, 200], None),
-        ([0, 0, 0, 0, 0], False),  # max not above: no episode
-        ([-30, -30, 90, 90, 90], True),  # MountainCarContinuous: failures cost
-        ([-30, -30, -30, 90, 90, 90, 90], True),  # k >= 300 / 90 > 3; C-S: 300^2 / 34200 < 3
-        ([-30, -30, -30, -30, 90], False),  # failures: n - k >= 120^2 / 3600 = 4
-        ([-30, -10, -10, -10, 90], False),  # n - k >= 60^2 / 1200 = 3; the sum: 60 / 30
-        ([-30, -30, -30, 20, 90], False),  # n - k >= 70 / 30 > 2; Cauchy-Schwarz: 4900 / 3100
+        ([100.0, 100.0, 0.0], True),  # at the milestone counts
+        ([150.0, 0.0], True),  # one of two is half
+        ([150.0, 99.9, 0.0], False),
         ([0.0], False),
-        ([5.0, 0.0], True),  # one of two is half
     ],
 )
-def test_a_final_evaluation_succeeds_only_when_its_statistics_prove_half_reached_the_goal(
-    returns: list[float], verdict: bool | None
+def test_a_final_evaluation_solves_the_task_when_half_its_episodes_reach_the_milestone(
+    returns: list[float], solved: bool
 ) -> None:
-    r = np.array(returns, dtype=float)
-    assert final_success(r.size, r.mean(), r.std(), r.min(), r.max(), 0.0) is verdict
-
-
-def test_the_bounds_on_successful_episodes_always_hold_the_true_count() -> None:
-    rng = np.random.default_rng(0)
-    for trial in range(3000):
-        n = int(rng.integers(1, 12))
-        r = [
-            rng.integers(0, 2, n).astype(float),
-            np.where(rng.random(n) < 0.5, 0.0, rng.integers(1, 200, n)).astype(float),
-            np.where(rng.random(n) < 0.5, rng.uniform(-35, -20, n), rng.uniform(50, 99, n)),
-            rng.normal(0.0, 1.0, n),
-        ][trial % 4]
-        above = 0.0 if trial % 4 < 3 else float(rng.normal(0.0, 0.5))
-        least, most = success_bounds(n, r.mean(), r.std(), r.min(), r.max(), above)
-        assert least <= int((r > above).sum()) <= most, (r, above)
+    assert solved_at(SPARSE) == 100.0
+    assert final_success(returns, 100.0) is solved
 
 
 def test_success_rate_counts_seeds_whose_final_evaluation_succeeds_with_wilson_and_fisher(
@@ -188,8 +165,10 @@ def test_success_rate_counts_seeds_whose_final_evaluation_succeeds_with_wilson_a
 ) -> None:
     rows = _rows(sparse_group)
     multi, ddpg = rows["multi"], rows["ddpg-param"]
-    assert (multi.successes, multi.undecided, len(multi.seeds)) == (2, 1, 3)
-    assert (ddpg.successes, ddpg.undecided, len(ddpg.seeds)) == (0, 0, 3)  # final only
+    assert (multi.successes, multi.undecided, len(multi.seeds)) == (2, 0, 3)
+    # the final evaluation only; one without stored episodes is no success, and counted
+    assert (ddpg.successes, ddpg.undecided, len(ddpg.seeds)) == (0, 1, 3)
+    assert (multi.backfilled, ddpg.backfilled) == (0, 0)
     assert (multi.rate_low, multi.rate_high) == stats.wilson_interval(2, 3)
     assert ddpg.fisher_p == pytest.approx(stats.fisher_exact_p(2, 3, 0, 3)) == 0.4
     assert multi.fisher_p is None  # the challenger is not tested against itself
@@ -234,9 +213,10 @@ def test_the_report_has_one_table_per_sparse_env_and_marks_a_censored_median(
     dense = Store(str(tmp_path / "dense.db"))
     run = _run(dense, "ddpg", 0, {}, [[-300.0]], env="Pendulum-v1")
     groups = {SPARSE: sparse_group, "Pendulum-v1": EnvGroup("Pendulum-v1", dense, "g", {run: "x"})}
-    lines = sparse_lines(study, groups)
+    lines = sparse_lines(study, sparse_rows(groups, "multi", study.clocks))
     assert sum(line.startswith("### ") for line in lines) == 1
-    assert f"### {SPARSE}: success above 0" in lines
+    assert f"### {SPARSE}: solved at 100, reward above 0" in lines
+    assert any("ddpg-param: 1 final evaluation(s) without stored episodes" in x for x in lines)
     table = [line for line in lines if line.startswith("| ")]
     assert len(table) == 3  # head, ddpg-param, multi
     ddpg = next(line for line in table if line.startswith("| ddpg-param |"))
@@ -244,13 +224,13 @@ def test_the_report_has_one_table_per_sparse_env_and_marks_a_censored_median(
     assert "| >= 1,000 |" in ddpg and "| 0.39 |" in ddpg and "| 0.400 |" in ddpg
     multi = next(line for line in table if line.startswith("| multi |"))
     assert "2/3 = 0.67" in multi and "| 2,400 |" in multi
-    assert sparse_lines(study, {"Pendulum-v1": groups["Pendulum-v1"]}) == []
+    assert sparse_lines(study, sparse_rows({"Pendulum-v1": groups["Pendulum-v1"]}, "multi")) == []
 
 
 def test_the_records_are_plain_json_with_the_tables_numbers(
     sparse_group: EnvGroup, study: studies.Study
 ) -> None:
-    records = sparse_records(study, {SPARSE: sparse_group})
+    records = sparse_records(study, sparse_rows({SPARSE: sparse_group}, "multi", study.clocks))
     json.dumps(records, allow_nan=False)  # report.json: no NaN or infinity
     ddpg = next(r for r in records if r["algo"] == "ddpg-param")
     assert ddpg["table"] == "sparse" and ddpg["env_id"] == SPARSE
@@ -297,10 +277,8 @@ def test_real_runs_first_rewards_are_their_first_rewarded_episodes_in_the_store(
         assert first.times[k] == (steps[min(hits)] if hits else 800)
         assert first.censored[k] == (not hits)
         final = store.evaluations(run.id)[-1]
-        assert final.episodes == 1  # one episode: success is its return above 0, exactly
-        verdict = final_success(1, final.mean_return, 0.0, final.min_return, final.max_return, 0)
-        assert verdict is (final.mean_return > 0)
-    assert math.isclose(
-        sum(r.successes for r in rows.values()),
-        sum(store.evaluations(run.id)[-1].mean_return > 0 for run in runs),
+        (episode,) = [e for e in store.eval_episodes(run.id) if e.evaluation == final.index]
+        assert episode.episode_return == pytest.approx(final.mean_return)
+    assert sum(r.successes for r in rows.values()) == sum(
+        store.evaluations(run.id)[-1].mean_return >= 100 for run in runs
     )

@@ -19,6 +19,7 @@ import pytest
 from typer.testing import CliRunner, Result
 
 from mddpg_cli import study as studies
+from mddpg_cli import verdicts
 from mddpg_cli.cli import app
 from mddpg_cli.config import build_config
 
@@ -141,8 +142,23 @@ def test_a_small_study_is_tuned_run_and_reported_from_its_file(tmp_path: Path) -
         if r["env_id"] != "aggregate" and r["algo"] == "ddpg":
             assert 0.0 <= r["p_improvement"] <= 1.0 and 0.0 < r["p_value"] <= 1.0
             assert r["last_quarter_mean"] is not None
+    # every verdict word follows its exact p after Holm over the score family
+    judged = [r for r in records if r.get("family") == "scores"]
+    assert len(judged) == 6  # 2 envs and the aggregate, at 2 clocks, against ddpg
+    adjusted = verdicts.holm([r["p_value"] for r in judged])
+    for r, holm_p in zip(judged, adjusted, strict=True):
+        assert r["p_adjusted"] == pytest.approx(holm_p)
+        assert (r["verdict"] == "no clear difference") == (holm_p >= verdicts.ALPHA)
+        assert r["seeds_cannot_decide"] is True  # 3 seeds: p is at least 0.1
     text = (out / "report.md").read_text()
     assert "### Pendulum-v1 at 600 env steps" in text and "P(multi-n2 > method)" in text
+    assert "3 seeds cannot reach p < " in text
+    # the plan reads that report back: what each undecided comparison asks, and its cost
+    planned = _invoke("study", "plan", str(path), "--report", str(out / "report.json"))
+    assert "Pendulum-v1:" in planned.stdout and "3 seeds cannot reach" in planned.stdout
+    asked = [line for line in planned.stdout.splitlines() if "seeds per method:" in line]
+    assert all("run(s) kept" in line and "to train" in line for line in asked)
+    assert all("estimate:" in line for line in asked if "0 to train" not in line)
     assert "| ddpg | 3* |" in text and "A seed count marked *: 3 or 4 seeds" in text
     for figure in ("figure4_env_steps.png", "figure4_agent_steps.png", "sigma.png"):
         image = iio.imread(out / figure)
@@ -228,6 +244,18 @@ def test_an_env_of_its_own_seeds_gets_them_and_the_other_envs_the_files(tmp_path
     assert "small-inverted_pendulum" in out and "6 cells, 0 kept, 0 resumed, 6 new" in out
 
 
+def test_plan_without_a_report_is_one_line_naming_the_report_to_write(tmp_path: Path) -> None:
+    path = _write(tmp_path)
+    result = runner.invoke(app, ["study", "plan", str(path)])
+    assert result.exit_code == 1 and result.stderr.count("\n") == 1
+    assert "no report at" in result.stderr and "mddpg study report" in result.stderr
+    (tmp_path / "report.json").write_text("{not json")
+    broken = runner.invoke(
+        app, ["study", "plan", str(path), "--report", str(tmp_path / "report.json")]
+    )
+    assert broken.exit_code == 1 and "is not a report.json" in broken.stderr
+
+
 def test_run_refuses_a_study_whose_tuning_has_not_run(tmp_path: Path) -> None:
     result = runner.invoke(app, ["study", "run", str(_write(tmp_path))])
     assert result.exit_code == 1
@@ -308,37 +336,7 @@ def test_the_paper_study_tuning_is_reproduced_from_its_shipped_trials(tmp_path: 
     assert tomllib.loads((tmp_path / "tuned.toml").read_text()) == tomllib.loads(
         (PAPER / "tuned.toml").read_text()
     )
-    assert _query(tmp_path / "tuning.db", "select count(*) from runs") == [(90,)]  # read only
-
-
-FIVE_SEEDS = PAPER / "report_5_seeds.json"
-KEPT = ("seeds", "at", "final_mean", "iqm", "auc", "reached", "steps_to_threshold", "p_improvement")
-
-
-@pytest.mark.skipif(not FIVE_SEEDS.exists(), reason="no 5-seed record of the paper study")
-def test_the_paper_study_report_reproduces_the_5_seed_verdict_table(tmp_path: Path) -> None:
-    text = (PAPER / "paper.toml").read_text().replace("seeds = 10 ", "seeds = 5 ")
-    text = text.replace('db = "{env}.db"', f'db = "{PAPER}/{{env}}.db"')
-    text = text.replace('out = "tuned.toml"', f'out = "{PAPER}/tuned.toml"')
-    path = _write(tmp_path, text)
-    done = _invoke("study", "report", str(path), "--no-frames", "--format", "json")
-    shown = json.loads(done.stdout)  # the comparison records, then the variance tables
-    records = {(r["x"], r["env_id"], r["algo"]): r for r in shown if "table" not in r}
-    before = {(r["x"], r["env_id"], r["algo"]): r for r in json.loads(FIVE_SEEDS.read_text())}
-    assert set(records) == set(before)
-    for key, old in before.items():
-        if key[1] == "aggregate":
-            assert records[key]["iqm"] == pytest.approx(old["iqm"])
-            continue
-        for name in KEPT:
-            assert records[key][name] == pytest.approx(old[name]), (key, name)
-    # with enough resamples the interval's end no longer hides the verdict (was 0.40)
-    idp = records[("agent_steps", "InvertedDoublePendulum-v5", "ddpg")]
-    assert (round(idp["p_ci_low"], 2), round(idp["p_ci_high"], 2)) == (0.52, 1.0)
-    text = (tmp_path / "report.md").read_text()
-    assert "multi better" in text and "## Variance" in text
-    variance = [r for r in shown if r.get("table") == "variance"]
-    assert {r["env_id"] for r in variance} == {env for _, env, _ in records if env != "aggregate"}
+    assert _query(tmp_path / "tuning.db", "select count(*) from runs") == [(120,)]  # read only
 
 
 @pytest.mark.slow
@@ -391,3 +389,23 @@ def test_kill_stops_the_tuning_with_its_workers_and_the_same_command_resumes(
     _invoke("study", "tune", str(path), "--envs", "Pendulum-v1")
     runs = _query(db, "select group_name, seed, status from runs")
     assert len(runs) == 8 and {s for _, _, s in runs} == {"finished"}
+
+
+SHIPPED = [PAPER / "paper.toml", PAPER.parent / "sparse" / "sparse.toml"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("study", SHIPPED, ids=lambda p: p.stem)
+def test_a_shipped_report_is_what_the_code_writes_and_reading_it_leaves_the_tree_clean(
+    study: Path,
+) -> None:
+    """Regenerated from the shipped databases (in a subprocess, as a user runs it), the
+    report is the shipped one line for line, and the study's folder is as it was: no
+    database written, no -wal or -shm file left behind. The tables need no simulation,
+    so this holds on any CPU."""
+    sys.path.insert(0, str(PAPER.parent))
+    try:
+        from check_reports import check  # experiments/check_reports.py
+    finally:
+        sys.path.remove(str(PAPER.parent))
+    assert check(study) == []

@@ -302,3 +302,72 @@ def report(
 
         summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
         stdout_console().print(Markdown("## Summary" + summary))
+
+
+PLAN_HELP = (
+    "The seeds the study's last report asked for: every comparison it could not decide, "
+    "with the seeds per method that would give it 80% power at its observed effect, then, "
+    "per env, the runs those seeds add and what they would cost on this machine (the "
+    "time estimate of `study run --dry-run`). Trains nothing; set the env's `seeds` in "
+    "the study file and `mddpg study run` to run them."
+)
+
+
+def plan(
+    file: StudyFile,
+    report_json: Annotated[
+        Path | None,
+        typer.Option(
+            "--report", help="The report.json to read; without it, the one in the file's out."
+        ),
+    ] = None,
+    jobs: Annotated[
+        int | None, typer.Option("--jobs", help="Packs at once; without it, one per core.")
+    ] = None,
+    db: DbOverride = None,
+) -> None:
+    """Print the seeds the last report asked for and their cost (see PLAN_HELP)."""
+    from mddpg_cli import grid
+    from mddpg_cli import study as studies
+    from mddpg_cli.store import Store
+    from mddpg_cli.study_plan import asks, more_seeds, read_records
+
+    study = _load(file)
+    path = report_json or study.report.out / "report.json"
+    wanted = asks(read_records(path))
+    out = stdout_console()
+    if not wanted:
+        out.print(f"{path}: every comparison is decided, or none asks for more seeds.")
+        return
+    workers = jobs or study.jobs or cores()
+    tuned = studies.read_tuned(study)
+    tuning = _tuning_store(study)
+    for env, items in wanted.items():
+        out.print(f"{env}:", markup=False)
+        for item in items:
+            out.print(f"  {item.text()}", markup=False)
+        if env not in study.envs:
+            out.print(f"  ({env} is not an env of {file} any more: nothing to plan)")
+            continue
+        counts = [i.seeds for i in items if i.seeds is not None]
+        if not counts:
+            out.print("  no seed count reaches 80% power here: more seeds would not decide it")
+            continue
+        seeds = more_seeds(study, env, max(counts))
+        cells = studies.jobs_for(study, env, list(study.methods), seeds, tuned)
+        target = study.db_path(env, db)
+        store = Store(target, create=False) if "://" in target or Path(target).exists() else None
+        laid = studies.plan(store, study.group_name(env), cells)
+        notes: list[str] = []
+        packs = grid.into_packs(laid.todo, None, workers, notes, out.print)
+        line = (
+            f"  {len(seeds)} seeds per method: {len(laid.kept)} run(s) kept, "
+            f"{len(laid.todo)} to train"
+        )
+        if packs:
+            found = grid_estimate(packs, store, workers, tuning)
+            line += "; " + estimate_line(found, workers, len(packs))
+        out.print(line, markup=False)
+        out.print(
+            f'  to run them: seeds = {len(seeds)} in [env."{env}"], then study run', markup=False
+        )

@@ -272,6 +272,7 @@ def run_local(
     waiting = list(packs)
     running: dict[Any, PackJobs] = {}
     errors: list[str] = []
+    polled = 0.0  # the progress table reads the database: once per POLL_S is enough
     try:
         while waiting or running:
             while waiting and len(running) < workers:
@@ -288,7 +289,9 @@ def run_local(
                     errors.append(
                         f"{pack_label(jobs)}: the worker exited with code {process.exitcode}"
                     )
-            poll()
+            if time.monotonic() - polled >= POLL_S:
+                poll()
+                polled = time.monotonic()
     except KeyboardInterrupt:
         for process in running:
             if process.is_alive():

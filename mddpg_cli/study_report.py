@@ -469,6 +469,8 @@ def markdown(
             records.append(record | (verdicts.fields(found) if found is not None else {}))
     if any(r.get("ci_quality") == "rough" for r in records):
         md += ["", ROUGH_WHY.replace(ROUGH, "A seed count marked " + ROUGH + ":", 1)]
+    while extra and extra[0] == "":
+        extra = extra[1:]
     if extra:
         md += ["", *extra]
     return "\n".join(md) + "\n", records

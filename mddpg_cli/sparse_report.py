@@ -380,18 +380,20 @@ def _env_lines(study: Study, rows: list[SparseRow], order: list[str], judged: Ju
                 f"{method}: {r.undecided} final evaluation(s) without stored episodes, "
                 "counted as no success (`mddpg db backfill` re-simulates them)."
             )
-        if r.backfilled:
-            notes.append(
-                f"{method}: {r.backfilled} final evaluation(s) re-simulated from the stored "
-                "final policy after training (a backfill; a re-simulated episode may differ "
-                "from the one the run evaluated)."
-            )
         for what in ("success", *study.clocks):
             found = judged.get((r.env, method, what))
             text = power_text(found) if found is not None else ""
             if text:
                 label = "success" if what == "success" else f"first reward, {CLOCKS[what].words}"
                 notes.append(f"{method}, {label}: {text}.")
+    backfilled = sum(r.backfilled for r in rows)
+    if backfilled:
+        notes.insert(
+            0,
+            f"{backfilled} of the {sum(len(r.seeds) for r in rows)} final evaluations were "
+            "re-simulated from the stored final policies after training (`mddpg db "
+            "backfill`; a re-simulated episode may differ from the one the run evaluated).",
+        )
     return lines + (["", *(f"- {note}" for note in notes)] if notes else [])
 
 

@@ -319,6 +319,32 @@ def summary(
     return lines
 
 
+def verdict_lines(study: Study, judged: Judged) -> list[str]:
+    """Every comparison of the report, family by family: its effect, exact p, Holm p and
+    word, and for an undecided one its power line."""
+    c = study.challenger
+    lines = [
+        f"Each comparison of {c} against a method, by family (Holm's correction runs within "
+        "one): P is P(" + c + " > method) (for success: the rates' difference, as "
+        "0.5 + (ours - theirs) / 2; for the first reward: P(sooner)).",
+        "",
+        "| family | question | method | P | exact p | Holm p | verdict | power |",
+        "|---|---|---|---:|---:|---:|---|---|",
+    ]
+    for x in judged.comparisons:
+        if x.p_value is None:
+            continue
+        p = "-" if x.p_improvement is None else f"{x.p_improvement:.2f}"
+        power = verdicts.power_text(x) or "-"
+        lines.append(
+            f"| {x.family} | {x.question} | {x.method} | {p} | {x.p_value:.4f} "
+            f"| {_num(x.adjusted, 4)} | {x.word} | {power} |"
+        )
+    if len(lines) == 4:
+        return [f"(no comparison of {c} with an exact test: each needs finished runs of both)"]
+    return lines
+
+
 def _row(cells: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
@@ -450,6 +476,7 @@ def markdown(
         ]
     aggregates = judged.aggregates
     md += ["", "## Summary", "", *summary(study, reports, aggregates)]
+    md += ["", "## Verdicts", "", *verdict_lines(study, judged)]
     records: list[dict[str, Any]] = []
     for view in study.clocks:
         md += ["", f"## {VIEWS[view]}", ""]

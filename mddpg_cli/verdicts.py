@@ -123,18 +123,17 @@ def decide(comparisons: list[Comparison], challenger: str) -> None:
         decided = sum(c.word not in ("-", "no clear difference") for c in tested)
         for rank, c in enumerate(sorted(tested, key=lambda c: c.p_value)):  # type: ignore[arg-type, return-value]
             c.level = ALPHA / (len(tested) - min(rank, decided))
-            if c.word != "no clear difference":
-                continue
+            if c.word != "no clear difference" or not (len(c.ours) and len(c.theirs)):
+                continue  # decided, or no scores to resample (the aggregate)
             n = min(len(c.ours), len(c.theirs))
             c.unreachable = smallest_p(len(c.ours), len(c.theirs)) >= c.level
-            if n and len(c.ours) and len(c.theirs):
-                c.power_now = power(c.ours, c.theirs, n, c.level)
-                c.seeds_needed = seeds_for_power(c.ours, c.theirs, c.level)
+            c.power_now = power(c.ours, c.theirs, n, c.level)
+            c.seeds_needed = seeds_for_power(c.ours, c.theirs, c.level)
 
 
 def power_text(c: Comparison) -> str:
     """The power line of an undecided comparison, in words."""
-    if c.word != "no clear difference" or c.level is None:
+    if c.word != "no clear difference" or c.level is None or c.power_now is None:
         return ""
     n = min(len(c.ours), len(c.theirs))
     if c.unreachable:

@@ -512,20 +512,24 @@ def on_its_back(study: Study, g: EnvGroup) -> list[str]:
     any CPU."""
     shares: dict[str, list[tuple[int, float | None]]] = {}
     backfilled: set[str] = set()
+    refilled = 0  # runs whose final evaluation a backfill re-simulated
     for run in sorted(g.run_rows(), key=lambda r: r.seed):
         episodes = g.store.eval_episodes(run.id)
         last = [e for e in episodes if episodes and e.evaluation == episodes[-1].evaluation]
         values = [e.upside_down for e in last if e.upside_down is not None]
         share = float(np.mean(values)) if values else None
         backfilled |= {e.backfill_cpu for e in last if e.backfill_cpu}
+        refilled += any(e.backfill_cpu for e in last)
         shares.setdefault(g.methods[run.id], []).append((run.seed, share))
     seeds = sorted({seed for runs in shares.values() for seed, _ in runs})
-    source = (
-        "re-simulated after training on " + ", ".join(sorted(backfilled)) + " (`mddpg db "
-        "backfill`: the runs predate stored evaluation episodes)"
-        if backfilled
-        else "recorded as each run evaluated"
-    )
+    source = "recorded as each run evaluated"
+    if backfilled:
+        source += (
+            f", except for {refilled} of the {len(g.methods)} runs, which predate stored "
+            "evaluation episodes: re-simulated from their final policies after training on "
+            + ", ".join(sorted(backfilled))
+            + " (`mddpg db backfill`)"
+        )
     lines = [
         f"## {g.env}: on its back",
         "",

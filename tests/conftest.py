@@ -141,7 +141,7 @@ GRID_ARGS = [
     "--set",
     "learning_starts=100",
     "--set",
-    "eval_every=200",
+    "eval_every=100",  # often enough that every run evaluates before multi's agents end
     "--set",
     "eval_episodes=1",
 ]

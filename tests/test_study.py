@@ -149,7 +149,8 @@ def test_a_small_study_is_tuned_run_and_reported_from_its_file(tmp_path: Path) -
     for r, holm_p in zip(judged, adjusted, strict=True):
         assert r["p_adjusted"] == pytest.approx(holm_p)
         assert (r["verdict"] == "no clear difference") == (holm_p >= verdicts.ALPHA)
-        assert r["seeds_cannot_decide"] is True  # 3 seeds: p is at least 0.1
+        if r["env_id"] != "aggregate":  # the aggregate has no scores of its own to resample
+            assert r["seeds_cannot_decide"] is True  # 3 seeds: p is at least 0.1
     text = (out / "report.md").read_text()
     assert "### Pendulum-v1 at 600 env steps" in text and "P(multi-n2 > method)" in text
     assert "3 seeds cannot reach p < " in text

@@ -317,7 +317,10 @@ def test_usage_errors_are_one_line_with_exit_code_2(tmp_path: Path, args: list[s
     ("args", "message"),
     [
         (["runs", "--format", "xml"], "error: --format must be table, json or csv ("),
-        (["export", "--table", "logs"], "error: --table must be runs, episodes, agents or evals ("),
+        (
+            ["export", "--table", "logs"],
+            "error: --table must be runs, episodes, agents, evals or eval_episodes (",
+        ),
         (["plot", "--y", "reward"], "--y must be eval, train, sigma, distance, critic_loss or "),
     ],
 )

@@ -238,7 +238,14 @@ def test_settings_file_loads_for_every_method_and_names_its_registered_env(
         assert config.env == env_id and config.hidden == 64
     assert resolve_env_id(env_id) == env_id
     compare = tomllib.loads(path.read_text())["compare"]
-    assert set(compare) == {"threshold", "success_above", "random_return", "best_return"}
+    assert set(compare) == {
+        "threshold",
+        "success_above",
+        "solved_at",
+        "random_return",
+        "best_return",
+    }
+    assert compare["success_above"] < compare["solved_at"] <= compare["best_return"]
     assert compare["random_return"] < compare["threshold"] <= compare["best_return"]
     assert compare["success_above"] == 0.0
 

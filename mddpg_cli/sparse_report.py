@@ -60,6 +60,7 @@ from mddpg_cli.curves import EnvGroup, evaluated, method_order
 from mddpg_cli.settings import compare_table
 from mddpg_cli.store import Store, read_frame
 from mddpg_cli.study_file import CLOCKS as STUDY_CLOCKS
+from mddpg_cli.verdicts import cell as verdict_cell
 from mddpg_cli.verdicts import fields as verdict_fields
 from mddpg_cli.verdicts import power_text
 
@@ -331,13 +332,6 @@ def sparse_lines(
     return lines
 
 
-def _verdict_cell(judged: Judged, key: tuple[str, str, str]) -> str:
-    found = judged.get(key)
-    if found is None or found.adjusted is None:
-        return "-"
-    return f"{found.word} (Holm p {found.adjusted:.3f})"
-
-
 def _env_lines(study: Study, rows: list[SparseRow], order: list[str], judged: Judged) -> list[str]:
     c = study.challenger
     mine = {r.method: r for r in rows}
@@ -367,12 +361,12 @@ def _env_lines(study: Study, rows: list[SparseRow], order: list[str], judged: Ju
             str(n) + (f" ({r.left_out} unfinished left out)" if r.left_out else ""),
             f"{r.successes}/{n} = {r.rate:.2f} [{r.rate_low:.2f}, {r.rate_high:.2f}]",
             _p(r.fisher_p),
-            _verdict_cell(judged, (r.env, method, "success")),
+            verdict_cell(judged.get((r.env, method, "success"))),
         ]
         for clock in study.clocks:
             f = r.first_reward[clock]
             sooner = "-" if f.p_sooner is None else f"{f.p_sooner:.2f}"
-            verdict = _verdict_cell(judged, (r.env, method, clock))
+            verdict = verdict_cell(judged.get((r.env, method, clock)))
             cells += [f"{f.found}/{n}", _median_text(f), sooner, _p(f.p_value), verdict]
         lines.append("| " + " | ".join(cells) + " |")
         if r.undecided:

@@ -231,13 +231,6 @@ def trimmed_envs(reports: dict[str, dict[str, Report]], clock: str) -> dict[str,
     return out
 
 
-def _aggregate_word(judged: dict[tuple[str, str], Comparison], clock: str, method: str) -> str:
-    found = judged.get((clock, method))
-    if found is None or found.adjusted is None:
-        return "-"
-    return f"{found.word} (Holm p {found.adjusted:.3f})"
-
-
 def aggregate_lines(
     study: Study,
     result: list[Aggregate],
@@ -269,7 +262,7 @@ def aggregate_lines(
         cells = [_num(per_env.get(method, {}).get(e), 2) for e in envs]
         lines.append(
             f"| {method} | {a.envs} | {a.runs} | {a.iqm:.2f} [{a.iqm_low:.2f}, {a.iqm_high:.2f}] "
-            f"| {p} | {_num(a.p_value, 3)} | {_aggregate_word(judged, clock, method)} "
+            f"| {p} | {_num(a.p_value, 3)} | {verdicts.cell(judged.get((clock, method)))} "
             f"| {' | '.join(cells)} |"
         )
     gone = trimmed_envs(reports, clock)
@@ -391,7 +384,7 @@ def judge(
             record |= verdicts.fields(item)
             record["power_text"] = verdicts.power_text(item)
     if loops:
-        _note_loop_verdicts(study, reports, loops, aggregates)
+        _note_loop_verdicts(study, reports, scores, loops, aggregates)
     by_aggregate = {(str(x.extra["clock"]), x.method): x for x in scores if "aggregate" in x.extra}
     by_sparse = {
         (x.extra["row"].env, x.method, str(x.extra["what"])): x  # type: ignore[attr-defined]
@@ -407,11 +400,12 @@ def _aggregate(reports: dict[str, dict[str, Report]], view: str, c: str) -> list
 def _note_loop_verdicts(
     study: Study,
     reports: dict[str, dict[str, Report]],
+    scores: list[Comparison],
     loops: dict[str, dict[str, Report]],
     aggregates: dict[str, list[Aggregate]],
 ) -> None:
     """Decide the score family with the loop counter as the agent-step clock; mark the
-    agent-step records whose word differs there."""
+    agent-step records (of `scores`, the family as decided) whose word differs there."""
     c = study.challenger
     swapped = {
         env: {**by_clock, "agent_steps": loops[env]["loop_steps"]}
@@ -420,8 +414,7 @@ def _note_loop_verdicts(
     swapped_aggregates = {**aggregates, "agent_steps": _aggregate(swapped, "agent_steps", c)}
     shadow = verdicts.score_comparisons(swapped, swapped_aggregates, c, study.clocks)
     verdicts.decide(shadow, c)
-    mine = verdicts.score_comparisons(reports, aggregates, c, study.clocks)
-    for ours, theirs in zip(mine, shadow, strict=True):
+    for ours, theirs in zip(scores, shadow, strict=True):
         record = ours.extra.get("record")
         if record is None or ours.question.endswith("env steps"):
             continue

@@ -131,6 +131,13 @@ def decide(comparisons: list[Comparison], challenger: str) -> None:
             c.seeds_needed = seeds_for_power(c.ours, c.theirs, c.level)
 
 
+def cell(c: Comparison | None) -> str:
+    """A table cell of a comparison's verdict: its word with its Holm p, or "-"."""
+    if c is None or c.adjusted is None:
+        return "-"
+    return f"{c.word} (Holm p {c.adjusted:.3f})"
+
+
 def power_text(c: Comparison) -> str:
     """The power line of an undecided comparison, in words."""
     if c.word != "no clear difference" or c.level is None or c.power_now is None:

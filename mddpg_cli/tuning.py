@@ -116,16 +116,99 @@ class _Running:
     """One trial's pack training in a worker process."""
 
     def __init__(
-        self, opt: Any, trial: Any, result: TrialResult, jobs: list[Any], db: str, reported: int
+        self,
+        opt: Any,
+        trial: Any,
+        result: TrialResult,
+        jobs: list[Any],
+        db: str,
+        reported: int,
+        store: Any,
     ) -> None:
         from mddpg_cli.grid import run_in_child, worker_context
+        from mddpg_cli.store import RunFilter
 
         self.opt, self.trial, self.result, self.jobs = opt, trial, result, jobs
         self.reported = reported  # evaluations reported to the pruner (before a restart too)
+        self.resumed = [j.resume_id for j in jobs if j.resume_id is not None]
+        self.start = sum(  # the env steps its resumed runs start from: their checkpoints
+            store.get_run(i).checkpoint_env_steps or 0 for i in self.resumed
+        )
+        self.before = {r.id for r in store.runs(RunFilter(group=result.group))} - set(
+            self.resumed
+        )  # the group's runs before it started (kept seeds)
+        self.steps = sum(job.settings["steps"] for job in jobs) - self.start  # to train
         self.process = worker_context().Process(
             target=run_in_child, args=(jobs, db, result.group), name=result.group
         )
         self.process.start()
+
+
+PROGRESS_EVERY_S = 60.0  # a progress line at least this often while trials train
+
+
+class _Progress:
+    """`study tune`'s progress: trials ended of those to run, env steps trained of those
+    planned (a trial read from the database or pruned plans less), the rate since the
+    start and the time left at that rate."""
+
+    def __init__(self, trials: int, steps: int) -> None:
+        self.trials, self.steps = trials, steps
+        self.ended = 0
+        self.trained = 0  # env steps trained by trials that ended
+        self.t0 = self.said = time.monotonic()
+
+    def started(self, planned: int, running: _Running | None) -> None:
+        """A trial of `planned` env steps started (`running`), or was read (None)."""
+        self.steps += (running.steps if running is not None else 0) - planned
+        self.ended += running is None
+
+    def finished(self, job: _Running, store: Any) -> None:
+        trained = _trained(job, store)
+        self.trained += trained
+        self.steps -= job.steps - trained  # a pruned or failed trial trains no more
+        self.ended += 1
+
+    def line(self, running: list[_Running], store: Any) -> str | None:
+        """The progress line, once per PROGRESS_EVERY_S (else None)."""
+        from mddpg_cli.cost import duration
+
+        now = time.monotonic()
+        if now - self.said < PROGRESS_EVERY_S:
+            return None
+        self.said = now
+        done = self.trained + sum(_trained(job, store) for job in running)
+        rate = done / max(now - self.t0, 1e-9)
+        line = (
+            f"{time.strftime('%H:%M:%S')} tuning: {self.ended} of {self.trials} trial(s) "
+            f"ended, {len(running)} training, {done:,} of {self.steps:,} env steps "
+            f"({100 * done / max(self.steps, 1):.0f}%), {rate:,.0f} env steps/s"
+        )
+        if rate > 0:
+            line += f", {duration(max(0, self.steps - done) / rate)} left"
+        return line
+
+
+def _trained(job: _Running, store: Any) -> int:
+    """The env steps a trial's runs have trained since it started: its resumed runs and
+    the runs its group gained."""
+    from mddpg_cli.store import RunFilter
+
+    runs = {r.id: r for r in store.runs(RunFilter(group=job.result.group))}
+    mine = [r for i, r in runs.items() if i not in job.before]
+    mine += [store.get_run(i) for i in job.resumed if i not in runs]
+    return max(0, sum(r.env_steps for r in mine) - job.start)
+
+
+def trial_jobs(study: Study, env: str, method: str, values: dict[str, Any]) -> list[Any]:
+    """A trial's cells: the method at `values` (over the study file's settings) on every
+    tuning seed, at the tuning budget, evaluated `evaluations` times."""
+    tuning = study.tune
+    assert tuning is not None
+    steps = tuning.steps(study.envs[env].steps)
+    extra = {"eval_every": max(1, steps // tuning.evaluations)}
+    return jobs_for(study, env, [method], tuning.seeds, {}, steps=steps, extra=extra,
+                    trial=values)  # fmt: skip
 
 
 def tune(
@@ -134,8 +217,10 @@ def tune(
     *,
     parallel: int,
     say: Callable[[str], None],
+    price: Callable[[list[list[Any]]], str] | None = None,
 ) -> list[TrialResult]:
-    """Run (or resume) every env's tuning; returns every trial's result."""
+    """Run (or resume) every env's tuning; returns every trial's result. `price`: the
+    time-estimate line of packs (said before the first trial starts)."""
     import optuna
 
     from mddpg_cli.grid import warm_workers
@@ -209,15 +294,16 @@ def tune(
             else:
                 sources.append((env, method, opt, max(0, tuning.trials - len(taken))))
 
+    def planned(env: str, method: str) -> int:
+        """A fresh trial's env steps: every tuning seed at the tuning budget."""
+        return len(tuning.seeds) * tuning.steps(study.envs[env].steps)
+
     def start(env: str, method: str, opt: Any, trial: Any, reported: int) -> _Running | None:
         params = tuning.params(env, method)
         raw = {p.name: _suggest(trial, p, None if p.bundle else field_type(p.name)) for p in params}
         values = settings_of(params, raw)
         group = trial_group(env, method, values)
-        steps = tuning.steps(study.envs[env].steps)
-        extra = {"eval_every": max(1, steps // tuning.evaluations)}
-        jobs = jobs_for(study, env, [method], tuning.seeds, {}, steps=steps, extra=extra,
-                        trial=values)  # fmt: skip
+        jobs = trial_jobs(study, env, method, values)
         if any(job.result.group == group for job in running):
             deferred.append((env, method, opt, trial, reported))  # the same settings: wait
             return None
@@ -235,10 +321,36 @@ def tune(
                 result.score = trial_score(store, [r.id for r in runs], tuning.score)
                 opt.tell(trial, result.score)
             results.append(result)
+            progress.started(planned(env, method), None)
             say(f"trial {group}: {result.state}, read from {tuning.db.name}")
             return None
-        say(f"trial {group}: training {len(laid.todo)} run(s) at {steps:,} env steps")
-        return _Running(opt, trial, result, laid.todo, url, reported)
+        job = _Running(opt, trial, result, laid.todo, url, reported, store)
+        progress.started(planned(env, method), job)
+        steps, new = tuning.steps(study.envs[env].steps), len(laid.todo) - len(job.resumed)
+        if job.resumed:
+            at = sorted({store.get_run(i).checkpoint_env_steps or 0 for i in job.resumed})
+            line = (
+                f"resuming {len(job.resumed)} run(s) from {'/'.join(f'{n:,}' for n in at)} "
+                f"of {steps:,} env steps"
+            )
+            line += f", training {new} new" if new else ""
+        else:
+            line = f"training {new} run(s) at {steps:,} env steps"
+        say(f"trial {group}: {line}")
+        return job
+
+    fresh = [(env, method) for env, method, _, left in sources for _ in range(left)]
+    if price is not None and (fresh or resumed):
+        packs = [trial_jobs(study, env, method, {}) for env, method in fresh]
+        for env, method, _, trial, _ in resumed:
+            values = settings_of(tuning.params(env, method), dict(trial.params))
+            packs.append(plan(store, None, trial_jobs(study, env, method, values)).todo)
+        say(price([pack for pack in packs if pack]))
+    progress = _Progress(
+        len(fresh) + len(resumed),
+        sum(planned(env, method) for env, method in fresh)
+        + sum(planned(env, method) for env, method, *_ in resumed),
+    )
 
     workers = parallel
     running: list[_Running] = []
@@ -268,9 +380,13 @@ def tune(
             for job in list(running):
                 if _poll(job, store, tuning, say):
                     running.remove(job)
+                    progress.finished(job, store)
                     results.append(job.result)
                     queue += deferred  # a twin of a trial that ended is read, not trained
                     deferred.clear()
+            line = progress.line(running, store)
+            if line is not None:
+                say(line)
     except KeyboardInterrupt:
         for job in running:
             if job.process.is_alive():
@@ -382,17 +498,38 @@ def _value(result: TrialResult) -> float:
 
 
 def write_tuned(study: Study, chosen: dict[str, dict[str, dict[str, Any]]]) -> None:
-    """The chosen settings as TOML, one table per env and part ("shared" or a method)."""
+    """The chosen settings as TOML, one table per env and part ("shared" or a method),
+    in the study file's order. A file that already says the same is left as it is (a
+    shipped file stays byte for byte, whatever its comments)."""
+    import tomllib
+
     assert study.tune is not None
+    out = study.tune.out
+
+    def rank(items: list[str]) -> Callable[[str], int]:  # the study's order; others last
+        return lambda item: items.index(item) if item in items else len(items)
+
+    envs, parts_order = list(study.envs), ["shared", *study.methods]
+    tables = {
+        env: {part: chosen[env][part] for part in sorted(chosen[env], key=rank(parts_order))}
+        for env in sorted(chosen, key=rank(envs))
+    }
+    kept = {env: {p: v for p, v in parts.items() if v} for env, parts in tables.items()}
+    wanted = {env: parts for env, parts in kept.items() if parts}
+    if out.exists():
+        try:
+            if tomllib.loads(out.read_text()) == wanted:
+                return
+        except tomllib.TOMLDecodeError:
+            pass  # written again below
     lines = [
         f"# Written by `mddpg study tune {study.path.name}`: the tuned settings that",
         "# `mddpg study run` applies (per env: shared by every method, then each method's).",
         "",
     ]
-    for env, parts in chosen.items():
+    for env, parts in wanted.items():
         for part, values in parts.items():
-            if values:
-                lines.append(f'["{env}"."{part}"]')
-                lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
-                lines.append("")
-    study.tune.out.write_text("\n".join(lines))
+            lines.append(f'["{env}"."{part}"]')
+            lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+            lines.append("")
+    out.write_text("\n".join(lines))

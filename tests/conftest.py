@@ -149,13 +149,16 @@ GRID_ARGS = [
 
 @pytest.fixture(scope="session")
 def grid_db(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, Any]:
-    """A real tiny compare grid (2 envs x 3 methods x 2 seeds) run once for the session."""
+    """A real tiny compare grid (2 envs x 3 methods x 2 seeds) run once for the session,
+    its log (stderr is no terminal) with a progress line at every poll."""
     from typer.testing import CliRunner
 
     from mddpg_cli.cli import app
+    from mddpg_cli.commands import grid_run
 
     folder = tmp_path_factory.mktemp("grid")
     db = folder / "runs.db"
+    every, grid_run.PROGRESS_EVERY_S = grid_run.PROGRESS_EVERY_S, 0.0
     result = CliRunner().invoke(
         app,
         [
@@ -169,6 +172,7 @@ def grid_db(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, Any]:
             str(folder / "tiny.png"),
         ],
     )
+    grid_run.PROGRESS_EVERY_S = every
     assert result.exit_code == 0, result.output
     return db, "tiny", result
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import sqlite3
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,23 @@ def test_off_a_terminal_the_closing_line_starts_a_line_of_its_own(
 ) -> None:
     _, group, result = grid_db  # CliRunner: stderr is not a terminal
     assert f"\ngroup {group} finished in " in result.stderr, result.stderr[-300:]
+
+
+def test_off_a_terminal_the_log_says_each_run_that_ends_and_how_far_the_grid_is(
+    grid_db: tuple[Path, str, Any],
+) -> None:
+    _, group, result = grid_db
+    said = " ".join(result.stderr.split())  # the console wraps at 80 columns
+    for env in ("Pendulum-v1", "InvertedPendulum-v5"):
+        for algo in ("ddpg", "ddpg-param", "multi"):
+            for seed in (0, 1):
+                assert f"({env} {algo} seed {seed}) finished at 600 env steps, last eval " in said
+    progress = re.findall(r"tiny: (\d+) of 12 run\(s\) ended, ([\d,]+) of 7,200 env steps", said)
+    assert progress[-1] == ("12", "7,200"), said[-600:]  # the last line: all of it done
+    ended = [int(n) for n, _ in progress]
+    steps = [int(s.replace(",", "")) for _, s in progress]
+    assert ended == sorted(ended) and steps == sorted(steps)  # it only goes forward
+    assert f"{group}: 12/12 finished" in result.stderr  # then the table a terminal shows
 
 
 def test_the_report_has_every_env_and_method_with_statistics(
@@ -750,3 +768,19 @@ def test_the_live_progress_table_fits_the_terminal_and_never_cuts_an_env_id(
     text = console.export_text()
     assert "InvertedPendulum-v5" in text and "Pendulum-v1" in text and "…" not in text
     assert "2 waiting" in text and max(len(line) for line in text.splitlines()) <= width
+
+
+def test_the_progress_table_names_a_run_by_its_study_method(grid_db: tuple[Path, str, Any]) -> None:
+    from rich.console import Console
+
+    from mddpg_cli.commands.grid_run import progress_table
+    from mddpg_cli.store import Store
+
+    db, group, _ = grid_db
+    console = Console(width=120, record=True, file=open(os.devnull, "w"))  # noqa: SIM115
+    methods = {"Pendulum-v1 multi seed 0": "multi-n9"}  # a study's name for that cell
+    console.print(progress_table(Store(str(db), create=False), group, 12, console, methods))
+    lines = console.export_text().splitlines()
+    assert any("method" in line.split() for line in lines[:4])  # the column's header
+    (row,) = [line for line in lines if "multi-n9" in line]
+    assert "Pendulum-v1" in row and " 0 " in row

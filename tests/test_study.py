@@ -19,8 +19,9 @@ import pytest
 from typer.testing import CliRunner, Result
 
 from mddpg_cli import study as studies
-from mddpg_cli import verdicts
+from mddpg_cli import tuning, verdicts
 from mddpg_cli.cli import app
+from mddpg_cli.commands import grid_run
 from mddpg_cli.config import build_config
 
 runner = CliRunner()
@@ -89,9 +90,18 @@ def _invoke(*args: str) -> Result:
 
 
 @pytest.mark.slow
-def test_a_small_study_is_tuned_run_and_reported_from_its_file(tmp_path: Path) -> None:
+def test_a_small_study_is_tuned_run_and_reported_from_its_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a progress line at every poll instead of every minute (stderr is not a terminal)
+    monkeypatch.setattr(tuning, "PROGRESS_EVERY_S", 0.0)
+    monkeypatch.setattr(grid_run, "PROGRESS_EVERY_S", 0.0)
     path = _write(tmp_path)
     tuned = _invoke("study", "tune", str(path))
+    said = " ".join(tuned.stderr.split())  # the console wraps at 80 columns
+    assert "estimate: " in said and " for 8 trial(s), " in said, said
+    assert "tuning: 0 of 8 trial(s) ended, " in said, said
+    assert "tuning: 8 of 8 trial(s) ended, 0 training, 7,200 of 7,200 env steps (100%)" in said
     # every trial in the table, one chosen per env and method
     table = [
         line for line in tuned.stdout.splitlines() if line.startswith("| ") and "ou_dt" in line
@@ -109,8 +119,15 @@ def test_a_small_study_is_tuned_run_and_reported_from_its_file(tmp_path: Path) -
 
     ran = _invoke("study", "run", str(path))
     # each env's estimate is scaled to the finished trials of its shapes in the tuning db
-    said = " ".join(ran.stderr.split())  # the console wraps at 80 columns
+    said = " ".join(ran.stderr.split())
     assert said.count("finished pack(s) of its shapes in the database") == 2, said
+    # off a terminal: a line per run that ends, named by its study method, and progress
+    for env in ("Pendulum-v1", "InvertedPendulum-v5"):
+        for method in ("ddpg", "multi-n2"):
+            for seed in (0, 1, 2):
+                assert f"({env} {method} seed {seed}) finished at 600 env steps" in said
+    for short in ("pendulum", "inverted_pendulum"):
+        assert f"small-{short}: 6 of 6 run(s) ended, 3,600 of 3,600 env steps (100%)" in said
     for env, short in (("Pendulum-v1", "pendulum"), ("InvertedPendulum-v5", "inverted_pendulum")):
         rows = _query(
             tmp_path / f"{short}.db",
@@ -300,6 +317,8 @@ def test_tuning_resumes_after_kill_9_without_training_a_run_twice(tmp_path: Path
     assert len(runs) == 8 and {s for _, _, s in runs} == {"finished"}  # 4 trials x 2 seeds
     assert len({(g, s) for g, s, _ in runs}) == 8  # no cell trained twice
     assert "(chosen)" in result.stdout
+    said = " ".join(result.stderr.split())
+    assert "resuming " in said and " of 2,000 env steps" in said, said  # and from where
 
 
 @pytest.mark.slow
@@ -338,6 +357,11 @@ def test_the_paper_study_tuning_is_reproduced_from_its_shipped_trials(tmp_path: 
         (PAPER / "tuned.toml").read_text()
     )
     assert _query(tmp_path / "tuning.db", "select count(*) from runs") == [(120,)]  # read only
+    # tuned again over a tuned.toml that says the same: the file is left byte for byte
+    shipped = "# kept as it is\n" + (PAPER / "tuned.toml").read_text()
+    (tmp_path / "tuned.toml").write_text(shipped)
+    _invoke("study", "tune", str(path))
+    assert (tmp_path / "tuned.toml").read_text() == shipped
 
 
 @pytest.mark.slow

@@ -100,39 +100,122 @@ def train_packs(
     address: str | None,
     err: Console,
     again: str | None = None,
+    methods: dict[str, str] | None = None,
 ) -> list[str]:
-    """Train the packs of `group` with the live table on stderr (compare and study run);
-    returns one line per failed pack. Ctrl-C marks the unfinished runs interrupted, and
-    says how to continue (`again`: by default compare's --resume)."""
+    """Train the packs of `group` (compare and study run) with the live table on a
+    terminal, and off one (a log, a pipe) a line per finished run and a progress line
+    every PROGRESS_EVERY_S; returns one line per failed pack. `methods`: a study's method
+    name for each run name (the runs' table names runs by it). Ctrl-C marks the
+    unfinished runs interrupted, and says how to continue (`again`: by default compare's
+    --resume)."""
     from mddpg_cli import grid
 
     started = time.perf_counter()
-    with Live(progress_table(store, group, total, err), console=err, refresh_per_second=1) as live:
+    names = methods or {}
+    live: Live | None = None
+    log: ProgressLog | None = None
+    if err.is_terminal:
+        table = progress_table(store, group, total, err, names)
+        live = Live(table, console=err, refresh_per_second=1)
+        live.start()
+    else:
+        log = ProgressLog(store, group, packs, err)
 
-        def poll() -> None:
-            live.update(progress_table(store, group, total, err))
+    def poll() -> None:
+        if live is not None:
+            live.update(progress_table(store, group, total, err, names))
+        if log is not None:
+            log.poll()
 
-        try:
-            if backend is Backend.local:
-                errors = grid.run_local(packs, url, group, workers, poll)
-            else:
-                errors = grid.run_ray(packs, url, group, workers, address, poll)
-        except KeyboardInterrupt:
-            marked = grid.mark_unfinished_interrupted(store, group)
-            live.update(progress_table(store, group, total, err))
-            err.print(
-                f"interrupted: finished runs are kept, {marked} unfinished run(s) marked "
-                "interrupted; continue with "
-                + (again or f"the same command and --resume --group {group}")
-            )
-            raise
+    try:
+        if backend is Backend.local:
+            errors = grid.run_local(packs, url, group, workers, poll)
+        else:
+            errors = grid.run_ray(packs, url, group, workers, address, poll)
         poll()
-    if not err.is_terminal:
-        err.line()  # off a terminal the live table's last render ends without a newline
+    except KeyboardInterrupt:
+        marked = grid.mark_unfinished_interrupted(store, group)
+        poll()
+        if live is not None:
+            live.stop()
+        err.print(
+            f"interrupted: finished runs are kept, {marked} unfinished run(s) marked "
+            "interrupted; continue with "
+            + (again or f"the same command and --resume --group {group}")
+        )
+        raise
+    if live is not None:
+        live.stop()
+    else:  # the log ends with the table the terminal would have shown
+        err.print(progress_table(store, group, total, err, names))
     err.print(f"group {group} finished in {time.perf_counter() - started:.0f} s")
     for error in errors:
         err.print(f"[red]a run failed:[/] {error}")
     return errors
+
+
+PROGRESS_EVERY_S = 60.0  # off a terminal: a progress line at least this often
+ENDED = ("finished", "failed", "diverged", "pruned")
+
+
+class ProgressLog:
+    """A grid's progress as lines for a log: one per run that ends, and every
+    PROGRESS_EVERY_S the runs ended, the env steps done of the grid's, the rate since
+    the start and the time left at that rate."""
+
+    def __init__(self, store: Store, group: str, packs: list[Any], err: Console) -> None:
+        from mddpg_cli import grid
+
+        self.store, self.group, self.err = store, group, err
+        before = {r.id: r for r in grid.group_runs(store, group)}
+        self.start = {  # env steps each run starts from (a resumed one: its checkpoint)
+            job.resume_id: before[job.resume_id].checkpoint_env_steps or 0
+            for pack in packs
+            for job in pack
+            if job.resume_id in before
+        }
+        self.before = set(before)
+        self.ended = {r.id for r in before.values() if r.status in ENDED}
+        self.runs = sum(len(pack) for pack in packs)
+        self.steps = sum(
+            (before[j.resume_id].budget if j.resume_id in before else j.settings["steps"])
+            - self.start.get(j.resume_id, 0)
+            for pack in packs
+            for j in pack
+        )
+        self.t0 = self.said = time.monotonic()
+
+    def poll(self) -> None:
+        from mddpg_cli import grid
+
+        runs = grid.group_runs(self.store, self.group)
+        trained = [r for r in runs if r.id in self.start or r.id not in self.before]
+        for run in trained:
+            if run.status in ENDED and run.id not in self.ended:
+                self.ended.add(run.id)
+                last = "" if run.final_return is None else f", last eval {run.final_return:,.1f}"
+                self.say(
+                    f"run {run.id} ({run.name or run.algo}) {run.status} at "
+                    f"{run.env_steps:,} env steps{last}"
+                )
+        now = time.monotonic()
+        if now - self.said < PROGRESS_EVERY_S:
+            return
+        self.said = now
+        done = sum(max(0, r.env_steps - self.start.get(r.id, 0)) for r in trained)
+        ended = sum(r.status in ENDED for r in trained)
+        rate = done / max(now - self.t0, 1e-9)
+        line = (
+            f"{self.group}: {ended} of {self.runs} run(s) ended, {done:,} of "
+            f"{self.steps:,} env steps ({100 * done / max(self.steps, 1):.0f}%), "
+            f"{rate:,.0f} env steps/s"
+        )
+        if rate > 0:
+            line += f", {duration(max(0, self.steps - done) / rate)} left"
+        self.say(line)
+
+    def say(self, line: str) -> None:
+        self.err.print(f"{time.strftime('%H:%M:%S')} {line}", markup=False, highlight=False)
 
 
 def parse_sets(items: list[str], *, grid: bool = True) -> dict[str, Any]:
@@ -313,9 +396,12 @@ def check_envs(env_ids: list[str], jobs: list[Any]) -> None:
         resolve(job.settings)  # every cell's config is valid
 
 
-def progress_table(store: Store, group: str, total: int, console: Console) -> Table:
+def progress_table(
+    store: Store, group: str, total: int, console: Console, methods: dict[str, str] | None = None
+) -> Table:
     """The live table of the grid's runs, fitted to the terminal like the result tables:
-    env ids are never cut; the rate, then the last eval, go first when it is narrow."""
+    env ids are never cut; the rate, then the last eval, go first when it is narrow.
+    `methods`: a study's method name for each run name (else a run shows its algo)."""
     from mddpg_cli import grid
 
     runs = grid.group_runs(store, group)
@@ -331,7 +417,10 @@ def progress_table(store: Store, group: str, total: int, console: Console) -> Ta
     columns = [
         Column("run", [str(r.id) for r in runs] + blank),
         Column("env", [r.env_id for r in runs] + waiting),
-        Column("algo", [r.algo for r in runs] + blank),
+        Column(
+            "method" if methods else "algo",
+            [(methods or {}).get(r.name or "", r.algo) for r in runs] + blank,
+        ),
         Column("seed", [str(r.seed) for r in runs] + blank),
         Column("status", [r.status for r in runs] + blank),
         Column("env steps", [f"{r.env_steps}/{r.budget}" for r in runs] + blank, priority=1),

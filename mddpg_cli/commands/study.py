@@ -87,6 +87,7 @@ def tune(
     chosen settings, which `mddpg study run` applies, and print the trial table.
     Stopped (Ctrl-C, kill), the same command resumes where it stopped."""
     from mddpg_cli import tuning
+    from mddpg_cli.store import Store
     from mddpg_cli.study import read_tuned
 
     study = _load(file)
@@ -103,8 +104,16 @@ def tune(
         f"{', '.join(map(str, study.tune.seeds))} ({study.tune.sampler} sampler, "
         f"{workers} trial(s) at once) -> {study.tune.db}"
     )
+    store = Store(str(study.tune.db), create=False) if study.tune.db.exists() else None
+
+    def price(packs: list[Any]) -> str:
+        """The trials' time (each trial one pack), at the study file's settings of each
+        method for the trials not asked for yet."""
+        found = grid_estimate(packs, store, workers)
+        return estimate_line(found, workers, len(packs)).replace(" pack(s)", " trial(s)", 1)
+
     try:
-        results = tuning.tune(study, chosen_envs, parallel=workers, say=err.print)
+        results = tuning.tune(study, chosen_envs, parallel=workers, say=err.print, price=price)
     except KeyboardInterrupt:
         err.print(f"interrupted: continue with `mddpg study tune {file}`")
         raise
@@ -244,7 +253,7 @@ def run(
         store = store or Store(path)
         errors = train_packs(
             store, database_url(path), group, packs, len(cells), workers, backend, address, err,
-            again=f"`mddpg study run {file}`",
+            again=f"`mddpg study run {file}`", methods={j.label: j.method for j in cells},
         )  # fmt: skip
         if errors:
             raise MddpgError(

@@ -97,15 +97,41 @@ def cell_settings(
 def matches(stored: dict[str, Any], wanted: dict[str, Any]) -> bool:
     """Whether a stored run's config is the cell's: every setting that changes what a run
     learns or how it is measured is equal (settings newer than the run at their default)."""
+    return not differences(stored, wanted)
+
+
+def differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """The settings where a stored run's config is not the cell's: (name, the run's
+    value, the cell's), a setting newer than the run at its default."""
+    found = []
     for name, value in wanted.items():
         if name in NOT_COMPARED:
             continue
-        if name in stored:
-            if stored[name] != value:
-                return False
-        elif value != FIELDS[name].default:
-            return False
-    return True
+        had = stored.get(name, FIELDS[name].default)
+        if had != value:
+            found.append((name, had, value))
+    return found
+
+
+def left_out(run: Any, jobs: list[Any]) -> str:
+    """A stored run that matches no cell, in one line: its id, the method of the nearest
+    cell (the fewest settings apart, its own algo and seed first), and how it differs."""
+    from mddpg_cli.runner import resolve
+
+    def apart(job: Any) -> tuple[int, int, int]:
+        diff = differences(run.config, resolve(job.settings).to_dict())
+        return (len(diff), job.algo != run.algo, job.seed != run.seed)
+
+    near = min(jobs, key=apart, default=None)
+    if near is None:
+        return f"run {run.id} ({run.algo} seed {run.seed}): no cell of its env"
+    diff = differences(run.config, resolve(near.settings).to_dict())
+    said = ", ".join(f"{name} {had} (the cell's {value})" for name, had, value in diff[:4])
+    more = f" and {len(diff) - 4} more" if len(diff) > 4 else ""
+    return (
+        f"run {run.id} ({run.algo} seed {run.seed}, nearest {near.method or near.algo} "
+        f"seed {near.seed}): {said}{more}"
+    )
 
 
 # ------------------------------------------------------------------- the cells' runs

@@ -72,6 +72,35 @@ def groups(study: Study, db: str | None = None) -> dict[str, EnvGroup]:
     return found
 
 
+def empty_methods(study: Study, found: dict[str, EnvGroup]) -> list[str]:
+    """Each env, and each method of an env, that has no runs in the report, and why: no
+    runs in its group, or runs of its algo there whose settings are not the cell's."""
+    lines = []
+    for env in study.envs:
+        g = found.get(env)
+        if g is None:
+            lines.append(f"{env}: no runs with the study's settings yet")
+            continue
+        have = set(g.methods.values())
+        stray = [
+            r for r in g.store.runs(RunFilter(group=g.group))
+            if r.env_id == env and r.id not in g.methods
+        ]  # fmt: skip
+        for method, m in study.methods.items():
+            if method in have:
+                continue
+            other = [r for r in stray if r.algo == m.algo]
+            why = (
+                f"{len(other)} run(s) of its algo ({m.algo}) in group {g.group} have other "
+                f"settings; `mddpg study run {study.path.name} --dry-run` names each and how "
+                "it differs"
+                if other
+                else f"no runs of it in group {g.group}"
+            )
+            lines.append(f"{env} {method}: {why}")
+    return lines
+
+
 def _num(value: float | None, digits: int = 1) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "-"
@@ -427,8 +456,14 @@ def _note_loop_verdicts(
 
 
 def markdown(
-    study: Study, reports: dict[str, dict[str, Report]], judged: Judged, extra: list[str]
+    study: Study,
+    reports: dict[str, dict[str, Report]],
+    judged: Judged,
+    extra: list[str],
+    empty: list[str] | None = None,
 ) -> tuple[str, list[dict[str, Any]]]:
+    """The report's text and records; `empty`: the envs and methods with no runs (see
+    `empty_methods`), said at the top."""
     c = study.challenger
     families = "; ".join(f"{name}: {what}" for name, what in verdicts.FAMILIES.items())
     md = [
@@ -467,6 +502,8 @@ def markdown(
             "In progress: these methods have fewer finished seeds than their env's study "
             f"seeds so far: {'; '.join(missing)}.",
         ]
+    if empty:
+        md += ["", "Not in this report (no runs): " + "; ".join(empty) + "."]
     aggregates = judged.aggregates
     md += ["", "## Summary", "", *summary(study, reports, aggregates)]
     md += ["", "## Verdicts", "", *verdict_lines(study, judged)]
@@ -572,7 +609,7 @@ def write(
         "",
         *variance.variance_lines(study, found),
     ]
-    text, records = markdown(study, reports, judged, extra)
+    text, records = markdown(study, reports, judged, extra, empty_methods(study, found))
     records = [{k: v for k, v in r.items() if k != "power_text"} for r in records]
     records += sparse_report.sparse_records(study, rows, judged.by_sparse)
     records += variance.variance_records(study, found)

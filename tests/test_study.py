@@ -253,6 +253,64 @@ def test_run_dry_run_plans_every_cell_and_creates_nothing(tmp_path: Path) -> Non
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study-tuned.toml", "study.toml"]
 
 
+def _stored_cells(path: Path, cells: list[tuple[str, int, dict[str, Any]]]) -> Path:
+    """Pendulum-v1's database of the small study with a finished run for each (method,
+    seed, settings changed from the cell's) in its group, as `study run` would store it."""
+    from mddpg_cli.runner import resolve
+    from mddpg_cli.store import Store
+
+    study = studies.load(path)
+    db = path.parent / "pendulum.db"
+    store = Store(str(db))
+    for method, seed, changed in cells:
+        (job,) = studies.jobs_for(study, "Pendulum-v1", [method], (seed,), {})
+        config = resolve({**job.settings, **changed}).to_dict()
+        run_id = store.create_run(config, device="cpu", group="small-pendulum", name=job.label)
+        store.sink(run_id).end("finished", None)
+    store.engine.dispose()
+    return db
+
+
+def test_the_plan_names_each_run_it_leaves_out_and_how_it_differs(tmp_path: Path) -> None:
+    path = _write(tmp_path)
+    (tmp_path / "study-tuned.toml").write_text("")
+    _stored_cells(path, [("ddpg", 0, {}), ("multi-n2", 1, {"ou_dt": 0.5, "hidden": 24})])
+    out = _invoke("study", "run", str(path), "--dry-run", "--envs", "Pendulum-v1").stdout
+    said = " ".join(out.split())
+    assert "6 cells, 1 kept, 0 resumed, 5 new" in said
+    assert "1 stored run(s) of the group match no cell (other settings) and are left out" in said
+    assert (
+        "run 2 (multi seed 1, nearest multi-n2 seed 1): hidden 24 (the cell's 16), "
+        "ou_dt 0.5 (the cell's 0.01)"
+    ) in said, said
+
+
+@pytest.mark.parametrize(
+    ("stored", "why"),
+    [
+        ([], "no runs of it in group small-pendulum"),
+        (
+            [("multi-n2", 0, {"agents": 3})],
+            "1 run(s) of its algo (multi) in group small-pendulum have other settings; "
+            "`mddpg study run study.toml --dry-run` names each and how it differs",
+        ),
+    ],
+)
+def test_the_report_names_each_method_with_no_runs_and_why(
+    tmp_path: Path, stored: list[tuple[str, int, dict[str, Any]]], why: str
+) -> None:
+    from mddpg_cli import study_report
+
+    path = _write(tmp_path)
+    (tmp_path / "study-tuned.toml").write_text("")
+    _stored_cells(path, [("ddpg", 0, {}), *stored])
+    study = studies.load(path)
+    assert study_report.empty_methods(study, study_report.groups(study)) == [
+        f"Pendulum-v1 multi-n2: {why}",
+        "InvertedPendulum-v5: no runs with the study's settings yet",
+    ]
+
+
 def test_an_env_of_its_own_seeds_gets_them_and_the_other_envs_the_files(tmp_path: Path) -> None:
     path = _write(tmp_path, SMALL.replace(PENDULUM_BUDGET, _own_seeds("5")))
     (tmp_path / "study-tuned.toml").write_text("")

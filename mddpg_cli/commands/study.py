@@ -234,14 +234,15 @@ def run(
         if laid.stray:
             head += (
                 f"; {len(laid.stray)} stored run(s) of the group match no cell (other "
-                "settings) and are left out"
+                "settings) and are left out:"
             )
+            head += "".join(f"\n  {studies.left_out(run, cells)}" for run in laid.stray)
         if dry_run:
-            stdout_console().print(head)
+            stdout_console().print(head, markup=False)
             if packs:  # each pack, and the time from the rates of finished runs in its db
                 print_plan(packs, store, workers, tuning, notes)
             continue
-        err.print(head)
+        err.print(head, markup=False)
         for note in notes:
             err.print(note)
         if not laid.todo:

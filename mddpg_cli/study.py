@@ -25,8 +25,15 @@ NOT_COMPARED = frozenset({"device", "threads", "compile", "checkpoint_every", "k
 def load(path: Path) -> Study:
     """Read and check a study file: the file itself, then every cell's settings (and that
     every budget, and every tuning budget, is above learning_starts)."""
+    from mddpg_cli.envs import resolve_env_id
+
     study = read(path)
     tune = study.tune
+    for env in study.envs:  # an env id that makes no env is the env table's mistake
+        try:
+            resolve_env_id(env)
+        except MddpgError as exc:
+            raise file_error(path, f'env."{env}"', str(exc)) from None
     for env in study.envs:  # every cell's settings are valid, and every budget can learn
         for method in study.methods:
             cell = cell_settings(study, env, method, study.seeds[0], {}, check=True)
@@ -213,4 +220,28 @@ def method_of_runs(study: Study, env: str, tuned: Tuned, runs: list[Any]) -> dic
                 if run.id not in found and run.seed == seed and matches(run.config, wanted):
                     found[run.id] = method
                     break
+    return found
+
+
+def stored_runs(study: Study, db: str | None = None) -> dict[str, tuple[Any, str, dict[int, str]]]:
+    """Each env of the study whose database and group have runs of its cells: the store,
+    the group and each run's method (run id -> method). Refused when no env has any."""
+    from mddpg_cli.store import RunFilter, Store
+
+    tuned = read_tuned(study)
+    found = {}
+    for env in study.envs:
+        path = study.db_path(env, db)
+        if "://" not in path and not Path(path).exists():
+            continue
+        store = Store(path, create=False)
+        group = study.group_name(env)
+        runs = [r for r in store.runs(RunFilter(group=group)) if r.env_id == env]
+        methods = method_of_runs(study, env, tuned, runs)
+        if methods:
+            found[env] = (store, group, methods)
+    if not found:
+        raise MddpgError(
+            f"no env of {study.path} has runs yet; run `mddpg study run {study.path}` first."
+        )
     return found

@@ -25,7 +25,6 @@ import numpy as np
 from mddpg_cli import figures, scores, sparse_report, stats, variance, verdicts
 from mddpg_cli.axes import CLOCKS
 from mddpg_cli.curves import EnvGroup, evaluated, method_order
-from mddpg_cli.errors import MddpgError
 from mddpg_cli.report import (
     ROUGH,
     ROUGH_WHY,
@@ -38,7 +37,7 @@ from mddpg_cli.report import (
 from mddpg_cli.settings import score_range
 from mddpg_cli.sparse_report import SparseRow
 from mddpg_cli.store import RunFilter, Store
-from mddpg_cli.study import method_of_runs, read_tuned
+from mddpg_cli.study import stored_runs
 from mddpg_cli.study_file import Study
 from mddpg_cli.verdicts import Comparison
 
@@ -53,23 +52,10 @@ VIEWS = {
 
 def groups(study: Study, db: str | None = None) -> dict[str, EnvGroup]:
     """Each env of the study whose database and group exist, with the runs of its cells."""
-    tuned = read_tuned(study)
-    found = {}
-    for env in study.envs:
-        path = study.db_path(env, db)
-        if "://" not in path and not Path(path).exists():
-            continue
-        store = Store(path, create=False)
-        group = study.group_name(env)
-        runs = [r for r in store.runs(RunFilter(group=group)) if r.env_id == env]
-        methods = method_of_runs(study, env, tuned, runs)
-        if methods:
-            found[env] = EnvGroup(env, store, group, methods)
-    if not found:
-        raise MddpgError(
-            f"no env of {study.path} has runs yet; run `mddpg study run {study.path}` first."
-        )
-    return found
+    return {
+        env: EnvGroup(env, store, group, methods)
+        for env, (store, group, methods) in stored_runs(study, db).items()
+    }
 
 
 def empty_methods(study: Study, found: dict[str, EnvGroup]) -> list[str]:

@@ -225,7 +225,7 @@ BAD_STUDIES = [
     ((PENDULUM_BUDGET, PENDULUM_BUDGET.replace("600", "80")), "is not above learning_starts (100)"),
     (('budget = "1/2"', 'budget = "1/10"'), "tune.budget: 60 tuning steps on Pendulum-v1"),
     ((TUNE_SPACE, TUNE_SPACE.replace("[0.01, 1.0]", "{low = 0.01, high = 1.0}")), "needs sampler"),
-    (('[env."Pendulum-v1"]', '[env."Nope-v0"]'), "unknown env id 'Nope-v0'"),
+    (('[env."Pendulum-v1"]', '[env."Nope-v0"]'), "env.\"Nope-v0\": unknown env id 'Nope-v0'"),
 ]
 
 
@@ -330,6 +330,23 @@ def test_plan_without_a_report_is_one_line_naming_the_report_to_write(tmp_path: 
         app, ["study", "plan", str(path), "--report", str(tmp_path / "report.json")]
     )
     assert broken.exit_code == 1 and "is not a report.json" in broken.stderr
+
+
+def test_report_refuses_a_study_without_runs_before_it_imports_the_figures(
+    tmp_path: Path,
+) -> None:
+    path = _write(tmp_path)
+    watch = (
+        "import atexit, sys; atexit.register(lambda: print('matplotlib' in sys.modules, "
+        f"file=sys.stderr)); sys.argv = ['mddpg', 'study', 'report', {str(path)!r}]; "
+        "from mddpg_cli.cli import main; main()"
+    )
+    done = subprocess.run([sys.executable, "-c", watch], capture_output=True, text=True)
+    assert done.returncode == 1
+    assert done.stderr.splitlines() == [
+        f"error: no env of {path} has runs yet; run `mddpg study run {path}` first.",
+        "False",  # matplotlib (and the figures' other imports) never loaded
+    ]
 
 
 def test_run_refuses_a_study_whose_tuning_has_not_run(tmp_path: Path) -> None:

@@ -295,9 +295,12 @@ def report(
     clock, sigma and d, the frame strip), and print it."""
     import json
 
-    from mddpg_cli import study_report
+    from mddpg_cli import study as studies
 
     study = _load(file)
+    studies.stored_runs(study, db)  # refused before the figures' imports when none has runs
+    from mddpg_cli import study_report
+
     found = study_report.groups(study, db)
     folder = out or study.report.out
     text, records, files = study_report.write(study, found, folder, frames=not no_frames)

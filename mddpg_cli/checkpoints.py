@@ -62,11 +62,13 @@ def read(run_id: int, path: Path) -> dict[str, Any]:
 
 
 def remove(folder: Path) -> None:
-    """Delete a run's checkpoint (and a half-written one), then its folder if now empty."""
+    """Delete a run's checkpoint (and a half-written one), then its folder and the
+    database's checkpoint folder if they are now empty (another run's folder keeps it)."""
     for name in (CHECKPOINT_FILE, TEMP_FILE):
         (folder / name).unlink(missing_ok=True)
-    with contextlib.suppress(OSError):
-        folder.rmdir()
+    for empty in (folder, folder.parent):
+        with contextlib.suppress(OSError):
+            empty.rmdir()
 
 
 # ---------------------------------------------------------------- a run's state

@@ -128,6 +128,11 @@ def resume_pack(
                 "first, or wait."
             )
         config = stored_config(row.config)
+        if row.status == "finished" and row.checkpoint_path is None:
+            raise MddpgError(
+                f"run {row.id} already finished and kept no final checkpoint, so it cannot "
+                "train on; train runs you may continue with --keep-checkpoint."
+            )
         if steps is not None:
             if steps <= row.env_steps:
                 raise MddpgError(
@@ -139,11 +144,6 @@ def resume_pack(
             raise MddpgError(
                 f"run {row.id} already finished; continue it to a larger budget with "
                 f"--steps N (above {row.env_steps})."
-            )
-        if row.status == "finished" and row.checkpoint_path is None:
-            raise MddpgError(
-                f"run {row.id} finished without keeping its final checkpoint, so it cannot "
-                "be continued; train runs you may continue with --keep-checkpoint."
             )
         if steps is not None and row.status == "finished" and _cut_short(store, row.id):
             raise MddpgError(

@@ -219,16 +219,27 @@ def _train_cli(*args: str) -> subprocess.CompletedProcess[str]:
 def test_resume_refuses_finished_runs_and_extra_settings(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
     subprocess.run([*CLI, "--steps", "300", "--db", str(db)], check=True, capture_output=True)
-    done = _resume(db)
-    assert done.returncode == 1 and "already finished" in done.stderr and "--steps N" in done.stderr
+    for more in ([], ["--steps", "900"]):  # no advice to give a budget it cannot train to
+        done = _train_cli("--resume", "1", *more, "--db", str(db))
+        assert done.returncode == 1 and done.stderr.splitlines() == [
+            "error: run 1 already finished and kept no final checkpoint, so it cannot train "
+            "on; train runs you may continue with --keep-checkpoint."
+        ]
     extra = _train_cli("--resume", "1", "--seed", "3", "--db", str(db))
     assert extra.returncode == 1 and "drop --seed" in extra.stderr
+    assert not (tmp_path / "runs.db.checkpoints").exists()  # removed on finish, folder too
+
+
+def test_a_finished_run_with_a_checkpoint_says_how_to_train_on_and_checks_the_budget(
+    tmp_path: Path,
+) -> None:
+    db = tmp_path / "runs.db"
+    args = ["--algo", "ddpg", "--env", "Pendulum-v1", *TINY_CLI, "--eval-every", "200"]
+    assert _train_cli(*args, "--steps", "300", "--keep-checkpoint", "--db", str(db)).returncode == 0
+    done = _resume(db)
+    assert done.returncode == 1 and "already finished" in done.stderr and "--steps N" in done.stderr
     smaller = _train_cli("--resume", "1", "--steps", "10", "--db", str(db))
     assert smaller.returncode == 1 and "not beyond run 1's 300 env steps" in smaller.stderr
-    longer = _train_cli("--resume", "1", "--steps", "900", "--db", str(db))
-    assert longer.returncode == 1 and "--keep-checkpoint" in longer.stderr
-    assert len(longer.stderr.strip().splitlines()) == 1
-    assert not list((tmp_path / "runs.db.checkpoints").glob("run-1/*"))  # removed on finish
 
 
 def test_a_finished_run_with_its_kept_checkpoint_trains_on_to_a_larger_budget(

@@ -6,7 +6,8 @@ database changed).
     python experiments/check_reports.py            # every shipped report
     python experiments/check_reports.py --study experiments/sparse/sparse.toml
 
-Exit status 1 names each stale report and the first line that differs. The frame strip
+Exit status 1 names each stale report and the first line that differs. The summary the
+command prints (to a pipe here) must be report.md's Summary section as it is. The frame strip
 (a figure that re-simulates stored policies) is skipped: the comparison is of report.md
 and report.json, which are read from stored data only.
 """
@@ -51,12 +52,16 @@ def check(study: Path) -> list[str]:
     with tempfile.TemporaryDirectory() as tmp:
         done = subprocess.run(
             [sys.executable, "-m", "mddpg_cli.cli", "study", "report", str(study),
-             "--out", tmp, "--no-frames", "--format", "json"],
+             "--out", tmp, "--no-frames"],
             capture_output=True, text=True, check=False,
         )  # fmt: skip
         if done.returncode != 0:
             return [f"{study}: `study report` failed: {done.stderr.strip()}"]
         problems = []
+        text = (Path(tmp) / "report.md").read_text()
+        summary = "## Summary" + text.split("## Summary", 1)[1].split("\n## ", 1)[0]
+        if done.stdout != summary.rstrip("\n") + "\n":  # printed as is off a terminal
+            problems.append(f"{study}: the printed summary is not report.md's Summary")
         for name in COMPARED:
             shipped = (shipped_out(study) / name).read_text().splitlines()
             fresh = (Path(tmp) / name).read_text().splitlines()

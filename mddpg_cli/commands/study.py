@@ -310,11 +310,16 @@ def report(
         typer.echo(json.dumps(records, indent=1))
     elif fmt is ReportFormat.md:
         typer.echo(text, nl=False)
-    else:
+    else:  # the summary: rendered on a terminal, as its markdown off one (no padding)
+        import sys
+
         from rich.markdown import Markdown
 
-        summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
-        stdout_console().print(Markdown("## Summary" + summary))
+        summary = "## Summary" + text.split("## Summary", 1)[1].split("\n## ", 1)[0]
+        if sys.stdout.isatty():
+            stdout_console().print(Markdown(summary))
+        else:
+            typer.echo(summary.rstrip("\n"))
 
 
 PLAN_HELP = (

@@ -12,7 +12,7 @@ Curves read the store only; they never train, and they draw nothing (plots.py do
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -264,14 +264,17 @@ def lines(
     x: str = "env_steps",
     window: int = 1,
     by: list[str] | None = None,
+    methods: Mapping[int, str] | None = None,
 ) -> list[Line]:
     """The lines of the figure, panel by panel (paper envs first), method by method.
 
     Without `by`, the runs of one method on one env are split by every learning
     setting that differs among them; with `by`, by those settings, and a run that
-    differs from its line's others in any other learning setting is an error. On a
-    return axis each line carries its env's threshold; the training returns of a run
-    alone on its panel carry each of its agents' returns (multi).
+    differs from its line's others in any other learning setting is an error. With
+    `methods` (run id -> a study's method name, in the study's order), a line is a
+    method's runs, labelled by its name. On a return axis each line carries its env's
+    threshold; the training returns of a run alone on its panel carry each of its
+    agents' returns (multi).
     """
     data = series(store, run_ids, y, x)
     if data.empty:
@@ -290,6 +293,18 @@ def lines(
         level = threshold(env) if y in RETURN_AXES else None
         present = set(panel["algo"])
         drawn: list[Line] = []
+        if methods is not None:  # a study's lines: one per method, named by it
+            ids_of: dict[str, list[int]] = {}
+            for r in sorted(int(r) for r in panel["run_id"].unique()):
+                ids_of.setdefault(methods[r], []).append(r)
+            for name in sorted(ids_of, key=list(dict.fromkeys(methods.values())).index):
+                members = ids_of[name]
+                algo = configs[members[0]]["algo"]
+                delta = configs[members[0]].get("delta") if algo in PARAMETER_NOISE else None
+                chosen = panel[panel["run_id"].isin(members)]
+                drawn.append(_line(chosen, members, env, algo, (), window, delta, level, name))
+            result += drawn
+            continue
         for algo in [m for m in METHODS if m in present] + sorted(present - set(METHODS)):
             chosen = panel[panel["algo"] == algo]
             ids = sorted(int(r) for r in chosen["run_id"].unique())
@@ -335,6 +350,7 @@ def _line(
     window: int,
     delta: float | None,
     level: float | None,
+    name: str | None = None,
 ) -> Line:
     per_run = [
         (g["x"].to_numpy(float), smooth(g["y"].to_numpy(float), window))
@@ -346,7 +362,9 @@ def _line(
         if len(g) == 1
     )
     grid, mean, runs, low, high = _mean_over_runs(per_run)
-    label = ", ".join([METHODS.get(algo, algo), *(f"{k}={_value_text(v)}" for k, v in settings)])
+    label = name or ", ".join(
+        [METHODS.get(algo, algo), *(f"{k}={_value_text(v)}" for k, v in settings)]
+    )
     return Line(
         env, algo, label, settings, tuple(members), grid, mean, runs, low, high, single, delta,
         level,

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from mddpg_cli import curves, playback, plots
+from mddpg_cli import curves, playback, plots, stats
 from mddpg_cli.curves import EnvGroup, method_order
 from mddpg_cli.sparse_report import sparse_rows
 from mddpg_cli.study_file import CLOCKS
@@ -34,7 +34,7 @@ def figure4(
     """Figure 4 on the clock `x`, each env's panel up to `at[env]` (its table's point)."""
     all_lines = []
     for g in found.values():
-        all_lines += curves.lines(g.store, list(g.methods), y="eval", x=x)
+        all_lines += curves.lines(g.store, list(g.methods), y="eval", x=x, methods=g.methods)
     ref = study.report.reference
     marks: dict[str, tuple[float, float]] = {}
     label = "reference point"
@@ -51,56 +51,76 @@ def figure4(
         if x == "agent_steps"
         else "Figure 4 at equal total env steps"
     )
-    fig = plots.draw(all_lines, x=x, title=title, marks=marks or None, mark_label=label)
+    styles = study_styles(study)
+    fig = plots.draw(
+        all_lines, x=x, title=title, marks=marks or None, mark_label=label, styles=styles
+    )
     for ax, env in zip(fig.axes, dict.fromkeys(line.env_id for line in all_lines), strict=False):
         ax.set_xlim(0, max(at[env], marks.get(env, (0.0, 0.0))[0]) * 1.04)
     _save(fig, path)
 
 
-def sigma_figure(found: Mapping[str, EnvGroup], path: Path) -> bool:
-    """sigma and d against delta for the parameter-noise runs; False if there are none."""
+def study_styles(study: Study) -> dict[str, tuple[str, str]]:
+    """Each method's colour and line style in every figure of the study: a family of
+    methods of one algo in shades of its colour, the method named as its algo first."""
+    order = sorted(method_order(study), key=lambda m: m != study.methods[m].algo)
+    return plots.family_styles({m: study.methods[m].algo for m in order})
+
+
+def sigma_figure(study: Study, found: Mapping[str, EnvGroup], path: Path) -> bool:
+    """sigma and d against delta for the parameter-noise methods, one line per method in
+    its study colour, each method's own delta dotted in its colour, one legend below
+    the panels; False if no method adapts sigma."""
     envs = [
         env for env, g in found.items()
         if any(r.config.get("algo") in curves.PARAMETER_NOISE for r in g.run_rows())
     ]  # fmt: skip
     if not envs:
         return False
+    styles = study_styles(study)
     fig, axes = plt.subplots(
         2, len(envs), figsize=(max(4.2 * len(envs), 6.4), 6.4), squeeze=False,
         layout="constrained",
     )  # fmt: skip
+    legend: dict[str, Any] = {}
     for col, env in enumerate(envs):
         g = found[env]
         runs = [r for r in g.run_rows() if r.algo in curves.PARAMETER_NOISE]
         ids = [r.id for r in runs]
-        deltas = {r.algo: float(r.config["delta"]) for r in runs}  # tuned per method
-        one_delta = len(set(deltas.values())) == 1
+        mine = {r.id: g.methods[r.id] for r in runs}
+        deltas = {mine[r.id]: float(r.config["delta"]) for r in runs}  # tuned per method
         for row, y in enumerate(("sigma", "distance")):
             ax = axes[row, col]
-            drawn = curves.lines(g.store, ids, y=y, x="env_steps", window=5)
-            styles = plots.line_styles(drawn)  # a method's lines of other settings differ
+            drawn = curves.lines(g.store, ids, y=y, x="env_steps", window=5, methods=mine)
             for line in drawn:
                 colour, style = styles[line.label]
-                ax.plot(line.x, line.mean, color=colour, ls=style, lw=1.4, label=line.label)
+                (artist,) = ax.plot(line.x, line.mean, color=colour, ls=style, lw=1.4)
+                legend.setdefault(line.label, artist)
                 if line.low is not None and line.high is not None:
                     ax.fill_between(line.x, line.low, line.high, color=colour, alpha=0.2, lw=0)
-            if y == "distance" and one_delta:
-                delta = next(iter(deltas.values()))
-                ax.axhline(delta, color="black", ls="--", lw=1.0, label=f"delta = {delta:g}")
-            elif y == "distance":  # each method's own target, in its colour
-                for algo, delta in deltas.items():
-                    colour = plots.method_colour(algo)
-                    ax.axhline(delta, color=colour, ls="--", lw=1.0, label=f"delta = {delta:g}")
+            if y == "distance":  # each target: in its method's colour, grey when shared
+                for delta in sorted(set(deltas.values())):
+                    whose = [m for m, d in deltas.items() if d == delta]
+                    colour = styles[whose[0]][0] if len(whose) == 1 else plots.DELTA_COLOUR
+                    name = f"{whose[0]}'s delta" if len(whose) == 1 else "delta (shared)"
+                    legend.setdefault(name, ax.axhline(delta, color=colour, ls=":", lw=1.2))
+                    ax.annotate(
+                        f"delta {delta:g}", (0.0, delta), xycoords=("axes fraction", "data"),
+                        xytext=(4, 3), textcoords="offset points", ha="left", fontsize=7,
+                        color=colour,
+                    )  # fmt: skip
             ax.set_title(env if row == 0 else "")
             ax.set_xlabel("environment steps (all agents)")
             ax.set_ylabel("sigma (parameter noise std)" if y == "sigma" else "distance d")
             ax.grid(alpha=0.3)
             ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
-            if col == 0 or (y == "distance" and not one_delta):
-                ax.legend(fontsize=7)
+    fig.legend(
+        list(legend.values()), list(legend), loc="outside lower center",
+        ncols=min(len(legend), 4), fontsize=8, frameon=False,
+    )  # fmt: skip
     fig.suptitle(
         "Adaptive parameter noise: sigma, and d against its target delta\n"
-        "(mean over seeds, 95% band, 5-episode average)",
+        f"(mean over seeds, 95% band where {stats.MIN_SEEDS} or more, 5-episode average)",
         fontsize=10,
     )
     _save(fig, path)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import textwrap
+from collections.abc import Mapping
 from pathlib import Path
 
 import matplotlib
@@ -24,6 +25,7 @@ from matplotlib.colors import to_hex, to_rgb
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from mddpg_cli import stats
 from mddpg_cli.axes import CLOCKS, Y_AXES
 from mddpg_cli.curves import Line, sort_key
 from mddpg_cli.outputs import check_output_file
@@ -40,11 +42,6 @@ LINE_STYLES = ("-", "--", ":", "-.")
 THRESHOLD_COLOUR = "#d62728"
 DELTA_COLOUR = "#555555"
 AGENT_COLOUR = "#444444"
-NOTE = (
-    "line: mean over its runs (seeds) where they have data, never extrapolated;\n"
-    "faint and marked n=k where only k of its runs have data; band: 95% bootstrap CI\n"
-    "(where 3 or more runs have data)"
-)
 
 
 def check_output(out: Path) -> None:
@@ -71,6 +68,43 @@ def line_styles(all_lines: list[Line]) -> dict[str, tuple[str, str]]:
     return styles
 
 
+FAMILY_SHADES = (0.0, 0.45, -0.35, 0.65, -0.55)  # toward white (+) or black (-), in turn
+
+
+def family_styles(algos: Mapping[str, str]) -> dict[str, tuple[str, str]]:
+    """A study's method -> (colour, line style), the same in every panel and figure: the
+    first method of an algo has the algo's colour and a solid line; the next ones of the
+    same algo (its variants and ablations) lighter or darker shades of that colour, each
+    with a line style of its own. `algos`: method -> algo, in the study's order."""
+    styles: dict[str, tuple[str, str]] = {}
+    seen: dict[str, int] = {}
+    for method, algo in algos.items():
+        k = seen[algo] = seen.get(algo, -1) + 1
+        shade = FAMILY_SHADES[k % len(FAMILY_SHADES)]
+        base = np.array(to_rgb(method_colour(algo)))
+        mixed = base + (1 - base) * shade if shade >= 0 else base * (1 + shade)
+        styles[method] = (to_hex(tuple(mixed)), LINE_STYLES[k % len(LINE_STYLES)])
+    return styles
+
+
+def band_note(all_lines: list[Line]) -> str | None:
+    """What the lines and bands are, for the legend's title: the band only where 3 or
+    more runs have data, and none said where no line has that many."""
+    most = max((len(line.run_ids) for line in all_lines), default=0)
+    if most <= 1:
+        return None
+    head = (
+        "line: mean over its runs (seeds) where they have data, never extrapolated;\n"
+        "faint and marked n=k where only k of its runs have data; "
+    )
+    if most < stats.MIN_SEEDS:
+        return head + (
+            f"no band: fewer than {stats.MIN_SEEDS}\nruns a line (a bootstrap of 2 spans "
+            "only their min and max)"
+        )
+    return head + f"band: 95% bootstrap CI\n(where {stats.MIN_SEEDS} or more runs have data)"
+
+
 def _legend_text(label: str, all_lines: list[Line]) -> str:
     """The label plus which runs: one run per line names them, else the seeds averaged."""
     same = [line for line in all_lines if line.label == label]
@@ -90,11 +124,14 @@ def draw(
     title: str | None = None,
     marks: dict[str, tuple[float, float]] | None = None,
     mark_label: str = "reference point",
+    styles: Mapping[str, tuple[str, str]] | None = None,
 ) -> Figure:
     """The figure of `all_lines` (`curves.lines` of one store or several) on the axes `y`
     and `x`: a panel per env, 2 across, with each env's threshold the lines carry. A lone
     run's training curve also shows each of its agents; `marks` puts a reference point
-    (x, y) on an env's panel, e.g. a published result."""
+    (x, y) on an env's panel, e.g. a published result. `styles`: label -> (colour,
+    line style), e.g. a study's `family_styles` (else each algo's colour, a style per
+    setting)."""
     envs = list(dict.fromkeys(line.env_id for line in all_lines))
     cols = min(len(envs), 2)
     rows = math.ceil(len(envs) / cols)
@@ -105,25 +142,26 @@ def draw(
         squeeze=False,
         layout="constrained",
     )
-    styles = line_styles(all_lines)
+    styles = styles or line_styles(all_lines)
     legend: dict[str, Artist] = {}
     for ax, env in zip(axes.flat, envs, strict=False):
         panel = [line for line in all_lines if line.env_id == env]
-        for line in panel:
+        for k, line in enumerate(panel):
             colour, style = styles[line.label]
-            legend.setdefault(_legend_text(line.label, all_lines), _draw(ax, line, colour, style))
+            drawn = _draw(ax, line, colour, style, k)
+            legend.setdefault(_legend_text(line.label, all_lines), drawn)
         if any(line.single for line in panel):
             legend.setdefault(f"1 {_point_name(y)} (a run's only point)", _single_handle())
         level = next((line.threshold for line in panel if line.threshold is not None), None)
         if level is not None:
             ax.axhline(level, color=THRESHOLD_COLOUR, ls="--", lw=1.2)
             ax.annotate(
-                f"threshold {level:g}",
-                (1.0, level),
+                f"threshold {level:g}",  # at the left: the curves start below it, marks end right
+                (0.0, level),
                 xycoords=("axes fraction", "data"),
-                xytext=(-4, 3),
+                xytext=(4, 3),
                 textcoords="offset points",
-                ha="right",
+                ha="left",
                 fontsize=7,
                 color=THRESHOLD_COLOUR,
             )
@@ -155,7 +193,7 @@ def draw(
         ax.set_visible(False)
     # One legend for the whole figure, below the panels, so it never covers data: in two
     # columns, or one where two would be wider than the figure (long labels).
-    note = NOTE if any(len(line.run_ids) > 1 for line in all_lines) else None
+    note = band_note(all_lines)
     for ncols in range(min(len(legend), 2), 0, -1):
         box = fig.legend(
             list(legend.values()),
@@ -194,8 +232,10 @@ def _lone(values: np.ndarray) -> np.ndarray:
     return has & ~before & ~after
 
 
-def _draw(ax: plt.Axes, line: Line, colour: str, style: str) -> Artist:
-    """One line on its panel; returns the artist its legend entry shows."""
+def _draw(ax: plt.Axes, line: Line, colour: str, style: str, k: int = 0) -> Artist:
+    """One line on its panel (the `k`-th: its "n=" labels sit a row above the previous
+    line's, so lines that start together do not write over each other); returns the
+    artist its legend entry shows."""
     complete = line.runs == len(line.run_ids)
     partial = (line.runs > 0) & ~complete
     full = np.where(complete, line.mean, np.nan)  # where every run of the line has data
@@ -211,7 +251,7 @@ def _draw(ax: plt.Axes, line: Line, colour: str, style: str) -> Artist:
             ax.annotate(
                 text,
                 (line.x[i], line.mean[i]),
-                xytext=(2, 4),
+                xytext=(2, 4 + 9 * k),
                 textcoords="offset points",
                 fontsize=7,
                 color=colour,

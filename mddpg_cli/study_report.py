@@ -607,7 +607,7 @@ def write(
         at = {env: by_clock[clock].records[0]["at"] for env, by_clock in reports.items()}
         figures.figure4(study, found, at, clock, path)
         files.append(path)
-    if figures.sigma_figure(found, out / "sigma.png"):
+    if figures.sigma_figure(study, found, out / "sigma.png"):
         files.append(out / "sigma.png")
     order = method_order(study)
     if figures.found_reward_figure(found, out / "found_reward.png", study.clocks, order):

@@ -623,3 +623,60 @@ def test_an_episode_the_budget_cut_off_is_left_out_of_training_return_curves(
     assert train.x.tolist() == [200.0, 400.0]  # the 100-step stub is no return to plot
     (loss,) = curves.lines(store, [run.id], y="critic_loss")
     assert loss.x.tolist() == [200.0, 400.0, 500.0]  # other series keep it
+
+
+def _study_methods(store: Store, group: str) -> dict[int, str]:
+    """The tiny grid read as a study with an ablation: multi seed 1 is `multi-b`."""
+    runs = store.runs(RunFilter(group=group))
+    return {r.id: "multi-b" if (r.algo, r.seed) == ("multi", 1) else r.algo for r in runs}
+
+
+def test_a_study_s_lines_are_its_methods_named_by_them_one_legend_entry_each(
+    grid_db: tuple[Path, str, Any],
+) -> None:
+    db, group, _ = grid_db
+    store = Store(str(db))
+    methods = _study_methods(store, group)
+    drawn = curves.lines(store, list(methods), methods=methods)
+    order = list(dict.fromkeys(methods.values()))  # a panel's lines: in the order of `methods`
+    assert [(line.env_id, line.label) for line in drawn] == [
+        (env, name) for env in ("Pendulum-v1", "InvertedPendulum-v5") for name in order
+    ]
+    assert all(len(line.run_ids) == (1 if line.label.startswith("multi") else 2) for line in drawn)
+    styles = plots.family_styles({"ddpg": "ddpg", "ddpg-param": "ddpg-param", "multi": "multi",
+                                  "multi-b": "multi"})  # fmt: skip
+    fig = plots.draw(drawn, styles=styles)
+    texts = [t.get_text() for t in fig.legends[0].get_texts()]
+    for name in ("ddpg", "ddpg-param", "multi", "multi-b"):  # once each, over both panels
+        assert sum(t.startswith(f"{name} (") for t in texts) == 1, texts
+
+
+def test_a_family_of_methods_shares_its_algo_s_colour_in_distinct_shades_and_styles() -> None:
+    styles = plots.family_styles(
+        {"ddpg": "ddpg", "multi": "multi", "multi-noshare": "multi", "multi-n5": "multi"}
+    )
+    assert styles["ddpg"] == (COLOURS["ddpg"], "-")
+    assert styles["multi"] == (COLOURS["multi"], "-")  # the first of its algo: the algo's own
+    family = [styles[m] for m in ("multi", "multi-noshare", "multi-n5")]
+    assert len({colour for colour, _ in family}) == 3 and len({s for _, s in family}) == 3
+
+    def rgb(colour: str) -> np.ndarray:
+        return np.array([int(colour[i : i + 2], 16) for i in (1, 3, 5)], float)
+
+    green = rgb(COLOURS["multi"])
+    lighter, darker = rgb(family[1][0]), rgb(family[2][0])  # shades of the same green:
+    assert np.allclose((lighter - green) / (255 - green), 0.45, atol=0.01)  # toward white
+    assert np.allclose(darker / green, 0.65, atol=0.01)  # toward black
+
+
+def test_the_band_note_says_there_is_no_band_below_three_seeds() -> None:
+    def line(runs: int) -> curves.Line:
+        x = np.arange(3.0)
+        return curves.Line("Pendulum-v1", "ddpg", "ddpg", (), tuple(range(runs)), x, x,
+                           np.full(3, runs), None, None, (), None)  # fmt: skip
+
+    assert plots.band_note([line(1)]) is None  # one run: no mean, no band to speak of
+    two = plots.band_note([line(2), line(2)])
+    assert two is not None and "no band: fewer than 3" in two and "95%" not in two
+    three = plots.band_note([line(2), line(3)])
+    assert three is not None and "band: 95% bootstrap CI" in three

@@ -9,6 +9,7 @@ below 5, with a legend line saying why.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -29,6 +30,7 @@ CHALLENGER = "multi"
 ROUGH = "*"
 FIELDS = [
     "env_id",
+    "method",
     "algo",
     "seeds",
     "x",
@@ -75,7 +77,7 @@ class Aggregate:
     p_value: float | None = None  # its exact stratified permutation test
 
 
-# The aggregate's columns in CSV beyond the per-env ones (algo, iqm, p_improvement).
+# The aggregate's columns in CSV beyond the per-env ones (method, algo, iqm, ...).
 AGGREGATE_FIELDS = [f.name for f in fields(Aggregate) if f.name not in FIELDS]
 
 
@@ -93,14 +95,26 @@ class Report:
 
     def script_records(self) -> list[dict[str, Any]]:
         """What JSON and CSV print: the per env x method records, then the aggregate's."""
-        return self.records + aggregate_records(self.aggregate, self.x)
+        return self.records + aggregate_records(self.aggregate, self.x, self.algos())
+
+    def algos(self) -> dict[str, str]:
+        """method -> its algo."""
+        return {r["method"]: r["algo"] for r in self.records}
 
 
-def aggregate_records(rows: list[Aggregate], x: str) -> list[dict[str, Any]]:
-    """One record per method, env_id "aggregate": iqm is the IQM of the normalized scores
-    (iqm_low/high its interval), p_improvement the mean over envs of P(multi > method)
-    (p_low/high its interval)."""
-    return [{"x": x, "env_id": AGGREGATE, **vars(a)} for a in rows]
+def aggregate_records(
+    rows: list[Aggregate], x: str, algos: Mapping[str, str] | None = None
+) -> list[dict[str, Any]]:
+    """One record per method, env_id "aggregate": `method` its name, `algo` its algo
+    (`algos`: method -> algo; without it, the method is its algo); iqm is the IQM of the
+    normalized scores (iqm_low/high its interval), p_improvement the mean over envs of
+    P(multi > method) (p_low/high its interval)."""
+    records = []
+    for a in rows:
+        rest = {k: v for k, v in vars(a).items() if k != "algo"}
+        algo = (algos or {}).get(a.algo, a.algo)
+        records.append({"x": x, "env_id": AGGREGATE, "method": a.algo, "algo": algo, **rest})
+    return records
 
 
 def group_report(store: Store, group: str, x: str = "env_steps", at: float | None = None) -> Report:
@@ -129,6 +143,7 @@ def compare_runs(
     `group_report` does; a study names its methods itself (multi-n5, ...)."""
     ids = list(methods)
     found = evaluated(store, ids)
+    algo_of = {methods[int(r)]: a for r, a in found.runs[["run_id", "algo"]].values}
     finished = found.runs.assign(algo=found.runs["run_id"].map(methods))
     envs = set(found.runs["env_id"]) | set(found.others["env_id"])
     limits = {env: threshold(env) for env in envs}
@@ -145,7 +160,8 @@ def compare_runs(
         records.append(
             {
                 "env_id": row.env,
-                "algo": row.algo,
+                "method": row.algo,  # the study's name of the method (compare: the algo)
+                "algo": algo_of.get(row.algo, row.algo),
                 "seeds": row.seeds,
                 "x": x,
                 "at": row.at,
@@ -297,7 +313,7 @@ def render(report: Report, console: Console) -> RenderableType:
             ci = interval_cell(r["ci_low"], r["ci_high"], r["ci_quality"])
             columns.append(
                 Column(
-                    r["algo"],
+                    r["method"],
                     [
                         str(r["seeds"]),
                         _fmt(r["final_mean"]),

@@ -395,7 +395,7 @@ def sparse_records(
     study: Study, rows: Sequence[SparseRow], judged: Judged | None = None
 ) -> list[dict[str, Any]]:
     """report.json's records of the sparse envs: one per env and method (`table`:
-    "sparse"; `algo`: the study method, as the other records), with each comparison's
+    "sparse"; `method` and its `algo`, as the other records), with each comparison's
     verdict fields (`success_...`, `CLOCK_...`)."""
     judged = judged or {}
     records = []
@@ -403,7 +403,8 @@ def sparse_records(
         record: dict[str, Any] = {
             "table": "sparse",
             "env_id": r.env,
-            "algo": r.method,
+            "method": r.method,
+            "algo": study.methods[r.method].algo,
             "challenger": study.challenger,
             "success_above": r.above,
             "seeds": len(r.seeds),

@@ -60,7 +60,7 @@ def asks(records: list[dict[str, Any]]) -> dict[str, list[Ask]]:
             what = _question(r, part)
             found.setdefault(env, []).append(
                 Ask(
-                    what, r["algo"], r.get(f"{part}seeds_for_power"), r.get(f"{part}power"),
+                    what, r["method"], r.get(f"{part}seeds_for_power"), r.get(f"{part}power"),
                     int(r.get("seeds", 0)), bool(r.get(f"{part}seeds_cannot_decide")),
                 )
             )  # fmt: skip

@@ -119,7 +119,7 @@ def enrich(store: Store, report: Report, challenger: str) -> None:
     robust = last_quarter_scores(store, report)
     finals = {(r.env, r.algo): r.scores for r in report.rows}
     for record in report.records:
-        env, method = record["env_id"], record["algo"]
+        env, method = record["env_id"], record["method"]
         mine = robust.get((env, method), [])
         record["last_quarter_mean"] = float(np.mean(mine)) if mine else None
         theirs, ours = finals.get((env, method)), finals.get((env, challenger))
@@ -159,7 +159,7 @@ def build(
 
 
 def env_table(study: Study, report: Report, env: str) -> list[str]:
-    records = {r["algo"]: r for r in report.records if r["env_id"] == env}
+    records = {r["method"]: r for r in report.records if r["env_id"] == env}
     first = next(iter(records.values()))
     limit = first["threshold"]
     clock = CLOCKS[report.x].words
@@ -304,7 +304,7 @@ def summary(
     lines = [_row(head), "|---|---|" + "---:|" * (len(order) + len(study.baselines))]
     for env, by_view in reports.items():
         for view, report in by_view.items():
-            mine = {r["algo"]: r for r in report.records if r["env_id"] == env}
+            mine = {r["method"]: r for r in report.records if r["env_id"] == env}
             cells = [_num(mine[m]["final_mean"]) if m in mine else "-" for m in order]
             probabilities = [
                 _p_text(r["p_improvement"], r["p_ci_low"], r["p_ci_high"]) if r else "-"
@@ -507,8 +507,9 @@ def markdown(
             "",
             *aggregate_lines(study, aggregates[view], reports, view, judged.by_aggregate),
         ]
-        for record in aggregate_records(aggregates[view], view):
-            found = judged.by_aggregate.get((view, record["algo"]))
+        algos = {m: study.methods[m].algo for m in study.methods}
+        for record in aggregate_records(aggregates[view], view, algos):
+            found = judged.by_aggregate.get((view, record["method"]))
             records.append(record | (verdicts.fields(found) if found is not None else {}))
     if any(r.get("ci_quality") == "rough" for r in records):
         md += ["", ROUGH_WHY.replace(ROUGH, "A seed count marked " + ROUGH + ":", 1)]

@@ -310,15 +310,16 @@ def _finite(value: float | None) -> float | None:
 
 
 def variance_records(study: Study, groups: Mapping[str, EnvGroup]) -> list[dict[str, Any]]:
-    """report.json's records: one per env and method (`table`: "variance"; `algo`: the
-    study method). A ratio or end that is +inf is None with `..._unbounded` True (JSON
+    """report.json's records: one per env and method (`table`: "variance"; `method` and
+    its `algo`). A ratio or end that is +inf is None with `..._unbounded` True (JSON
     has no infinity)."""
     records = []
     for r in variance_rows(groups, study.challenger, study.report.thresholds):
         record: dict[str, Any] = {
             "table": "variance",
             "env_id": r.env,
-            "algo": r.method,
+            "method": r.method,
+            "algo": study.methods[r.method].algo,
             "challenger": study.challenger,
             "seeds": len(r.seeds),
             "seed_list": list(r.seeds),

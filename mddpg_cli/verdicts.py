@@ -176,7 +176,7 @@ def score_comparisons(
             report = by_clock[clock]
             finals = {r.algo: r.scores for r in report.rows}
             for record in report.records:
-                method = record["algo"]
+                method = record["method"]
                 if method == challenger or record.get("p_value") is None:
                     continue
                 out.append(

@@ -151,12 +151,16 @@ def test_a_small_study_is_tuned_run_and_reported_from_its_file(
     everything = json.loads(shown.stdout)
     records = [r for r in everything if "table" not in r]  # the comparison's own records
     assert {r["table"] for r in everything if "table" in r} == {"variance"}  # no sparse env
-    methods = {(r["env_id"], r["algo"]) for r in records if r["env_id"] != "aggregate"}
+    methods = {(r["env_id"], r["method"]) for r in records if r["env_id"] != "aggregate"}
+    assert {(r["method"], r["algo"]) for r in everything} == {
+        ("ddpg", "ddpg"),
+        ("multi-n2", "multi"),
+    }
     assert methods == {
         (e, m) for e in ("Pendulum-v1", "InvertedPendulum-v5") for m in ("ddpg", "multi-n2")
     }
     for r in records:
-        if r["env_id"] != "aggregate" and r["algo"] == "ddpg":
+        if r["env_id"] != "aggregate" and r["method"] == "ddpg":
             assert 0.0 <= r["p_improvement"] <= 1.0 and 0.0 < r["p_value"] <= 1.0
             assert r["last_quarter_mean"] is not None
     # every verdict word follows its exact p after Holm over the score family

@@ -38,7 +38,8 @@ class Command(TyperCommand):
 
 
 class OneLineErrors(TyperGroup):
-    """Usage errors (a bad type, an unknown option) as one line, like every other error."""
+    """Usage errors (a bad type, an unknown option) as one line and exit code 1, like
+    every other error."""
 
     def get_params(self, ctx: Any) -> list[Any]:
         return _flags_without_type(super().get_params(ctx))
@@ -60,7 +61,7 @@ class OneLineErrors(TyperGroup):
                 message = _no_such_option(exc.option_name, context.command)
             message = _choice_message(exc) or message
             typer.secho(f"error: {message}{where}", err=True, fg=typer.colors.RED)
-            sys.exit(getattr(exc, "exit_code", 2))
+            sys.exit(1)  # every mistake exits 1, whoever finds it (the parser or the command)
         if standalone:
             sys.exit(code if isinstance(code, int) else 0)
         return code
@@ -82,8 +83,12 @@ def _choice_message(exc: Exception) -> str | None:
 def _no_such_option(typed: str, command: Any) -> str:
     """Click's "did you mean" ranks by shared letters (`--lr` -> `--algo`); name the
     command's options closest in words and spelling instead (`--lr` -> `--actor-lr`)."""
+    import re
+
     from mddpg_cli.suggest import close_names
 
+    if re.fullmatch(r"-\d+", typed):  # a negative run id reads as an option
+        return f"{typed} is not a run id: run ids are 1 or more (`mddpg runs` lists them)"
     options = [o for p in command.params for o in (*p.opts, *p.secondary_opts)]
     close = close_names(typed, [o for o in options if o.startswith("--")])
     hint = f"; did you mean {', '.join(close)}?" if close else ""

@@ -306,9 +306,11 @@ def test_shipped_experiment_files_load(path: Path) -> None:
         ["no-such-command"],
     ],
 )
-def test_usage_errors_are_one_line_with_exit_code_2(tmp_path: Path, args: list[str]) -> None:
+def test_usage_errors_are_one_line_with_exit_code_1_as_every_error(
+    tmp_path: Path, args: list[str]
+) -> None:
     result = runner.invoke(app, args)
-    assert result.exit_code == 2, result.output
+    assert result.exit_code == 1, result.output
     assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr
     assert "--help" in result.stderr and "Traceback" not in result.output
 
@@ -328,8 +330,33 @@ def test_a_value_outside_an_option_s_choices_names_the_choices(
     args: list[str], message: str
 ) -> None:
     result = runner.invoke(app, args)
-    assert result.exit_code == 2 and message in result.stderr, result.stderr
+    assert result.exit_code == 1 and message in result.stderr, result.stderr
     assert "Value error" not in result.stderr and result.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["train", "--algo", "mult"],  # found by the settings
+        ["export", "--table", "episode"],  # found by the option parser
+        ["export-policy", "1", "--checkpoint", "worst"],
+    ],
+)
+def test_a_value_outside_its_choices_exits_1_whoever_finds_it(
+    tmp_path: Path, args: list[str]
+) -> None:
+    result = runner.invoke(app, [*args, "--db", str(tmp_path / "runs.db")])
+    assert result.exit_code == 1, result.output
+    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr
+    assert not (tmp_path / "runs.db").exists()
+
+
+def test_a_negative_run_id_is_named_as_one_not_as_an_unknown_option() -> None:
+    result = runner.invoke(app, ["show", "-1"])
+    assert result.exit_code == 1
+    assert result.stderr.startswith(
+        "error: -1 is not a run id: run ids are 1 or more (`mddpg runs` lists them)"
+    ), result.stderr
 
 
 def test_an_unknown_group_points_to_the_command_that_lists_groups() -> None:

@@ -171,14 +171,14 @@ def test_an_env_id_without_a_version_gets_its_envs_settings(tmp_path: Path) -> N
 # ------------------------------------------------------------------ close names
 def test_an_unknown_option_suggests_the_closest_real_options(tmp_path: Path) -> None:
     result = runner.invoke(app, ["train", "--db", str(tmp_path / "runs.db"), "--lr", "1e-4"])
-    assert result.exit_code == 2, result.output
+    assert result.exit_code == 1, result.output
     assert "no such option: --lr; did you mean --actor-lr, --critic-lr?" in result.stderr
     assert "--algo" not in result.stderr and result.stderr.count("\n") == 1
 
 
 def test_a_misspelt_option_suggests_its_spelling(tmp_path: Path) -> None:
     result = runner.invoke(app, ["train", "--hiden", "64"])
-    assert result.exit_code == 2, result.output
+    assert result.exit_code == 1, result.output
     assert "did you mean --hidden?" in result.stderr
 
 

@@ -680,3 +680,19 @@ def test_the_band_note_says_there_is_no_band_below_three_seeds() -> None:
     assert two is not None and "no band: fewer than 3" in two and "95%" not in two
     three = plots.band_note([line(2), line(3)])
     assert three is not None and "band: 95% bootstrap CI" in three
+
+
+def test_plot_without_out_writes_beside_the_database_named_by_group_and_axes(
+    grid_db: tuple[Path, str, Any], tmp_path: Path
+) -> None:
+    db = tmp_path / "here" / "runs.db"
+    db.parent.mkdir()
+    with sqlite3.connect(grid_db[0]) as source, sqlite3.connect(db) as copy:
+        source.backup(copy)  # the grid's database as it stands, its WAL included
+    for extra, name in (([], "tiny.png"), (["--y", "sigma"], "tiny-sigma-env_steps.png")):
+        result = runner.invoke(app, ["plot", "--group", "tiny", *extra, "--db", str(db)])
+        assert result.exit_code == 0, result.output
+        assert result.stdout.strip() == str(db.parent / name)
+        assert _pixels(db.parent / name).std() > 0.05  # a drawn figure, not a blank one
+    plain = runner.invoke(app, ["plot", "1", "--db", str(db)])
+    assert plain.exit_code == 0 and (db.parent / "figure.png").exists()

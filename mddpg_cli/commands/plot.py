@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -18,6 +19,7 @@ from mddpg_cli.commands.options import (
     RunIdsArgument,
     XAxis,
     announce_figure,
+    beside_db,
 )
 from mddpg_cli.commands.select import select_runs
 from mddpg_cli.errors import MddpgError
@@ -31,9 +33,14 @@ def plot(
     group: GroupOption = None,
     env: EnvOption = None,
     algo: AlgoOption = None,
-    out: Annotated[Path, typer.Option("--out", help="Output file: .png, .svg or .pdf.")] = Path(
-        "figure.png"
-    ),
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Output file: .png, .svg or .pdf. Without it, beside the database: "
+            "GROUP.png (figure.png without --group), -Y-X before .png off the default axes.",
+        ),
+    ] = None,
     x: Annotated[XAxis, typer.Option("--x", help="x-axis clock.")] = XAxis.env_steps,  # type: ignore[attr-defined]
     y: Annotated[YAxis, typer.Option("--y", help="What to plot.")] = YAxis.eval,  # type: ignore[attr-defined]
     smooth: Annotated[
@@ -58,10 +65,14 @@ def plot(
     if smooth < 1:
         raise MddpgError(f"--smooth must be at least 1, got {smooth}.")
     keys = curves.grouping_keys(by) if by else None
+    y_axis, clock = str(y.value), str(x.value)
+    if out is None:  # beside the database, as compare --report's figure
+        axes = "" if (y_axis, clock) == ("eval", "env_steps") else f"-{y_axis}-{clock}"
+        name = re.sub(r"[^\w.-]+", "_", group) if group else "figure"  # a file name
+        out = beside_db(db, f"{name}{axes}.png")
     plots.check_output(out)
     store = Store(db, create=False)
     ids = select_runs(store, run_ids, group=group, env=env, algo=algo)
-    y_axis, clock = str(y.value), str(x.value)
     drawn = curves.lines(store, ids, y=y_axis, x=clock, window=smooth, by=keys)
     fig = plots.draw(drawn, y=y_axis, x=clock)
     announce_figure(out)

@@ -488,6 +488,9 @@ def test_runs_json_has_every_run_as_stored(listed_db: Path) -> None:
         assert got["final_return"] == row["final_return"]
     assert listed[2]["group_name"] == "compare-20250101-120000"
     assert listed[2]["status"] == "interrupted"
+    columns = [name for _, name, *_ in rows(listed_db, "pragma table_info(runs)")]
+    assert sorted(listed[0]) == sorted("run_id" if c == "id" else c for c in columns)  # every one
+    assert listed[2]["config"] == Store(str(listed_db)).get_run(3).config  # objects, not text
 
 
 def test_runs_csv_has_a_header_and_one_row_per_run(listed_db: Path) -> None:

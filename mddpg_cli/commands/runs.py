@@ -17,7 +17,9 @@ from mddpg_cli.models import RUN_STATUSES, RunRow
 from mddpg_cli.store import RunFilter, Store
 from mddpg_cli.tables import Column, fitted_table
 
-# The fields of a run in JSON and CSV, named as in the database (and in `mddpg export`).
+# The fields of a run in JSON and CSV: every column of the runs table, named as in the
+# database (and in `mddpg export`), `id` as run_id; config and versions are objects (JSON
+# text in CSV).
 RUN_FIELDS = [
     "run_id",
     "name",
@@ -38,8 +40,14 @@ RUN_FIELDS = [
     "device",
     "host",
     "pid",
+    "pid_start",
+    "pack",
+    "checkpoint_path",
+    "checkpoint_env_steps",
     "started_at",
     "ended_at",
+    "config",
+    "versions",
 ]
 
 EVAL_FIELDS = [
@@ -178,7 +186,7 @@ def show(
     store = Store(db, create=False)
     run = store.get_run(run_id)
     evals = store.evaluations(run_id)
-    record = {**run_record(run), "config": run.config, "versions": run.versions}
+    record = run_record(run)
     if fmt is OutputFormat.csv:
         print_records([record], fmt, list(record))
         return

@@ -134,6 +134,18 @@ def _quiet_stdout() -> None:
     os.dup2(devnull, sys.stdout.fileno())
 
 
+def _database_error(exc: BaseException) -> BaseException | None:
+    """The database's error behind `exc` (itself, or what caused it), else None."""
+    import sqlite3
+
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, SQLAlchemyError | sqlite3.Error):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
 def guarded(fn: F) -> F:
     """Turn a user error into one line on stderr and exit code 1 (130 on Ctrl-C)."""
 
@@ -145,17 +157,24 @@ def guarded(fn: F) -> F:
             return result
         except MddpgError as exc:
             _fail(str(exc))
-        except SQLAlchemyError as exc:  # e.g. a read-only file, a full disk, a lost server
-            reason = str(getattr(exc, "orig", None) or exc).splitlines()[0]
-            _fail(
-                f"database error: {reason}; check that --db is writable, its disk has "
-                "space and its server is up"
-            )
         except BrokenPipeError:  # the reader of stdout stopped (`mddpg export --out - | head`)
             _quiet_stdout()
             raise typer.Exit(0) from None
-        except OSError as exc:  # e.g. a checkpoint or figure that cannot be written
-            _fail(f"cannot write {exc.filename or 'a file'}: {exc.strerror or exc}")
+        except (SQLAlchemyError, OSError) as exc:  # pandas' reader wraps a database's in one
+            cause = _database_error(exc)
+            if cause is None:  # e.g. a checkpoint or figure that cannot be written
+                assert isinstance(exc, OSError)
+                _fail(f"cannot write {exc.filename or 'a file'}: {exc.strerror or exc}")
+            from mddpg_cli.database import damaged, recover_hint
+
+            reason = damaged(cause)
+            if reason is not None:
+                _fail(f"the --db file (DB) is damaged (SQLite: {reason}); {recover_hint('DB')}")
+            reason = str(getattr(cause, "orig", None) or cause).splitlines()[0]
+            _fail(  # e.g. a read-only file, a full disk, a lost server
+                f"database error: {reason}; check that --db is writable, its disk has "
+                "space and its server is up"
+            )
         except KeyboardInterrupt:
             typer.secho("interrupted", err=True, fg=typer.colors.YELLOW)
             raise typer.Exit(130) from None

@@ -240,7 +240,36 @@ def _refuse_revision(schema: Schema, target: str) -> None:
     )
 
 
+def damaged(exc: BaseException) -> str | None:
+    """SQLite's words where `exc` (or what caused it) says the database file is damaged
+    (SQLITE_CORRUPT: a damaged page; SQLITE_NOTADB: a damaged header), else None."""
+    import sqlite3
+
+    seen: BaseException | None = exc
+    while seen is not None:
+        orig = getattr(seen, "orig", seen)
+        if getattr(orig, "sqlite_errorcode", None) in (
+            sqlite3.SQLITE_CORRUPT,
+            sqlite3.SQLITE_NOTADB,
+        ):
+            return str(orig).splitlines()[0]
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
+def recover_hint(file: str) -> str:
+    """What to do with a damaged SQLite file."""
+    return (
+        f"`sqlite3 {file} 'pragma integrity_check'` shows the damage, `sqlite3 {file} "
+        ".recover | sqlite3 recovered.db` saves what is readable (then --db recovered.db); "
+        "or restore a copy"
+    )
+
+
 def _cannot_open(target: str, exc: BaseException) -> MddpgError:
+    reason = damaged(exc)
+    if reason is not None:
+        return MddpgError(f"--db {target} is damaged (SQLite: {reason}); {recover_hint(target)}.")
     if isinstance(exc, OperationalError):
         return MddpgError(f"cannot open --db {target} ({_short(exc)}).")
     return MddpgError(

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -759,3 +761,44 @@ def test_train_s_summary_and_show_give_the_same_wall_time_and_rate(tmp_path: Pat
 
     for key in ("wall time", "env steps/s"):
         assert row(trained.stdout, key).strip() == row(shown.stdout, key).strip(), key
+
+
+def _damage(db: Path, table: str | None) -> None:
+    """Overwrite the root page of `table` (None: every page but the first) with junk."""
+    with sqlite3.connect(db) as con:
+        size = con.execute("pragma page_size").fetchone()[0]
+        pages = con.execute("pragma page_count").fetchone()[0]
+        found = con.execute("select rootpage from sqlite_master where name = ?", (table,))
+        roots = [r for (r,) in found] if table else list(range(2, pages + 1))
+    con.close()
+    data = bytearray(db.read_bytes())
+    for page in roots:  # pages count from 1
+        data[(page - 1) * size : page * size] = b"\x55" * size
+    db.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    ("table", "args", "says"),
+    [
+        (None, ["runs"], "error: --db {db} is damaged (SQLite: database disk image is malformed)"),
+        (
+            "episodes",
+            ["export", "1", "--table", "episodes", "--out", "-"],
+            "error: the --db file (DB) is damaged (SQLite: database disk image is malformed)",
+        ),
+    ],
+)
+def test_a_damaged_database_is_named_damaged_with_how_to_recover_it(
+    tmp_path: Path, table: str | None, args: list[str], says: str
+) -> None:
+    db = tmp_path / "runs.db"
+    cli = [sys.executable, "-m", "mddpg_cli.cli"]  # processes of their own: no open engine
+    made = subprocess.run([*cli, "train", "--db", str(db), *TINY_ARGS, "--steps", "300"])
+    assert made.returncode == 0 and not Path(f"{db}-wal").exists()  # all in the file
+    _damage(db, table)
+    before = db.read_bytes()
+    result = subprocess.run([*cli, *args, "--db", str(db)], capture_output=True, text=True)
+    assert result.returncode == 1 and result.stderr.count("\n") == 1, result.stderr
+    assert result.stderr.startswith(says.format(db=db)), result.stderr
+    assert ".recover | sqlite3 recovered.db" in result.stderr
+    assert db.read_bytes() == before  # nothing written to it

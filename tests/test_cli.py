@@ -802,3 +802,12 @@ def test_a_damaged_database_is_named_damaged_with_how_to_recover_it(
     assert result.stderr.startswith(says.format(db=db)), result.stderr
     assert ".recover | sqlite3 recovered.db" in result.stderr
     assert db.read_bytes() == before  # nothing written to it
+
+
+def test_the_package_names_its_license_and_ships_the_text() -> None:
+    from importlib.metadata import metadata
+
+    root = Path(__file__).resolve().parents[1]
+    assert metadata("mddpg")["License-Expression"] == "MIT"
+    assert (root / "LICENSE").read_text().startswith("MIT License\n")
+    assert "## 0.1.0" in (root / "CHANGELOG.md").read_text()

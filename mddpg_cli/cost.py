@@ -497,7 +497,7 @@ def estimate(
     this machine's factor: the stored packs' wall times over their price at the rates
     of their own path (measured the same way)."""
     lengths: dict[str, int] = {}
-    measured: dict[tuple[Any, ...], list[Measured]] = {}
+    measured: dict[str, list[Measured]] = {}
     scales: dict[tuple[Any, ...], tuple[float, int]] = {}
     sources: dict[str, str] = {}
     fresh: set[str] = set()  # envs with rates measured now (the others: kept ones)
@@ -509,7 +509,10 @@ def estimate(
         return lengths[env]
 
     def rates_for(configs: list[TrainConfig]) -> Rates:
-        key = (shape_key(configs[0]), configs[0].compile)
+        # Rates hold for a pack of their own mix of methods (and evaluation episodes), as
+        # the kept ones: a stored pack priced at the rates of a planned pack of another
+        # mix (one method edited) would scale the estimate by that mix's cost instead.
+        key = _rates_key(configs)
         agents = sum(c.agents for c in configs)
         known = [m for m in measured.setdefault(key, []) if m.covers(agents)]
         if not known:

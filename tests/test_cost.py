@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -190,3 +191,27 @@ def test_finished_packs_in_the_database_are_found_by_their_shapes(
     execute(tiny_config(steps=300), str(alone))
     (one,) = cost.stored_packs(Store(str(alone), create=False), tiny_config(steps=300))
     assert len(one.configs) == 1 and one.wall > 0
+
+
+def test_stored_packs_scale_the_estimate_at_the_rates_of_their_own_mix_of_methods(
+    tmp_path: Path,
+) -> None:
+    """A stored pack of ddpg and multi runs prices at ddpg-and-multi rates, even when the
+    planned pack is multi alone (as after an edit of one method) and costs 5x more."""
+    ddpg = TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved()
+    multi = dataclasses.replace(ddpg, algo="multi", agents=3)
+    mixed_rates = cost.Rates(1e-3, 2e-3, 1e-4, 1e-5)
+    cost.keep_rates([ddpg, multi], cost.Measured(mixed_rates, 1, 8))
+    cost.keep_rates([multi, multi], cost.Measured(cost.Rates(5e-3, 1e-2, 5e-4, 5e-5), 1, 8))
+    db = tmp_path / "runs.db"
+    store = Store(str(db))
+    for config in (ddpg, multi):  # one finished pack of both, 100 s on the clock
+        run_id = store.create_run(config.to_dict(), device="cpu", pack="p1")
+        store.finish_run(run_id, "finished")
+    with sqlite3.connect(db) as con:
+        con.execute("update runs set wall_s = 100.0")
+    con.close()
+    found = cost.estimate([[multi, multi]], workers=1, stores=[Store(str(db), create=False)])
+    steps = cost.eval_length("Pendulum-v1")
+    price = mixed_rates.seconds(cost.work([cost.member(c, steps) for c in (ddpg, multi)]))
+    assert f"scaled by {100.0 / price:.2f} to 1 finished pack(s)" in found.sources["Pendulum-v1"]

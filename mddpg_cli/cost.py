@@ -431,6 +431,26 @@ def rates_of(
     return found
 
 
+def _packing_probe(config: TrainConfig, runs: int) -> tuple[TrainConfig, list[TrainConfig]]:
+    """One run of `config`'s shapes alone, and a pack of `runs` of them."""
+    one = dataclasses.replace(config, algo="ddpg", agents=0).resolved()
+    return one, [dataclasses.replace(one, seed=one.seed + k) for k in range(runs)]
+
+
+def packing_known(config: TrainConfig, runs: int) -> float | None:
+    """`packing_pays` from the rates kept on this machine, or None where either rate
+    was never measured here (nothing is measured now)."""
+    one, pack = _packing_probe(config, runs)
+    alone, together = kept_rates([one]), kept_rates(pack)
+    if alone is None or together is None:
+        return None
+
+    def per_agent_step(r: Rates, n: int) -> float:
+        return r.step + r.update / n + r.agent_update
+
+    return per_agent_step(alone.rates, 1) / per_agent_step(together.rates, len(pack))
+
+
 def packing_pays(
     config: TrainConfig,
     runs: int,
@@ -441,8 +461,7 @@ def packing_pays(
     train as one pack than one process each: the seconds of an agent's env step with
     its update, alone against in a pack of `runs`, at rates measured on this machine
     (kept, so a machine measures each shape once; `say` hears when it measures)."""
-    one = dataclasses.replace(config, algo="ddpg", agents=0).resolved()
-    pack = [dataclasses.replace(one, seed=one.seed + k) for k in range(runs)]
+    one, pack = _packing_probe(config, runs)
     said = False
 
     def measuring() -> None:

@@ -59,6 +59,7 @@ def into_packs(
     workers: int,
     notes: list[str] | None = None,
     say: Callable[[str], None] | None = None,
+    measure: bool = True,
 ) -> list[PackJobs]:
     """Group cells into packs of at most `size` runs (1: every run alone; None, auto: one
     pack per worker and pack key, as even as can be, where a pack trains faster than
@@ -70,7 +71,8 @@ def into_packs(
     64-wide packs 1.3-1.6x the grid one process per run). For wider ones auto measures
     once per machine and shape (the rates are kept) whether a pack of as many runs
     beats one run alone per agent step (`say` hears when it measures), and says in
-    `notes` what it chose and why.
+    `notes` what it chose and why. Without `measure` (a dry run answers in seconds) a
+    shape never measured here is planned packed, and the note says a run measures it.
     """
     from mddpg_cli import cost
     from mddpg_cli.runner import resolve
@@ -90,6 +92,16 @@ def into_packs(
         together = True
         if size is None and key[0] != "resume" and config.hidden > PACK_UP_TO_HIDDEN:
             runs = min(-(-len(members) // count), PROBE_RUNS)
+            known = cost.packing_known(config, runs) if runs > 1 and not measure else 0.0
+            if known is None:  # a dry run: planned packed, measured by the run itself
+                if notes is not None:
+                    notes.append(
+                        f"{config.env}, networks {config.hidden} wide: planned packed; "
+                        "whether they pack is not measured on this machine yet (the run "
+                        "measures it first, once: two short packs)"
+                    )
+                packs += [members[k::count] for k in range(count)]
+                continue
             speedup = cost.packing_pays(config, runs, say=say) if runs > 1 else 0.0
             together = speedup > 1.0
             if notes is not None and runs > 1:

@@ -181,16 +181,23 @@ def test_auto_packs_wide_networks_where_a_pack_measured_faster_on_this_machine(
 
 
 def test_the_plan_says_what_auto_chose_for_wide_networks(tmp_path: Path) -> None:
+    """A dry run measures nothing: a shape never measured here is planned packed and the
+    note says the run measures it; once measured (kept), the plan says what auto chose."""
     args = ["compare", "--envs", "Pendulum-v1", "--seeds", "2", "--steps", "900", "--dry-run"]
-    wide = runner.invoke(app, [*args, "--jobs", "1", "--db", str(tmp_path / "new.db")])
-    assert wide.exit_code == 0, wide.output
-    (note,) = [line for line in wide.stdout.splitlines() if "networks 256 wide" in line]
-    packs = [line for line in wide.stdout.splitlines() if line.startswith("pack ")]
+    args += ["--jobs", "1", "--db", str(tmp_path / "new.db")]
+    fresh = runner.invoke(app, args)
+    assert fresh.exit_code == 0, fresh.output
+    (note,) = [line for line in fresh.stdout.splitlines() if "networks 256 wide" in line]
+    assert "planned packed; whether they pack is not measured on this machine yet" in note
+    assert "measuring" not in fresh.stderr
+    assert len([line for line in fresh.stdout.splitlines() if line.startswith("pack ")]) == 1
+    jobs = grid.build_grid(["Pendulum-v1"], list(grid_run.Algo), 2, 900, None)
+    grid.into_packs(jobs, None, 1, [], measure=True)  # what a run does first: measure
+    again = runner.invoke(app, args)
+    (note,) = [line for line in again.stdout.splitlines() if "networks 256 wide" in line]
+    packs = [line for line in again.stdout.splitlines() if line.startswith("pack ")]
     assert len(packs) == (6 if "one process per run" in note else 1)  # 3 methods x 2 seeds
-    measuring = "measuring whether 256-wide Pendulum-v1 runs train faster packed"
-    assert measuring in wide.stderr.replace("\n", " ")
-    again = runner.invoke(app, [*args, "--jobs", "1", "--db", str(tmp_path / "new.db")])
-    assert note in again.stdout and "measuring" not in again.stderr  # measured once, kept
+    assert "measured on this machine)" in note and "measuring" not in again.stderr
     helped = runner.invoke(app, ["compare", "--help"], env={"COLUMNS": "200"})
     assert "pack only where a pack measured faster than one run alone" in helped.stdout
 

@@ -214,7 +214,7 @@ def compare(
             job_list, _ = grid.plan_resume(plan_store, group, job_list)
         notes: list[str] = []
         say = Console(stderr=True).print
-        packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes, say)
+        packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes, say, False)
         print_plan(packs, plan_store, jobs, notes=notes)
         return
     store = Store(db, create=not resume)  # only now: a refused grid leaves no new file

@@ -225,7 +225,7 @@ def run(
         todo = laid.todo
         if backend is Backend.local and not dry_run:  # before packing, as for compare
             todo = fit_grid_threads(todo, workers, err, load)
-        packs = grid.into_packs(todo, pack_size, workers, notes, err.print)
+        packs = grid.into_packs(todo, pack_size, workers, notes, err.print, not dry_run)
         head = (
             f"{env}: group {group} in {path}: {len(cells)} cells, {len(laid.kept)} kept, "
             f"{sum(j.resume_id is not None for j in laid.todo)} resumed, "
@@ -377,7 +377,7 @@ def plan(
         store = Store(target, create=False) if "://" in target or Path(target).exists() else None
         laid = studies.plan(store, study.group_name(env), cells)
         notes: list[str] = []
-        packs = grid.into_packs(laid.todo, None, workers, notes, out.print)
+        packs = grid.into_packs(laid.todo, None, workers, notes, out.print, False)
         line = (
             f"  {len(seeds)} seeds per method: {len(laid.kept)} run(s) kept, "
             f"{len(laid.todo)} to train"

@@ -791,3 +791,21 @@ def test_the_progress_table_names_a_run_by_its_study_method(grid_db: tuple[Path,
     assert any("method" in line.split() for line in lines[:4])  # the column's header
     (row,) = [line for line in lines if "multi-n9" in line]
     assert "Pendulum-v1" in row and " 0 " in row
+
+
+@pytest.mark.parametrize(("load", "share"), [(0.0, None), (2.0, "50%"), (1.0, "67%")])
+def test_the_estimate_says_what_a_busy_machine_would_make_of_it(
+    monkeypatch: pytest.MonkeyPatch, load: float, share: str | None
+) -> None:
+    monkeypatch.setattr(os, "getloadavg", lambda: (load, 0.0, 0.0))
+    monkeypatch.setattr(grid_run, "cores", lambda: 2)
+    found = cost.Estimate([1800.0, 1800.0], 1800.0, {"Pendulum-v1": "rates measured"})
+    line = grid_run.estimate_line(found, workers=2, packs=2)
+    assert line.startswith("estimate: about 30 min for 2 pack(s), 2 at once")
+    if share is None:
+        assert "busy" not in line
+    else:  # 2 packs and the other work's load share the 2 cores
+        minutes = round(30 / (int(share[:-1]) / 100))
+        assert f"(load {load:.1f} on 2 cores)" in line
+        assert f"each of the 2 pack(s) at once gets about {share} of a core" in line
+        assert f"about {minutes} min at that share" in line

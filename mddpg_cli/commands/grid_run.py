@@ -334,9 +334,12 @@ def estimate_line(estimate: Estimate, workers: int, packs: int) -> str:
     )
     count, busy = machine_load()
     if busy >= 1.0:
+        at_once = min(workers, packs)
+        share = min(1.0, count / (at_once + busy))  # of a core, per pack at once
         line += (
             f"; the machine is busy now (load {busy:.1f} on {count} cores): while that "
-            "lasts the grid runs slower"
+            f"lasts each of the {at_once} pack(s) at once gets about {share:.0%} of a core, "
+            f"{duration(estimate.seconds / share)} at that share"
         )
     return line
 

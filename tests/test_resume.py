@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import signal
 import sqlite3
 import subprocess
@@ -392,6 +393,9 @@ def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path
     assert again.returncode == 0, again.stderr
     said = " ".join(again.stderr.split())  # rich wraps the line
     assert "2 kept, 2 resumed) in 1 pack(s)" in said  # the interrupted runs resume together
+    for run_id in (1, 2):  # each says from where
+        assert re.search(rf"resuming run {run_id} \(Pendulum-v1 ddpg seed \d\) from its "
+                         r"checkpoint at [\d,]+ of 1,800 env steps", said), said  # fmt: skip
     with sqlite3.connect(db) as con:
         assert [s for (s,) in con.execute("select status from runs")] == ["finished"] * 4
     assert _group_returns(db) == _group_returns(reference)

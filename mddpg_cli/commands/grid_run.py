@@ -112,6 +112,13 @@ def train_packs(
 
     started = time.perf_counter()
     names = methods or {}
+    for job in (j for pack in packs for j in pack if j.resume_id is not None):
+        run = store.get_run(job.resume_id)
+        err.print(
+            f"resuming run {run.id} ({run.name or job.label}) from its checkpoint at "
+            f"{run.checkpoint_env_steps or 0:,} of {run.budget:,} env steps",
+            markup=False, highlight=False,
+        )  # fmt: skip
     live: Live | None = None
     log: ProgressLog | None = None
     if err.is_terminal:

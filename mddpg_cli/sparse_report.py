@@ -62,7 +62,7 @@ from mddpg_cli.store import Store, read_frame
 from mddpg_cli.study_file import CLOCKS as STUDY_CLOCKS
 from mddpg_cli.verdicts import cell as verdict_cell
 from mddpg_cli.verdicts import fields as verdict_fields
-from mddpg_cli.verdicts import power_text
+from mddpg_cli.verdicts import p_text, power_text
 
 if TYPE_CHECKING:
     from mddpg_cli.study_file import Study
@@ -291,10 +291,6 @@ def sparse_rows(
 
 
 # ------------------------------------------------------------ report.md and report.json
-def _p(value: float | None) -> str:
-    return "-" if value is None else f"{value:.3f}"
-
-
 def _median_text(first: FirstReward) -> str:
     text = f"{first.median:,.0f}"
     return f">= {text}" if first.median_censored else text
@@ -360,14 +356,14 @@ def _env_lines(study: Study, rows: list[SparseRow], order: list[str], judged: Ju
             method,
             str(n) + (f" ({r.left_out} unfinished left out)" if r.left_out else ""),
             f"{r.successes}/{n} = {r.rate:.2f} [{r.rate_low:.2f}, {r.rate_high:.2f}]",
-            _p(r.fisher_p),
+            p_text(r.fisher_p),
             verdict_cell(judged.get((r.env, method, "success"))),
         ]
         for clock in study.clocks:
             f = r.first_reward[clock]
             sooner = "-" if f.p_sooner is None else f"{f.p_sooner:.2f}"
             verdict = verdict_cell(judged.get((r.env, method, clock)))
-            cells += [f"{f.found}/{n}", _median_text(f), sooner, _p(f.p_value), verdict]
+            cells += [f"{f.found}/{n}", _median_text(f), sooner, p_text(f.p_value), verdict]
         lines.append("| " + " | ".join(cells) + " |")
         if r.undecided:
             notes.append(

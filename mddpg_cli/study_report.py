@@ -195,9 +195,10 @@ def env_table(study: Study, report: Report, env: str) -> list[str]:
         lines.append(
             f"| {method} | {r['seeds']}{ROUGH if r['ci_quality'] == 'rough' else ''} "
             f"| {_num(r['final_mean'])} {ci} | {_num(r['iqm'])} "
-            f"| {_num(r['auc'])} | {reach} | {p} | {_num(r['p_value'], 3)} "
-            f"| {_num(r.get('p_adjusted'), 3)} "
-            f"| {_num(r['last_quarter_mean'])} | {robust} | {_num(r['p_value_last_quarter'], 3)} "
+            f"| {_num(r['auc'])} | {reach} | {p} | {verdicts.p_text(r['p_value'])} "
+            f"| {verdicts.p_text(r.get('p_adjusted'))} "
+            f"| {_num(r['last_quarter_mean'])} | {robust} "
+            f"| {verdicts.p_text(r['p_value_last_quarter'])} "
             f"| {word} |"
         )
         if r.get("power_text"):
@@ -277,7 +278,7 @@ def aggregate_lines(
         cells = [_num(per_env.get(method, {}).get(e), 2) for e in envs]
         lines.append(
             f"| {method} | {a.envs} | {a.runs} | {a.iqm:.2f} [{a.iqm_low:.2f}, {a.iqm_high:.2f}] "
-            f"| {p} | {_num(a.p_value, 3)} | {verdicts.cell(judged.get((clock, method)))} "
+            f"| {p} | {verdicts.p_text(a.p_value)} | {verdicts.cell(judged.get((clock, method)))} "
             f"| {' | '.join(cells)} |"
         )
     gone = trimmed_envs(reports, clock)
@@ -345,8 +346,8 @@ def verdict_lines(study: Study, judged: Judged) -> list[str]:
         p = "-" if x.p_improvement is None else f"{x.p_improvement:.2f}"
         power = verdicts.power_text(x) or "-"
         lines.append(
-            f"| {x.family} | {x.question} | {x.method} | {p} | {x.p_value:.4f} "
-            f"| {_num(x.adjusted, 4)} | {x.word} | {power} |"
+            f"| {x.family} | {x.question} | {x.method} | {p} | {verdicts.p_text(x.p_value, 4)} "
+            f"| {verdicts.p_text(x.adjusted, 4)} | {x.word} | {power} |"
         )
     if len(lines) == 4:
         return [f"(no comparison of {c} with an exact test: each needs finished runs of both)"]

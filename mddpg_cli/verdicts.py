@@ -238,3 +238,13 @@ def fields(c: Comparison) -> dict[str, object]:
         "seeds_for_power": c.seeds_needed,
         "seeds_cannot_decide": c.unreachable,
     }
+
+
+def p_text(p: float | None, digits: int = 3) -> str:
+    """A p-value to `digits` decimals (- for none); one below the last decimal reads
+    `<0.001`, never 0.000."""
+    if p is None or math.isnan(p):
+        return "-"
+    if 0 < p < 10**-digits:
+        return f"<{10**-digits:.{digits}f}"
+    return f"{p:.{digits}f}"

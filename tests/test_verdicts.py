@@ -165,3 +165,9 @@ def test_a_row_says_when_its_verdict_differs_on_the_loop_counter(tmp_path: Path)
         if line.startswith("| ddpg |")
     )
     assert "multi better (on the loop counter: multi worse, Holm p" in row
+
+
+def test_a_p_value_below_the_last_decimal_reads_as_less_than_it_never_zero() -> None:
+    assert verdicts.p_text(5e-7) == "<0.001" and verdicts.p_text(5e-7, 4) == "<0.0001"
+    assert verdicts.p_text(0.0143) == "0.014" and verdicts.p_text(1.0, 4) == "1.0000"
+    assert verdicts.p_text(None) == "-" and verdicts.p_text(float("nan")) == "-"

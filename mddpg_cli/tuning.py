@@ -217,10 +217,11 @@ def tune(
     *,
     parallel: int,
     say: Callable[[str], None],
-    price: Callable[[list[list[Any]]], str] | None = None,
+    price: Callable[[list[list[Any]], Any], str] | None = None,
 ) -> list[TrialResult]:
     """Run (or resume) every env's tuning; returns every trial's result. `price`: the
-    time-estimate line of packs (said before the first trial starts)."""
+    time-estimate line of packs, given the tuning's store (said before the first trial
+    starts)."""
     import optuna
 
     from mddpg_cli.grid import warm_workers
@@ -345,7 +346,7 @@ def tune(
         for env, method, _, trial, _ in resumed:
             values = settings_of(tuning.params(env, method), dict(trial.params))
             packs.append(plan(store, None, trial_jobs(study, env, method, values)).todo)
-        say(price([pack for pack in packs if pack]))
+        say(price([pack for pack in packs if pack], store))
     progress = _Progress(
         len(fresh) + len(resumed),
         sum(planned(env, method) for env, method in fresh)

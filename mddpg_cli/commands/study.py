@@ -87,7 +87,6 @@ def tune(
     chosen settings, which `mddpg study run` applies, and print the trial table.
     Stopped (Ctrl-C, kill), the same command resumes where it stopped."""
     from mddpg_cli import tuning
-    from mddpg_cli.store import Store
     from mddpg_cli.study import read_tuned
 
     study = _load(file)
@@ -104,11 +103,10 @@ def tune(
         f"{', '.join(map(str, study.tune.seeds))} ({study.tune.sampler} sampler, "
         f"{workers} trial(s) at once) -> {study.tune.db}"
     )
-    store = Store(str(study.tune.db), create=False) if study.tune.db.exists() else None
-
-    def price(packs: list[Any]) -> str:
-        """The trials' time (each trial one pack), at the study file's settings of each
-        method for the trials not asked for yet."""
+    def price(packs: list[Any], store: Any) -> str:
+        """The trials' time (each trial one pack; the finished ones in the tuning
+        database scale it), at the study file's settings of each method for the trials
+        not asked for yet."""
         found = grid_estimate(packs, store, workers)
         return estimate_line(found, workers, len(packs)).replace(" pack(s)", " trial(s)", 1)
 

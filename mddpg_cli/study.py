@@ -35,9 +35,19 @@ def load(path: Path) -> Study:
         except MddpgError as exc:
             raise file_error(path, f'env."{env}"', str(exc)) from None
     for env in study.envs:  # every cell's settings are valid, and every budget can learn
+        seen: dict[str, dict[str, Any]] = {}  # method -> its cell's config on this env
         for method in study.methods:
             cell = cell_settings(study, env, method, study.seeds[0], {}, check=True)
             config = build_config(cell)
+            mine = config.resolved().to_dict()
+            twin = next((m for m, c in seen.items() if not differences(c, mine)), None)
+            if twin is not None:  # its runs would be the other's: the comparison is void
+                raise file_error(
+                    path, f"methods.{method}",
+                    f"has the same settings as methods.{twin} on {env}, so their runs "
+                    "would be the same runs; give it the setting it differs in.",
+                )  # fmt: skip
+            seen[method] = mine
             if config.steps <= config.learning_starts:
                 raise file_error(
                     path, f'env."{env}".steps',

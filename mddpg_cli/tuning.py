@@ -200,6 +200,19 @@ def _trained(job: _Running, store: Any) -> int:
     return max(0, sum(r.env_steps for r in mine) - job.start)
 
 
+def _twins(training: list[Any], planned: list[Any]) -> bool:
+    """Whether a cell of `planned` has the settings of one `training` (another method's
+    trial can: its run would be read, once that trial has trained it)."""
+    from mddpg_cli.runner import resolve
+    from mddpg_cli.study import differences
+
+    wanted = {job.seed: resolve(job.settings).to_dict() for job in planned}
+    return any(
+        job.seed in wanted and not differences(resolve(job.settings).to_dict(), wanted[job.seed])
+        for job in training
+    )
+
+
 def trial_jobs(study: Study, env: str, method: str, values: dict[str, Any]) -> list[Any]:
     """A trial's cells: the method at `values` (over the study file's settings) on every
     tuning seed, at the tuning budget, evaluated `evaluations` times."""
@@ -305,7 +318,7 @@ def tune(
         values = settings_of(params, raw)
         group = trial_group(env, method, values)
         jobs = trial_jobs(study, env, method, values)
-        if any(job.result.group == group for job in running):
+        if any(job.result.group == group or _twins(job.jobs, jobs) for job in running):
             deferred.append((env, method, opt, trial, reported))  # the same settings: wait
             return None
         laid = plan(store, None, jobs)  # a run with the trial's settings, in any group

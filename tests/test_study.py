@@ -230,6 +230,10 @@ BAD_STUDIES = [
     (('budget = "1/2"', 'budget = "1/10"'), "tune.budget: 60 tuning steps on Pendulum-v1"),
     ((TUNE_SPACE, TUNE_SPACE.replace("[0.01, 1.0]", "{low = 0.01, high = 1.0}")), "needs sampler"),
     (('[env."Pendulum-v1"]', '[env."Nope-v0"]'), "env.\"Nope-v0\": unknown env id 'Nope-v0'"),
+    (
+        ('multi-n2 = { algo = "multi", agents = 2 }', 'multi-n2 = { algo = "ddpg" }'),
+        "methods.multi-n2: has the same settings as methods.ddpg on Pendulum-v1",
+    ),
 ]
 
 
@@ -398,6 +402,28 @@ def test_tuning_resumes_after_kill_9_without_training_a_run_twice(tmp_path: Path
     assert "(chosen)" in result.stdout
     said = " ".join(result.stderr.split())
     assert "resuming " in said and " of 2,000 env steps" in said, said  # and from where
+
+
+@pytest.mark.slow
+def test_a_trial_with_another_method_s_settings_waits_for_it_and_is_read_not_trained(
+    tmp_path: Path,
+) -> None:
+    """ddpg-a (ou_dt 1) tunes ou_sigma, ddpg-b (ou_sigma 0.3) tunes ou_dt: their trials at
+    ou_sigma 0.3 and ou_dt 1 are the same runs, and the first two to start (two at once)."""
+    methods = 'ddpg = { algo = "ddpg" }\nmulti-n2 = { algo = "multi", agents = 2 }'
+    spaces = "[tune.space.ddpg]\nou_dt = [0.01, 1.0]\n\n[tune.space.multi-n2]\nou_dt = [0.01, 1.0]"
+    assert methods in SMALL and spaces in SMALL
+    ablation = 'ddpg-a = { algo = "ddpg", ou_dt = 1.0 }\nddpg-b = { algo = "ddpg", ou_sigma = 0.3 }'
+    own = "[tune.space.ddpg-a]\nou_sigma = [0.3]\n\n[tune.space.ddpg-b]\nou_dt = [1.0, 0.01]"
+    text = SMALL.replace(methods, ablation).replace(spaces, own)
+    text = text.replace('challenger = "multi-n2"', 'challenger = "ddpg-b"')
+    text = text.replace("seeds = [100, 101, 102]", "seeds = [100]\nparallel = 2")
+    path = _write(tmp_path, text)
+    done = _invoke("study", "tune", str(path), "--envs", "Pendulum-v1")
+    runs = _query(tmp_path / "study-tuning.db", "select group_name, status from runs")
+    assert len(runs) == 2 and {s for _, s in runs} == {"finished"}  # 3 trials, 2 settings
+    said = " ".join(done.stderr.split())
+    assert "read from study-tuning.db" in said and "still running" not in said
 
 
 @pytest.mark.slow

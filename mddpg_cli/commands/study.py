@@ -103,6 +103,7 @@ def tune(
         f"{', '.join(map(str, study.tune.seeds))} ({study.tune.sampler} sampler, "
         f"{workers} trial(s) at once) -> {study.tune.db}"
     )
+
     def price(packs: list[Any], store: Any) -> str:
         """The trials' time (each trial one pack; the finished ones in the tuning
         database scale it), at the study file's settings of each method for the trials

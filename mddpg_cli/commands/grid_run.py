@@ -117,7 +117,7 @@ def train_packs(
         err.print(
             f"resuming run {run.id} ({run.name or job.label}) from its checkpoint at "
             f"{run.checkpoint_env_steps or 0:,} of {run.budget:,} env steps",
-            markup=False, highlight=False,
+            markup=False, highlight=False, soft_wrap=True,
         )  # fmt: skip
     live: Live | None = None
     log: ProgressLog | None = None
@@ -222,7 +222,8 @@ class ProgressLog:
         self.say(line)
 
     def say(self, line: str) -> None:
-        self.err.print(f"{time.strftime('%H:%M:%S')} {line}", markup=False, highlight=False)
+        stamped = f"{time.strftime('%H:%M:%S')} {line}"  # one line each: a log is grepped
+        self.err.print(stamped, markup=False, highlight=False, soft_wrap=True)
 
 
 def parse_sets(items: list[str], *, grid: bool = True) -> dict[str, Any]:

@@ -104,6 +104,9 @@ def tune(
         f"{workers} trial(s) at once) -> {study.tune.db}"
     )
 
+    def say(line: str) -> None:  # one line each, off a terminal too: a log is grepped
+        err.print(line, markup=False, highlight=False, soft_wrap=True)
+
     def price(packs: list[Any], store: Any) -> str:
         """The trials' time (each trial one pack; the finished ones in the tuning
         database scale it), at the study file's settings of each method for the trials
@@ -112,7 +115,7 @@ def tune(
         return estimate_line(found, workers, len(packs)).replace(" pack(s)", " trial(s)", 1)
 
     try:
-        results = tuning.tune(study, chosen_envs, parallel=workers, say=err.print, price=price)
+        results = tuning.tune(study, chosen_envs, parallel=workers, say=say, price=price)
     except KeyboardInterrupt:
         err.print(f"interrupted: continue with `mddpg study tune {file}`")
         raise

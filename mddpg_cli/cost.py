@@ -579,6 +579,17 @@ def schedule(times: list[float], workers: int) -> float:
     return max(loads)
 
 
+def progress_text(done: int, total: int, seconds: float) -> str:
+    """`done of total env steps (pct), rate, time left at that rate` of a progress line:
+    the rate is since the start, `seconds` ago."""
+    rate = done / max(seconds, 1e-9)
+    text = (
+        f"{done:,} of {total:,} env steps ({100 * done / max(total, 1):.0f}%), "
+        f"{rate:,.0f} env steps/s"
+    )
+    return text + (f", {duration(max(0, total - done) / rate)} left" if rate > 0 else "")
+
+
 def duration(seconds: float) -> str:
     """A time as a person plans by it: minutes, or hours said plainly when it is hours."""
     if seconds < 60:

@@ -171,22 +171,17 @@ class _Progress:
 
     def line(self, running: list[_Running], store: Any) -> str | None:
         """The progress line, once per PROGRESS_EVERY_S (else None)."""
-        from mddpg_cli.cost import duration
+        from mddpg_cli.cost import progress_text
 
         now = time.monotonic()
         if now - self.said < PROGRESS_EVERY_S:
             return None
         self.said = now
         done = self.trained + sum(_trained(job, store) for job in running)
-        rate = done / max(now - self.t0, 1e-9)
-        line = (
+        return (
             f"{time.strftime('%H:%M:%S')} tuning: {self.ended} of {self.trials} trial(s) "
-            f"ended, {len(running)} training, {done:,} of {self.steps:,} env steps "
-            f"({100 * done / max(self.steps, 1):.0f}%), {rate:,.0f} env steps/s"
+            f"ended, {len(running)} training, {progress_text(done, self.steps, now - self.t0)}"
         )
-        if rate > 0:
-            line += f", {duration(max(0, self.steps - done) / rate)} left"
-        return line
 
 
 def _trained(job: _Running, store: Any) -> int:

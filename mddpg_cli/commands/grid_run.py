@@ -16,7 +16,7 @@ from rich.table import Table
 
 from mddpg_cli.commands.options import stdout_console
 from mddpg_cli.config import Algo, TrainConfig
-from mddpg_cli.cost import Estimate, duration
+from mddpg_cli.cost import Estimate, duration, progress_text
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.store import Store
 from mddpg_cli.tables import Column, fitted_table
@@ -211,15 +211,8 @@ class ProgressLog:
         self.said = now
         done = sum(max(0, r.env_steps - self.start.get(r.id, 0)) for r in trained)
         ended = sum(r.status in ENDED for r in trained)
-        rate = done / max(now - self.t0, 1e-9)
-        line = (
-            f"{self.group}: {ended} of {self.runs} run(s) ended, {done:,} of "
-            f"{self.steps:,} env steps ({100 * done / max(self.steps, 1):.0f}%), "
-            f"{rate:,.0f} env steps/s"
-        )
-        if rate > 0:
-            line += f", {duration(max(0, self.steps - done) / rate)} left"
-        self.say(line)
+        steps = progress_text(done, self.steps, now - self.t0)
+        self.say(f"{self.group}: {ended} of {self.runs} run(s) ended, {steps}")
 
     def say(self, line: str) -> None:
         stamped = f"{time.strftime('%H:%M:%S')} {line}"  # one line each: a log is grepped

@@ -40,7 +40,7 @@ def load(path: Path) -> Study:
             cell = cell_settings(study, env, method, study.seeds[0], {}, check=True)
             config = build_config(cell)
             mine = config.resolved().to_dict()
-            twin = next((m for m, c in seen.items() if not differences(c, mine)), None)
+            twin = next((m for m, c in seen.items() if matches(c, mine)), None)
             if twin is not None:  # its runs would be the other's: the comparison is void
                 raise file_error(
                     path, f"methods.{method}",

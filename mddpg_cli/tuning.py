@@ -199,11 +199,11 @@ def _twins(training: list[Any], planned: list[Any]) -> bool:
     """Whether a cell of `planned` has the settings of one `training` (another method's
     trial can: its run would be read, once that trial has trained it)."""
     from mddpg_cli.runner import resolve
-    from mddpg_cli.study import differences
+    from mddpg_cli.study import matches
 
     wanted = {job.seed: resolve(job.settings).to_dict() for job in planned}
     return any(
-        job.seed in wanted and not differences(resolve(job.settings).to_dict(), wanted[job.seed])
+        job.seed in wanted and matches(resolve(job.settings).to_dict(), wanted[job.seed])
         for job in training
     )
 

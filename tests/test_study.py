@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -100,7 +101,8 @@ def test_a_small_study_is_tuned_run_and_reported_from_its_file(
     tuned = _invoke("study", "tune", str(path))
     said = " ".join(tuned.stderr.split())  # the console wraps at 80 columns
     assert "estimate: " in said and " for 8 trial(s), " in said, said
-    assert "tuning: 0 of 8 trial(s) ended, " in said, said
+    ended = [int(n) for n in re.findall(r"tuning: (\d+) of 8 trial\(s\) ended, ", said)]
+    assert len(ended) > 1 and ended == sorted(ended), said  # lines as it goes, only forward
     assert "tuning: 8 of 8 trial(s) ended, 0 training, 7,200 of 7,200 env steps (100%)" in said
     # every trial in the table, one chosen per env and method
     table = [

@@ -7,15 +7,16 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 # Off-screen MuJoCo rendering (EGL with Mesa's software renderer), the PostgreSQL
 # server the tests start on a loopback port, and the C++ compiler torch.compile's
-# inductor builds the compiled update with.
-SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql g++
+# inductor builds the compiled update with, and the headless Chromium (with its driver)
+# the dashboard's browser test runs.
+SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql g++ chromium chromium-driver
 
 .PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 check-bf16-parts check-reports sample paper paper-report paper-adapt tune bench study-rates bench-update bench-grid bench-scale bench-install clean
 
 install: system-deps $(STAMP)
 
 system-deps:
-	@command -v dpkg >/dev/null || { echo "not Debian: install EGL (Mesa), PostgreSQL and a C++ compiler yourself"; exit 0; }; \
+	@command -v dpkg >/dev/null || { echo "not Debian: install EGL (Mesa), PostgreSQL, a C++ compiler and Chromium with chromedriver yourself"; exit 0; }; \
 	missing=$$(for p in $(SYSTEM_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
 	if [ -z "$$missing" ]; then exit 0; fi; \
 	if [ "$$(id -u)" = 0 ]; then \

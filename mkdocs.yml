@@ -47,6 +47,8 @@ nav:
       - The study file: study-file.md
       - Runs that survive: resume.md
       - The database: database.md
+      - The live view: dashboard.md
+      - TensorBoard: tensorboard.md
       - Policies to take elsewhere: policies.md
   - The algorithm: algorithm.md
   - Results:

@@ -185,6 +185,7 @@ def guarded(fn: F) -> F:
 def _register() -> None:
     from mddpg_cli.commands import (
         compare,
+        dashboard,
         db,
         export,
         export_policy,
@@ -204,6 +205,7 @@ def _register() -> None:
     app.command("replay", cls=Command)(guarded(replay.replay))
     app.command("export-policy", cls=Command)(guarded(export_policy.export_policy))
     app.command("compare", cls=Command)(guarded(compare.compare))
+    app.command("dashboard", help=dashboard.HELP, cls=Command)(guarded(dashboard.dashboard))
     schema = typer.Typer(help=db.HELP, no_args_is_help=True)
     schema.command("current", cls=Command)(guarded(db.current))
     schema.command("upgrade", help=db.UPGRADE_HELP, cls=Command)(guarded(db.upgrade))

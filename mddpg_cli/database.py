@@ -18,9 +18,11 @@ import contextlib
 import sqlite3
 import time
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 from sqlalchemy import create_engine, event, inspect, make_url, text
 from sqlalchemy.engine import Connection, Engine
@@ -66,20 +68,60 @@ def sqlite_file(url: str) -> Path | None:
     return None if name == ":memory:" else Path(name).expanduser()
 
 
-def open_database(target: str, *, create: bool) -> tuple[str, Engine]:
+def open_database(target: str, *, create: bool, read_only: bool = False) -> tuple[str, Engine]:
     """The URL of `target` and an engine on it (SQLite: with our pragmas), its file and
     schema revision checked first; `create=True` makes a new database where none is,
-    `create=False` refuses a missing file or an empty database."""
-    url, plain, _ = _checked_engine(target, create=create)
+    `create=False` refuses a missing file or an empty database. `read_only=True` (the
+    dashboard): an existing database that the engine cannot write to at all."""
+    if read_only and create:
+        raise ValueError("a read-only database cannot be created")
+    url, plain, file = _checked_engine(target, create=create, read_only=read_only)
     try:
         _prepare(plain, target, create)
     finally:
         plain.dispose()
-    engine = _engine(url, target)
-    if engine.dialect.name == "sqlite":
-        event.listen(engine, "connect", _on_sqlite_connect)
+    if read_only:
+        engine = _engine(read_only_url(url, file), target)
+        event.listen(engine, "connect", _read_only_session(engine.dialect.name))
+    else:
+        engine = _engine(url, target)
+        if engine.dialect.name == "sqlite":
+            event.listen(engine, "connect", _on_sqlite_connect)
     _OPEN.add(engine)
     return url, engine
+
+
+def read_only_url(url: str, file: Path | None) -> str:
+    """An SQLite file opened in SQLite's read-only mode (as a URI filename); a server's
+    URL as it is (its sessions are made read-only on connect)."""
+    if file is None:
+        return url
+    return f"sqlite:///file:{quote(str(file.resolve()))}?mode=ro&uri=true"
+
+
+def _read_only_session(dialect: str) -> Callable[[Any, Any], None]:
+    """A connect listener that makes every connection refuse writes: SQLite's
+    query_only (on top of the read-only file mode), a server's read-only sessions."""
+    statements = {
+        "sqlite": ["PRAGMA query_only=ON", "PRAGMA busy_timeout=30000"],
+        "postgresql": ["SET SESSION CHARACTERISTICS AS TRANSACTION READ ONLY"],
+        "mysql": ["SET SESSION TRANSACTION READ ONLY"],
+        "mariadb": ["SET SESSION TRANSACTION READ ONLY"],
+    }.get(dialect)
+    if statements is None:
+        raise MddpgError(
+            f"cannot open a {dialect} database read-only; use SQLite, PostgreSQL or MySQL."
+        )
+
+    def on_connect(dbapi_connection: Any, _record: Any) -> None:
+        cursor = dbapi_connection.cursor()
+        for statement in statements:
+            cursor.execute(statement)
+        cursor.close()
+        if dialect != "sqlite":
+            dbapi_connection.commit()
+
+    return on_connect
 
 
 # Engines still open, closed at exit (a pooled SQLite connection left open at exit leaves
@@ -130,8 +172,11 @@ def _prepare(plain: Engine, target: str, create: bool) -> None:
         raise _cannot_open(target, exc) from None
 
 
-def _checked_engine(target: str, *, create: bool) -> tuple[str, Engine, Path | None]:
-    """The URL, a plain engine and the SQLite file (if any) of `target`, checked."""
+def _checked_engine(
+    target: str, *, create: bool, read_only: bool = False
+) -> tuple[str, Engine, Path | None]:
+    """The URL, a plain engine and the SQLite file (if any) of `target`, checked (on a
+    read-only URL with `read_only`)."""
     url = database_url(target)
     try:
         file = sqlite_file(url)
@@ -141,7 +186,8 @@ def _checked_engine(target: str, *, create: bool) -> tuple[str, Engine, Path | N
         ) from None
     if file is not None:
         _check_sqlite_file(file, target, create=create)
-    return url, _plain_engine(url, target), file
+    plain = read_only_url(url, file) if read_only else url
+    return url, _plain_engine(plain, target), file
 
 
 def _check_sqlite_file(path: Path, target: str, *, create: bool) -> None:

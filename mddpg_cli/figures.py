@@ -35,17 +35,7 @@ def figure4(
     all_lines = []
     for g in found.values():
         all_lines += curves.lines(g.store, list(g.methods), y="eval", x=x, methods=g.methods)
-    ref = study.report.reference
-    marks: dict[str, tuple[float, float]] = {}
-    label = "reference point"
-    if ref is not None:
-        if x == "agent_steps":
-            marks, label = dict(ref.points), ref.label
-        else:
-            marks = {env: (ref.agents * a, y) for env, (a, y) in ref.points.items()}
-            label = (
-                f"{ref.label}, at {ref.agents}x its agent steps" if ref.agents != 1 else ref.label
-            )
+    marks, label = reference_marks(study, x)
     title = (
         "Figure 4 at equal agent steps (the paper's x-axis)"
         if x == "agent_steps"
@@ -58,6 +48,20 @@ def figure4(
     for ax, env in zip(fig.axes, dict.fromkeys(line.env_id for line in all_lines), strict=False):
         ax.set_xlim(0, max(at[env], marks.get(env, (0.0, 0.0))[0]) * 1.04)
     _save(fig, path)
+
+
+def reference_marks(study: Study, x: str) -> tuple[dict[str, tuple[float, float]], str]:
+    """The study's published points on the clock `x` (env -> (x, return)) and their
+    legend label: at equal agent steps as published, at env steps times the
+    reference's agents per env step."""
+    ref = study.report.reference
+    if ref is None:
+        return {}, "reference point"
+    if x == "agent_steps":
+        return dict(ref.points), ref.label
+    marks = {env: (ref.agents * a, y) for env, (a, y) in ref.points.items()}
+    label = f"{ref.label}, at {ref.agents}x its agent steps" if ref.agents != 1 else ref.label
+    return marks, label
 
 
 def study_styles(study: Study) -> dict[str, tuple[str, str]]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from mddpg_cli.errors import MddpgError
@@ -13,3 +14,9 @@ def check_output_file(path: Path, flag: str, suffixes: tuple[str, ...]) -> None:
         raise MddpgError(f"{flag} {path} has an unknown suffix; use {' or '.join(suffixes)}.")
     if not path.parent.exists():
         raise MddpgError(f"the directory of {flag} {path} does not exist; create {path.parent}.")
+
+
+def file_name(text: str) -> str:
+    """`text` (a group name) as one file name: every run of characters other than
+    letters, digits, `.`, `_` and `-` (a `/`, a space, `<`) becomes one `_`."""
+    return re.sub(r"[^\w.-]+", "_", text)

@@ -102,14 +102,18 @@ class Store:
 
     `create=True` (train, compare) makes a new database where none is; `create=False`
     (every command that only reads) refuses a missing file or an empty database.
+    `read_only=True` (the dashboard) opens it so that nothing can be written, not even
+    the status of runs whose process is gone.
     """
 
-    def __init__(self, target: str, *, create: bool = True) -> None:
+    def __init__(self, target: str, *, create: bool = True, read_only: bool = False) -> None:
         self.target = target
-        self.url, self.engine = open_database(target, create=create)
+        self.url, self.engine = open_database(target, create=create, read_only=read_only)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._episodes: list[tuple[int, EpisodeRecord]] = []  # queued by the run sinks
         self._flushed = time.monotonic()
+        if read_only:
+            return
         with contextlib.suppress(OperationalError):  # a read-only file can still be read
             self.mark_gone_runs()
 

@@ -233,9 +233,12 @@ def method_of_runs(study: Study, env: str, tuned: Tuned, runs: list[Any]) -> dic
     return found
 
 
-def stored_runs(study: Study, db: str | None = None) -> dict[str, tuple[Any, str, dict[int, str]]]:
-    """Each env of the study whose database and group have runs of its cells: the store,
-    the group and each run's method (run id -> method). Refused when no env has any."""
+def stored_runs(
+    study: Study, db: str | None = None, *, read_only: bool = False
+) -> dict[str, tuple[Any, str, dict[int, str]]]:
+    """Each env of the study whose database and group have runs of its cells: the store
+    (opened read-only with `read_only`), the group and each run's method (run id ->
+    method). Refused when no env has any."""
     from mddpg_cli.store import RunFilter, Store
 
     tuned = read_tuned(study)
@@ -244,7 +247,7 @@ def stored_runs(study: Study, db: str | None = None) -> dict[str, tuple[Any, str
         path = study.db_path(env, db)
         if "://" not in path and not Path(path).exists():
             continue
-        store = Store(path, create=False)
+        store = Store(path, create=False, read_only=read_only)
         group = study.group_name(env)
         runs = [r for r in store.runs(RunFilter(group=group)) if r.env_id == env]
         methods = method_of_runs(study, env, tuned, runs)

@@ -50,11 +50,11 @@ VIEWS = {
 }
 
 
-def groups(study: Study, db: str | None = None) -> dict[str, EnvGroup]:
+def groups(study: Study, db: str | None = None, *, read_only: bool = False) -> dict[str, EnvGroup]:
     """Each env of the study whose database and group exist, with the runs of its cells."""
     return {
         env: EnvGroup(env, store, group, methods)
-        for env, (store, group, methods) in stored_runs(study, db).items()
+        for env, (store, group, methods) in stored_runs(study, db, read_only=read_only).items()
     }
 
 

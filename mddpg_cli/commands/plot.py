@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -23,6 +22,7 @@ from mddpg_cli.commands.options import (
 )
 from mddpg_cli.commands.select import select_runs
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.outputs import file_name
 from mddpg_cli.store import Store
 
 YAxis = StrEnum("YAxis", {k: k for k in Y_AXES})  # type: ignore[misc]
@@ -68,7 +68,7 @@ def plot(
     y_axis, clock = str(y.value), str(x.value)
     if out is None:  # beside the database, as compare --report's figure
         axes = "" if (y_axis, clock) == ("eval", "env_steps") else f"-{y_axis}-{clock}"
-        name = re.sub(r"[^\w.-]+", "_", group) if group else "figure"  # a file name
+        name = file_name(group) if group else "figure"
         out = beside_db(db, f"{name}{axes}.png")
     plots.check_output(out)
     store = Store(db, create=False)

@@ -81,6 +81,7 @@ const dashboard = (() => {
         data = json;
         draw();
         body().dataset.renders = String(Number(body().dataset.renders || 0) + 1);
+        if (window.drawnAt === undefined) window.drawnAt = performance.now(); // ms since the page began
       }
       setStatus(`live · checked ${new Date().toLocaleTimeString()}`);
       body().dataset.ready = "1";

@@ -44,7 +44,7 @@ PAGES = {
     "study, env steps": "/study/0?x=env_steps",
     "study, agent steps": "/study/0?x=agent_steps",
     "group paper-half_cheetah": "/db/3/group?name=paper-half_cheetah",
-    "run (HalfCheetah, multi, 5 agents)": "/db/3/run/9",
+    "run (HalfCheetah, multi)": "/db/3/run/9",
     "tuning (40 trials)": "/study/0/tuning",
 }
 

@@ -2,8 +2,8 @@
 costs the training it watches.
 
 1. Page loads: `mddpg dashboard --study experiments/paper/paper.toml` (the paper study's
-   four databases, 120 runs): the seconds from the command's start to its first answer of
-   the study page (it computes every page once at start), then each page opened in
+   four databases, 120 study runs): the seconds from the command's start until every
+   page's data has been answered once (it computes the pages at start), then each page opened in
    headless Chromium, REPEATS times: milliseconds from the navigation's start to the
    page's charts and tables drawn (the page's `drawnAt`), median and max.
 2. The training it watches: one pack of 15 ddpg runs on Pendulum-v1 (`mddpg compare
@@ -54,8 +54,10 @@ def page_loads(repeats: int) -> dict[str, object]:
     with dashboard("--study", str(STUDY), refresh=2.0) as url, chromium() as browser:
         import urllib.request
 
-        with urllib.request.urlopen(url + "/api/study/0?x=env_steps", timeout=600) as r:
-            r.read()
+        for path in PAGES.values():  # each page's data once: all computed at the start
+            api = "/api" + (path if path != "/" else "/runs")
+            with urllib.request.urlopen(url + api, timeout=600) as r:
+                r.read()
         first = time.monotonic() - started
         loads: dict[str, dict[str, float]] = {}
         for name, path in PAGES.items():
@@ -66,7 +68,7 @@ def page_loads(repeats: int) -> dict[str, object]:
                 times.append(float(browser.execute_script("return window.drawnAt")))
             loads[name] = {"median_ms": statistics.median(times), "max_ms": max(times)}
             print(f"{name}: median {loads[name]['median_ms']:.0f} ms, max {max(times):.0f} ms")
-    print(f"first answer of the study page after the start: {first:.1f} s")
+    print(f"every page's data answered {first:.1f} s after the start")
     return {"first_answer_s": first, "pages": loads}
 
 

@@ -180,6 +180,25 @@ def test_it_reads_without_writing_a_byte_of_the_database(
     assert (hashlib.sha256(db.read_bytes()).hexdigest(), db.stat().st_mtime_ns) == before
 
 
+def test_a_server_database_is_read_in_read_only_sessions(postgres_url: str) -> None:
+    from tests.postgres import new_database
+
+    url = new_database(postgres_url, "dashboard")
+    result = runner.invoke(
+        cli_app,
+        ["train", "--db", url, "--algo", "ddpg", "--env", "Pendulum-v1", "--steps", "200",
+         "--hidden", "16", "--learning-starts", "100", "--eval-episodes", "1"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    store = Store(url, create=False, read_only=True)
+    client = TestClient(create_app([Database("0", label_of(store), store)], [], warm=False))
+    (run,) = client.get("/api/runs").json()["runs"]
+    assert (run["algo"], run["status"], run["env_steps"]) == ("ddpg", "finished", 200)
+    assert "password" not in label_of(store) and label_of(store).startswith("postgresql")
+    with pytest.raises(Exception, match="read-only transaction"), store.engine.begin() as con:
+        con.exec_driver_sql("UPDATE runs SET name = 'x'")
+
+
 @pytest.fixture(scope="module")
 def script_group(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A database with one run in a group named like a script, and a run named like one."""

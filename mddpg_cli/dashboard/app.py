@@ -55,7 +55,7 @@ class Dashboard:
         self.studies = {s.key: s for s in studies}
         self.poll_ms = poll_ms
         self.cache = Cache()
-        self.frames: dict[tuple[str, int, str], bytes] = {}
+        self.strips: dict[tuple[str, int, str], bytes] = {}  # frames.png, by run
 
     def db(self, key: str) -> Database:
         if key not in self.dbs:
@@ -99,108 +99,119 @@ def _group_name(request: Request) -> str:
     return name
 
 
+Data = tuple[str, Callable[[], Any]]  # a page's version, and how to compute its data
+
+
+class Pages(Dashboard):
+    """The dashboard's answers: each page's check (a 404 before the page renders) and its
+    data, as (version, compute) so that an unchanged page is not computed."""
+
+    def runs(self, request: Request) -> Data:
+        dbs, studies = list(self.dbs.values()), list(self.studies.values())
+        return self.runs_version(), lambda: views.runs_page(dbs, studies)
+
+    def run(self, request: Request) -> Data:
+        db, run_id = self.check_run(request)
+        version = views.fingerprint(db.store, run_id=run_id)
+        return version, lambda: views.run_page(db, run_id)
+
+    def group(self, request: Request) -> Data:
+        clock = _clock(request)  # a bad request is one whatever the group
+        db, name = self.check_group(request)
+        version = views.group_version(db.store, name)
+        return version, lambda: views.group_page(db, name, clock, self.cache)
+
+    def study_data(self, request: Request) -> Data:
+        src, clock = self.check_study(request), _clock(request)
+        if clock not in (*src.study.clocks, "wall"):
+            clocks = ", ".join((*src.study.clocks, "wall"))
+            raise HTTPException(400, f"study {src.study.name} is shown on {clocks}, not {clock}.")
+        return views.study_version(src), lambda: views.study_page(src, clock, self.cache)
+
+    def tuning(self, request: Request) -> Data:
+        data = views.tuning_page(self.check_study(request))
+        return views.hash_of(data), lambda: data
+
+    def check_run(self, request: Request) -> tuple[Database, int]:
+        db, run_id = self.db(request.path_params["key"]), _run_id(request)
+        views.find_run(db, run_id)
+        return db, run_id
+
+    def check_group(self, request: Request) -> tuple[Database, str]:
+        db, name = self.db(request.path_params["key"]), _group_name(request)
+        views.group_runs(db, name)
+        return db, name
+
+    def check_study(self, request: Request) -> StudySource:
+        return self.study(request.path_params["key"])
+
+    async def frames(self, request: Request) -> Response:
+        db, run_id = self.check_run(request)
+        png = await run_in_threadpool(_frames_png, self, db, run_id)
+        return Response(png, media_type="image/png")
+
+
+def _page(
+    board: Pages, template: str, check: Callable[[Request], Any] | None = None
+) -> Callable[[Request], Awaitable[Response]]:
+    """A page: its template, rendered once `check` (if any) found what it shows."""
+    templates = Jinja2Templates(directory=str(HERE / "templates"))
+
+    async def render(request: Request) -> Response:
+        if check is not None:
+            await run_in_threadpool(check, request)
+        context = {
+            "params": {**request.path_params, **request.query_params},
+            "poll_ms": board.poll_ms,
+        }
+        return templates.TemplateResponse(request, template, context)
+
+    return render
+
+
+def _api(compute: Callable[[Request], Data]) -> Callable[[Request], Awaitable[Response]]:
+    """A page's data as JSON; `{"unchanged": true}` when the page has this version."""
+
+    def work(request: Request) -> dict[str, Any]:
+        version, data = compute(request)
+        if request.query_params.get("since") == version:
+            return {"version": version, "unchanged": True}
+        return views.clean({"version": version, **data()})
+
+    async def answer(request: Request) -> Response:
+        return JSONResponse(await run_in_threadpool(work, request))
+
+    return answer
+
+
+async def _plotly(request: Request) -> Response:
+    return FileResponse(plotly_js(), media_type="text/javascript")
+
+
+async def _no_icon(request: Request) -> Response:
+    return Response(status_code=204)
+
+
 def create_app(
     dbs: list[Database], studies: list[StudySource], *, poll_ms: int = POLL_MS, warm: bool = True
 ) -> Starlette:
     """The app over read-only `dbs` and `studies`; `warm` computes the pages at start (in
     the background)."""
-    board = Dashboard(dbs, studies, poll_ms)
-    templates = Jinja2Templates(directory=str(HERE / "templates"))
-
-    def page(
-        template: str, check: Callable[[Request], Any] | None = None
-    ) -> Callable[[Request], Awaitable[Response]]:
-        async def render(request: Request) -> Response:
-            if check is not None:
-                await run_in_threadpool(check, request)
-            context = {
-                "params": {**request.path_params, **request.query_params},
-                "poll_ms": board.poll_ms,
-            }
-            return templates.TemplateResponse(request, template, context)
-
-        return render
-
-    def api(
-        compute: Callable[[Request], tuple[str, Callable[[], Any]]],
-    ) -> Callable[[Request], Awaitable[Response]]:
-        def work(request: Request) -> dict[str, Any]:
-            version, data = compute(request)
-            if request.query_params.get("since") == version:
-                return {"version": version, "unchanged": True}
-            return views.clean({"version": version, **data()})
-
-        async def answer(request: Request) -> Response:
-            return JSONResponse(await run_in_threadpool(work, request))
-
-        return answer
-
-    def runs(request: Request) -> tuple[str, Callable[[], Any]]:
-        version = board.runs_version()
-        return version, lambda: views.runs_page(
-            list(board.dbs.values()), list(board.studies.values())
-        )
-
-    def run(request: Request) -> tuple[str, Callable[[], Any]]:
-        db, run_id = board.db(request.path_params["key"]), _run_id(request)
-        views.find_run(db, run_id)
-        version = views.fingerprint(db.store, run_id=run_id)
-        return version, lambda: views.run_page(db, run_id)
-
-    def group(request: Request) -> tuple[str, Callable[[], Any]]:
-        db, name, clock = (
-            board.db(request.path_params["key"]),
-            _group_name(request),
-            _clock(request),
-        )
-        views.group_runs(db, name)
-        version = views.group_version(db.store, name)
-        return version, lambda: views.group_page(db, name, clock, board.cache)
-
-    def study(request: Request) -> tuple[str, Callable[[], Any]]:
-        src, clock = board.study(request.path_params["key"]), _clock(request)
-        if clock not in (*src.study.clocks, "wall"):
-            clocks = ", ".join((*src.study.clocks, "wall"))
-            raise HTTPException(400, f"study {src.study.name} is shown on {clocks}, not {clock}.")
-        version = views.study_version(src)
-        return version, lambda: views.study_page(src, clock, board.cache)
-
-    def tuning(request: Request) -> tuple[str, Callable[[], Any]]:
-        src = board.study(request.path_params["key"])
-        data = views.tuning_page(src)
-        return views.hash_of(data), lambda: data
-
-    def check_run(request: Request) -> None:
-        views.find_run(board.db(request.path_params["key"]), _run_id(request))
-
-    def check_group(request: Request) -> None:
-        views.group_runs(board.db(request.path_params["key"]), _group_name(request))
-
-    def check_study(request: Request) -> None:
-        board.study(request.path_params["key"])
-
-    async def frames(request: Request) -> Response:
-        db, run_id = board.db(request.path_params["key"]), _run_id(request)
-        png = await run_in_threadpool(_frames_png, board, db, run_id)
-        return Response(png, media_type="image/png")
-
-    async def plotly(request: Request) -> Response:
-        return FileResponse(plotly_js(), media_type="text/javascript")
-
+    board = Pages(dbs, studies, poll_ms)
     routes = [
-        Route("/", page("runs.html")),
-        Route("/db/{key}/run/{run_id:int}", page("run.html", check_run)),
-        Route("/db/{key}/group", page("figure.html", check_group)),
-        Route("/study/{key}", page("figure.html", check_study)),
-        Route("/study/{key}/tuning", page("tuning.html", check_study)),
-        Route("/db/{key}/run/{run_id:int}/frames.png", frames),
-        Route("/api/runs", api(runs)),
-        Route("/api/db/{key}/run/{run_id:int}", api(run)),
-        Route("/api/db/{key}/group", api(group)),
-        Route("/api/study/{key}", api(study)),
-        Route("/api/study/{key}/tuning", api(tuning)),
-        Route("/static/plotly.min.js", plotly),
-        Route("/favicon.ico", lambda _request: Response(status_code=204)),
+        Route("/", _page(board, "runs.html")),
+        Route("/db/{key}/run/{run_id:int}", _page(board, "run.html", board.check_run)),
+        Route("/db/{key}/group", _page(board, "figure.html", board.check_group)),
+        Route("/study/{key}", _page(board, "figure.html", board.check_study)),
+        Route("/study/{key}/tuning", _page(board, "tuning.html", board.check_study)),
+        Route("/db/{key}/run/{run_id:int}/frames.png", board.frames),
+        Route("/api/runs", _api(board.runs)),
+        Route("/api/db/{key}/run/{run_id:int}", _api(board.run)),
+        Route("/api/db/{key}/group", _api(board.group)),
+        Route("/api/study/{key}", _api(board.study_data)),
+        Route("/api/study/{key}/tuning", _api(board.tuning)),
+        Route("/static/plotly.min.js", _plotly),
+        Route("/favicon.ico", _no_icon),
         Mount("/static", StaticFiles(directory=str(HERE / "static")), name="static"),
     ]
     handlers = {
@@ -238,7 +249,7 @@ def _frames_png(board: Dashboard, db: Database, run_id: int) -> bytes:
     from mddpg_cli import figures, playback
 
     key = (db.key, run_id, "final")
-    if key not in board.frames:
+    if key not in board.strips:
         run = views.find_run(db, run_id)
         if not db.store.has_policy(run_id, "final"):
             raise NotFound(
@@ -254,8 +265,8 @@ def _frames_png(board: Dashboard, db: Database, run_id: int) -> bytes:
         fig = playback.strip_figure([(f"return {played.returns[0]:,.0f}", played.stills)], title)
         out = io.BytesIO()
         fig.savefig(out, format="png", dpi=90)
-        board.frames[key] = out.getvalue()
-    return board.frames[key]
+        board.strips[key] = out.getvalue()
+    return board.strips[key]
 
 
 def _message(request: Request, status: int, text: str) -> Response:

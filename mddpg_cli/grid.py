@@ -16,6 +16,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from mddpg_cli.config import Algo
@@ -162,18 +163,20 @@ def build_grid(
     return jobs
 
 
-def run_pack(jobs: PackJobs, db: str, group: str) -> list[str]:
+def run_pack(jobs: PackJobs, db: str, group: str, tensorboard: Path | None) -> list[str]:
     """One pack of grid cells, in a worker: SIGTERM is an interruption like Ctrl-C.
-    Returns one line per run that diverged (the others went on)."""
+    Returns one line per run that diverged (the others went on). `tensorboard`: the
+    directory the runs' curves are written to as well, if any."""
     signal.signal(signal.SIGTERM, raise_interrupt)
     from mddpg_cli.runner import execute_pack, resolve, resume_pack
 
     if jobs[0].resume_id is not None:
-        results = resume_pack([job.resume_id for job in jobs if job.resume_id is not None], db)
+        resumed = [job.resume_id for job in jobs if job.resume_id is not None]
+        results = resume_pack(resumed, db, tensorboard=tensorboard)
     else:
         configs = [resolve(job.settings) for job in jobs]
         names: list[str | None] = [job.label for job in jobs]
-        results = execute_pack(configs, db, names=names, group=group)
+        results = execute_pack(configs, db, names=names, group=group, tensorboard=tensorboard)
     return [
         f"{job.label}: run {run_id} diverged: {result.message}"
         for job, (run_id, result) in zip(jobs, results, strict=True)
@@ -219,9 +222,9 @@ def mark_unfinished_interrupted(store: Store, group: str) -> int:
     return sum(run.status == "interrupted" for run in group_runs(store, group))
 
 
-def run_in_child(jobs: PackJobs, db: str, group: str) -> None:
+def run_in_child(jobs: PackJobs, db: str, group: str, tensorboard: Path | None = None) -> None:
     try:
-        diverged = run_pack(jobs, db, group)
+        diverged = run_pack(jobs, db, group, tensorboard)
     except KeyboardInterrupt:
         raise SystemExit(130) from None
     except MddpgError as exc:
@@ -272,9 +275,15 @@ def warm_workers(compiler: bool) -> None:
 
 
 def run_local(
-    packs: list[PackJobs], db: str, group: str, workers: int, poll: Callable[[], None]
+    packs: list[PackJobs],
+    db: str,
+    group: str,
+    workers: int,
+    poll: Callable[[], None],
+    tensorboard: Path | None = None,
 ) -> list[str]:
-    """Run the packs, at most `workers` at once, each in a fresh process of its own.
+    """Run the packs, at most `workers` at once, each in a fresh process of its own
+    (`tensorboard`: where each run's curves go too).
 
     Returns one line per pack that failed. On Ctrl-C no new pack starts; the running
     ones finish their episodes, save checkpoints and are marked interrupted.
@@ -290,7 +299,9 @@ def run_local(
             while waiting and len(running) < workers:
                 jobs = waiting.pop(0)
                 process = context.Process(
-                    target=run_in_child, args=(jobs, db, group), name=pack_label(jobs)
+                    target=run_in_child,
+                    args=(jobs, db, group, tensorboard),
+                    name=pack_label(jobs),
                 )
                 process.start()
                 running[process] = jobs
@@ -323,8 +334,10 @@ def run_ray(
     workers: int,
     address: str | None,
     poll: Callable[[], None],
+    tensorboard: Path | None = None,
 ) -> list[str]:
-    """One Ray task per pack (one CPU each) on a local instance or at `address`."""
+    """One Ray task per pack (one CPU each) on a local instance or at `address`
+    (`tensorboard`: where each run's curves go too, a path every worker can write)."""
     try:
         import ray
     except ImportError:
@@ -339,7 +352,7 @@ def run_ray(
         ray.init(address=address, log_to_driver=False, configure_logging=False)
     errors: list[str] = []
     task = ray.remote(num_cpus=1, max_retries=0)(run_pack)
-    pending = [task.remote(jobs, db, group) for jobs in packs]
+    pending = [task.remote(jobs, db, group, tensorboard) for jobs in packs]
     try:
         while pending:
             done, pending = ray.wait(pending, num_returns=1, timeout=POLL_S)

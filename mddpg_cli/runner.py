@@ -19,14 +19,16 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from mddpg_cli.checkpoints import restore
 from mddpg_cli.config import TrainConfig, build_config, stored_config
 from mddpg_cli.errors import DivergedError, MddpgError
-from mddpg_cli.records import Progress, TrainResult
+from mddpg_cli.records import MetricsSink, Progress, TrainResult
 from mddpg_cli.run import Run
 from mddpg_cli.store import Store
+from mddpg_cli.tensorboard import Purge, live_sinks, purge_after
 from mddpg_cli.trainer import Pack
 
 OnStart = Callable[[int, Run], None]
@@ -46,8 +48,10 @@ def execute(
     group: str | None = None,
     progress: Callable[[Progress], None] | None = None,
     on_start: OnStart | None = None,
+    tensorboard: Path | None = None,
 ) -> tuple[int, TrainResult]:
-    """Train `config` into `db` as a new run (a pack of one); returns its id and result."""
+    """Train `config` into `db` as a new run (a pack of one); returns its id and result.
+    With `tensorboard`, its curves are written there too as it trains."""
     ((run_id, result),) = execute_pack(
         [config],
         db,
@@ -55,6 +59,7 @@ def execute(
         group=group,
         progress=None if progress is None else lambda _k, p: progress(p),
         on_start=on_start,
+        tensorboard=tensorboard,
     )
     return run_id, _single(run_id, result)
 
@@ -67,8 +72,10 @@ def execute_pack(
     group: str | None = None,
     progress: Callable[[int, Progress], None] | None = None,
     on_start: OnStart | None = None,
+    tensorboard: Path | None = None,
 ) -> list[tuple[int, TrainResult]]:
-    """Train `configs` as one pack into `db`, each a new run; returns (id, result) per run.
+    """Train `configs` as one pack into `db`, each a new run; returns (id, result) per run
+    (with `tensorboard`, each run's curves go there too).
 
     A run that diverges ends as `diverged` in its row and result; the others go on."""
     pack = Pack(configs)  # checks the env before anything is written
@@ -83,7 +90,8 @@ def execute_pack(
             )
             for c, n in zip(pack.configs, names, strict=True)
         ]
-        return list(zip(run_ids, _train(store, run_ids, pack, progress, on_start), strict=True))
+        trained = _train(store, run_ids, pack, progress, on_start, tensorboard)
+        return list(zip(run_ids, trained, strict=True))
     finally:
         pack.close()
 
@@ -95,15 +103,18 @@ def resume(
     steps: int | None = None,
     progress: Callable[[Progress], None] | None = None,
     on_start: OnStart | None = None,
+    tensorboard: Path | None = None,
 ) -> tuple[int, TrainResult]:
     """Continue an interrupted run to its budget from its last checkpoint, same run id;
-    with `steps`, continue it (finished or not) to that larger budget."""
+    with `steps`, continue it (finished or not) to that larger budget. With
+    `tensorboard`, its curves there continue from the checkpoint."""
     ((run_id, result),) = resume_pack(
         [run_id],
         db,
         steps=steps,
         progress=None if progress is None else lambda _k, p: progress(p),
         on_start=on_start,
+        tensorboard=tensorboard,
     )
     return run_id, _single(run_id, result)
 
@@ -115,9 +126,12 @@ def resume_pack(
     steps: int | None = None,
     progress: Callable[[int, Progress], None] | None = None,
     on_start: OnStart | None = None,
+    tensorboard: Path | None = None,
 ) -> list[tuple[int, TrainResult]]:
     """Continue interrupted runs, trained as one pack, each from its last checkpoint
-    (with `steps`: to that budget, finished runs too, from their kept final checkpoint)."""
+    (with `steps`: to that budget, finished runs too, from their kept final checkpoint).
+    With `tensorboard`, each run's curves there continue from its checkpoint: what it
+    wrote after it is dropped (see `tensorboard.purge_after`)."""
     store = Store(db, create=False)  # marks runs whose process is gone as interrupted
     rows = [store.get_run(run_id) for run_id in run_ids]
     configs = []
@@ -156,14 +170,17 @@ def resume_pack(
         configs.append(config)
     pack = Pack(configs)
     try:
+        purges: list[Purge | None] = []
         for row, run, config in zip(rows, pack.runs, configs, strict=True):
             state = store.load_checkpoint(row)
             if state is not None:
                 restore(run, state)
             store.rewind(row.id, state["counters"] if state else None, run.best_snapshot)
+            purges.append(purge_after(state["counters"] if state else None))
             if config.steps != row.budget:
                 store.set_budget(row.id, config.to_dict())
-        return list(zip(run_ids, _train(store, run_ids, pack, progress, on_start), strict=True))
+        trained = _train(store, run_ids, pack, progress, on_start, tensorboard, purges)
+        return list(zip(run_ids, trained, strict=True))
     finally:
         pack.close()
 
@@ -186,14 +203,22 @@ def _train(
     pack: Pack,
     progress: Callable[[int, Progress], None] | None,
     on_start: OnStart | None,
+    tensorboard: Path | None = None,
+    purges: list[Purge | None] | None = None,
 ) -> list[TrainResult]:
-    """Run the pack; every run's row records how it ended, whatever happens."""
+    """Run the pack; every run's row records how it ended, whatever happens. With
+    `tensorboard`, each run's sink writes its events there too (`purges`: a resumed
+    run's purge steps), closed however the pack ends."""
     if on_start is not None:
         for run_id, run in zip(run_ids, pack.runs, strict=True):
             on_start(run_id, run)
     try:
-        with _graceful_stop(pack):
-            return pack.run([store.sink(run_id) for run_id in run_ids], progress)
+        with contextlib.ExitStack() as closing, _graceful_stop(pack):
+            sinks: list[MetricsSink] = [store.sink(run_id) for run_id in run_ids]
+            if tensorboard is not None:
+                purged = purges or [None] * len(run_ids)
+                sinks = live_sinks(store, run_ids, sinks, tensorboard, purged, closing)
+            return pack.run(sinks, progress)
     except KeyboardInterrupt:  # a stop on request has already checkpointed and marked
         store.flush_episodes()
         for run_id, run in zip(run_ids, pack.runs, strict=True):

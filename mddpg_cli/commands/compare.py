@@ -26,6 +26,7 @@ from mddpg_cli.commands.grid_run import (
 from mddpg_cli.commands.options import (
     DEFAULT_DB,
     DbOption,
+    TensorboardOption,
     XAxis,
     announce_figure,
     beside_db,
@@ -34,7 +35,10 @@ from mddpg_cli.commands.options import (
 from mddpg_cli.config import PAPER_ENVS, Algo
 from mddpg_cli.database import database_url
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.outputs import file_name
 from mddpg_cli.store import Store
+from mddpg_cli.tensorboard import prepare as tensorboard_dir
+from mddpg_cli.tensorboard import require as tensorboard_package
 
 
 def compare(
@@ -154,6 +158,7 @@ def compare(
             "in a process of its own), or at most N runs per pack.",
         ),
     ] = "auto",
+    tensorboard: TensorboardOption = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Train every method x env x seed as one group in parallel, then print the comparison
@@ -175,8 +180,16 @@ def compare(
     if report:
         if group is None:
             raise MddpgError("--report needs --group NAME; `mddpg groups` lists them.")
+        if tensorboard is not None:
+            raise MddpgError(
+                "--report trains nothing, so --tensorboard has no runs to write as they "
+                f"train; write the stored ones with `mddpg export --tensorboard DIR --group "
+                f"{group}`."
+            )
         _report(Store(db, create=False), group, out, fmt, x, at)
         return
+    if tensorboard is not None:
+        tensorboard_package()  # before anything starts; the directory is made to train
     pack_size = runs_per_pack(pack)
     if seeds < 1:
         raise MddpgError(f"--seeds must be at least 1, got {seeds}.")
@@ -217,6 +230,7 @@ def compare(
         packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes, say, False)
         print_plan(packs, plan_store, jobs, notes=notes)
         return
+    events = None if tensorboard is None else tensorboard_dir(tensorboard)
     store = Store(db, create=not resume)  # only now: a refused grid leaves no new file
     kept = 0
     if resume:
@@ -248,7 +262,16 @@ def compare(
         err.print(note)
     err.print(estimate_line(grid_estimate(packs, store, workers), workers, len(packs)))
     errors = train_packs(
-        store, url, group, packs, len(job_list) + kept, workers, backend, address, err
+        store,
+        url,
+        group,
+        packs,
+        len(job_list) + kept,
+        workers,
+        backend,
+        address,
+        err,
+        tensorboard=events,
     )
     _report(store, group, out, fmt, x, at)
     if errors:
@@ -279,7 +302,7 @@ def _report(
         x=str(x),
         title=f"group {group}: evaluation return (mean over seeds, 95% CI)",
     )
-    path = out or beside_db(store.target, f"{group}.png")
+    path = out or beside_db(store.target, f"{file_name(group)}.png")
     announce_figure(path)
     # A script reading JSON or CSV from stdout gets nothing else there.
     typer.echo(f"figure {plots.write(fig, path)}", err=fmt is not OutputFormat.table)

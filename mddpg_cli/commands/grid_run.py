@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import time
 from enum import StrEnum
+from pathlib import Path
 from typing import Any
 
 from rich.console import Console
@@ -101,13 +102,14 @@ def train_packs(
     err: Console,
     again: str | None = None,
     methods: dict[str, str] | None = None,
+    tensorboard: Path | None = None,
 ) -> list[str]:
     """Train the packs of `group` (compare and study run) with the live table on a
     terminal, and off one (a log, a pipe) a line per finished run and a progress line
     every PROGRESS_EVERY_S; returns one line per failed pack. `methods`: a study's method
     name for each run name (the runs' table names runs by it). Ctrl-C marks the
     unfinished runs interrupted, and says how to continue (`again`: by default compare's
-    --resume)."""
+    --resume). `tensorboard`: the directory the runs' curves are written to as well."""
     from mddpg_cli import grid
 
     started = time.perf_counter()
@@ -136,9 +138,9 @@ def train_packs(
 
     try:
         if backend is Backend.local:
-            errors = grid.run_local(packs, url, group, workers, poll)
+            errors = grid.run_local(packs, url, group, workers, poll, tensorboard)
         else:
-            errors = grid.run_ray(packs, url, group, workers, address, poll)
+            errors = grid.run_ray(packs, url, group, workers, address, poll, tensorboard)
         poll()
     except KeyboardInterrupt:
         marked = grid.mark_unfinished_interrupted(store, group)

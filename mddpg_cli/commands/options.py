@@ -29,6 +29,23 @@ DbOption = Annotated[
 ]
 
 
+# `train`, `compare` and `study run`: the runs' curves in TensorBoard as they train.
+TENSORBOARD_HELP = (
+    "Also write the runs' curves as TensorBoard event files into this directory as they "
+    "train, one folder per run, [GROUP/]ENV/METHOD/seedSEED-runID (a resumed run "
+    "continues its curve); `tensorboard --logdir` on the directory shows them."
+)
+TensorboardOption = Annotated[
+    Path | None, typer.Option("--tensorboard", metavar="<dir>", help=TENSORBOARD_HELP)
+]
+
+
+def given(ctx: typer.Context, name: str) -> bool:
+    """Whether option `name` was typed on the command line (not a default or envvar)."""
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name == "COMMANDLINE"
+
+
 def beside_db(db: str, name: str) -> Path:
     """Where a file a command writes by default goes: beside the database file (in the
     working directory for a server URL), not wherever the command happens to run."""

@@ -22,7 +22,7 @@ from mddpg_cli.commands.grid_run import (
     runs_per_pack,
     train_packs,
 )
-from mddpg_cli.commands.options import stdout_console
+from mddpg_cli.commands.options import TensorboardOption, stdout_console
 from mddpg_cli.errors import MddpgError
 
 HELP = (
@@ -171,6 +171,7 @@ def run(
         bool,
         typer.Option("--dry-run", help="Print each env's packs, runs and budgets; train nothing."),
     ] = False,
+    tensorboard: TensorboardOption = None,
 ) -> None:
     """Run (or resume) the study's grid: every env x method x study seed, with the tuned
     settings, each env's runs a group of their own. Finished runs are kept, interrupted
@@ -179,6 +180,7 @@ def run(
     from mddpg_cli import study as studies
     from mddpg_cli.database import database_url
     from mddpg_cli.store import Store
+    from mddpg_cli.tensorboard import prepare
 
     study = _load(file)
     chosen_envs = _envs(study, envs)
@@ -200,6 +202,7 @@ def run(
     if jobs is not None and jobs < 1:
         raise MddpgError(f"--jobs must be at least 1, got {jobs}.")
     pack_size = runs_per_pack(pack)
+    events = None if tensorboard is None or dry_run else prepare(tensorboard)
     workers = jobs or study.jobs or cores()
     check_envs(chosen_envs, [])  # the cells are checked by `load`
     tuned = studies.read_tuned(study)
@@ -257,6 +260,7 @@ def run(
         errors = train_packs(
             store, database_url(path), group, packs, len(cells), workers, backend, address, err,
             again=f"`mddpg study run {file}`", methods={j.label: j.method for j in cells},
+            tensorboard=events,
         )  # fmt: skip
         if errors:
             raise MddpgError(

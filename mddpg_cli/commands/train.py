@@ -17,7 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from mddpg_cli.commands.grid_run import fewer_threads, machine_load, parse_sets, threads_that_fit
-from mddpg_cli.commands.options import DEFAULT_DB, DbOption, stdout_console
+from mddpg_cli.commands.options import DEFAULT_DB, TENSORBOARD_HELP, DbOption, stdout_console
 from mddpg_cli.config import FIELDS, field_type
 from mddpg_cli.errors import MddpgError
 
@@ -133,6 +133,20 @@ def _fixed_parameters() -> list[inspect.Parameter]:
         ),
         inspect.Parameter("db", kw, default=DEFAULT_DB, annotation=DbOption),
         inspect.Parameter(
+            "tensorboard",
+            kw,
+            default=None,
+            annotation=Annotated[
+                Path | None,
+                typer.Option(
+                    "--tensorboard",
+                    metavar="<dir>",
+                    help=TENSORBOARD_HELP,
+                    rich_help_panel="Run",
+                ),
+            ],
+        ),
+        inspect.Parameter(
             "name",
             kw,
             default=None,
@@ -169,6 +183,7 @@ def command() -> Any:
             raise MddpgError("give --env-settings or --no-env-settings, not both.")
         env_given = _given(ctx, "env_settings") or _given(ctx, "no_env_settings")
         db = kwargs.pop("db")
+        tensorboard = kwargs.pop("tensorboard")
         name = kwargs.pop("name")
         resume = kwargs.pop("resume")
         sets = parse_sets(kwargs.pop("overrides") or [], grid=False)
@@ -201,6 +216,7 @@ def command() -> Any:
             db=db,
             name=name,
             resume=resume,
+            tensorboard=tensorboard,
         )
 
     context = inspect.Parameter(
@@ -226,16 +242,20 @@ def run_train(
     db: str = DEFAULT_DB,
     name: str | None = None,
     resume: int | None = None,
+    tensorboard: Path | None = None,
 ) -> int:
     """Resolve the config (or resume a run), train with a progress bar, print the summary.
 
     Settings: defaults < the env's settings file (unless `env_settings` is off) <
-    `config_file` < `settings`.
+    `config_file` < `settings`. With `tensorboard`, the run's curves go there too.
     """
     from mddpg_cli import runner  # torch and gymnasium load only here
     from mddpg_cli.config import stored_config
     from mddpg_cli.settings import train_settings
     from mddpg_cli.store import Store
+    from mddpg_cli.tensorboard import prepare
+
+    events = prepare(tensorboard) if tensorboard is not None else None
 
     sources = ""
     if resume is not None:
@@ -284,8 +304,9 @@ def run_train(
         err.print(
             f"run {run_id}: {verb}, {config.algo} on {config.env}{sources}, "
             f"{config.agents} agent(s), "
-            f"{config.steps} env steps, seed {config.seed}, {device} -> {db} "
-            "(Ctrl-C stops at the episode's end and saves a checkpoint)"
+            f"{config.steps} env steps, seed {config.seed}, {device} -> {db}"
+            + ("" if events is None else f" and TensorBoard files under {events}")
+            + " (Ctrl-C stops at the episode's end and saves a checkpoint)"
         )
         bar.start()
         bar.update(task, completed=trainer.env_steps)
@@ -305,10 +326,17 @@ def run_train(
     try:
         if resume is not None:
             run_id, result = runner.resume(
-                resume, db, steps=settings.get("steps"), progress=show, on_start=started
+                resume,
+                db,
+                steps=settings.get("steps"),
+                progress=show,
+                on_start=started,
+                tensorboard=events,
             )
         else:
-            run_id, result = runner.execute(config, db, name=name, progress=show, on_start=started)
+            run_id, result = runner.execute(
+                config, db, name=name, progress=show, on_start=started, tensorboard=events
+            )
         # The last progress report comes before the last episode is counted: end the bar
         # on the stored numbers.
         bar.update(task, completed=result.env_steps, episodes=result.episodes)

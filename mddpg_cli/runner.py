@@ -176,7 +176,7 @@ def resume_pack(
             if state is not None:
                 restore(run, state)
             store.rewind(row.id, state["counters"] if state else None, run.best_snapshot)
-            purges.append(purge_after(state["counters"] if state else None))
+            purges.append(purge_after(state["counters"] if state else None, row.agents))
             if config.steps != row.budget:
                 store.set_budget(row.id, config.to_dict())
         trained = _train(store, run_ids, pack, progress, on_start, tensorboard, purges)

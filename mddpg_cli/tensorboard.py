@@ -6,10 +6,11 @@ sink by `Tee`. Both write the same scalars at the same steps and wall times, so 
 written live equals the one an export writes.
 
 Each run has a folder `DIR/[GROUP/]ENV/METHOD/seedSEED-runID` with its curves over env
-steps, and in it `agent_steps/` with the same curves over agent steps (tags under
-`agent_steps/`). The two clocks are two files because TensorBoard drops, where a file
-starts with a purge step, every earlier event at or after that step: a resumed run
-drops on each clock what it is about to write again.
+steps, and in it `agent_steps/` with the same curves over agent steps, env steps /
+agents as in the figures (tags under `agent_steps/`). The two clocks are two files
+because TensorBoard drops, where a file starts with a purge step, every earlier event
+at or after that step: a resumed run drops on each clock what it is about to write
+again.
 """
 
 from __future__ import annotations
@@ -84,14 +85,21 @@ def run_folder(run: RunRow) -> Path:
     return Path(*(safe(p) for p in parts))
 
 
-def purge_after(counters: dict[str, Any] | None) -> Purge:
+def agent_step(env_steps: int, agents: int) -> int:
+    """The agent-step clock of the figures and tables, each agent's own experience:
+    env steps / agents (whole steps: TensorBoard's steps are integers)."""
+    return env_steps // agents
+
+
+def purge_after(counters: dict[str, Any] | None, agents: int) -> Purge:
     """The purge steps of a run resumed from a checkpoint with these counters: one past
     its env and agent steps, so what it wrote after the checkpoint (which it writes
     again) is dropped and the events at the checkpoint stay. None: the run starts over,
     and every earlier event goes."""
     if counters is None:
         return 0, 0
-    return int(counters["env_steps"]) + 1, int(counters["agent_steps"]) + 1
+    env_steps = int(counters["env_steps"])
+    return env_steps + 1, agent_step(env_steps, agents) + 1
 
 
 def episode_scalars(record: EpisodeRecord) -> dict[str, float | None]:
@@ -112,9 +120,12 @@ class EventWriter:
     """A run's two event files, over env steps and (in `agent_steps/`) over agent steps.
     An event's wall time is the run's start plus the seconds stored with it."""
 
-    def __init__(self, folder: Path, started_at: datetime, purge: Purge | None = None) -> None:
+    def __init__(
+        self, folder: Path, started_at: datetime, agents: int, purge: Purge | None = None
+    ) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
+        self.agents = agents
         self.start = started_at.replace(tzinfo=UTC).timestamp()  # stored as naive UTC
         env_purge, agent_purge = purge if purge is not None else (None, None)
         self.by_env = SummaryWriter(str(folder), purge_step=env_purge, flush_secs=FLUSH_S)
@@ -123,10 +134,9 @@ class EventWriter:
         )
         self.points = 0  # scalars written (each on both clocks)
 
-    def write(
-        self, values: dict[str, float | None], env_steps: int, agent_steps: int, wall_s: float
-    ) -> None:
+    def write(self, values: dict[str, float | None], env_steps: int, wall_s: float) -> None:
         walltime = self.start + wall_s
+        agent_steps = agent_step(env_steps, self.agents)
         for tag, value in values.items():
             if value is None:
                 continue
@@ -152,14 +162,10 @@ class EventSink:
         self.writer = writer
 
     def episode(self, record: EpisodeRecord) -> None:
-        self.writer.write(
-            episode_scalars(record), record.env_steps, record.agent_steps, record.wall_s
-        )
+        self.writer.write(episode_scalars(record), record.env_steps, record.wall_s)
 
     def evaluation(self, record: EvalRecord) -> None:
-        self.writer.write(
-            {EVAL_RETURN: record.mean}, record.env_steps, record.agent_steps, record.wall_s
-        )
+        self.writer.write({EVAL_RETURN: record.mean}, record.env_steps, record.wall_s)
         self.writer.flush()
 
     def policy(self, snapshot: PolicySnapshot) -> None:
@@ -213,7 +219,7 @@ def live_sinks(
     teed: list[MetricsSink] = []
     for run_id, sink, purge in zip(run_ids, sinks, purges, strict=True):
         run = store.get_run(run_id)
-        writer = EventWriter(root / run_folder(run), run.started_at, purge)
+        writer = EventWriter(root / run_folder(run), run.started_at, run.agents, purge)
         closing.callback(writer.close)
         teed.append(Tee(sink, EventSink(writer)))
     return teed
@@ -231,7 +237,7 @@ def export(store: Store, run_ids: list[int], root: Path) -> int:
         for old in (folder, folder / AGENT_STEPS):
             for file in old.glob(EVENT_FILES):
                 file.unlink()
-        writer = EventWriter(folder, run.started_at)
+        writer = EventWriter(folder, run.started_at, run.agents)
         try:
             _write_stored(store, run, writer)
         finally:
@@ -258,9 +264,9 @@ def _write_stored(store: Store, run: RunRow, writer: EventWriter) -> None:
             returns=returns,
             lengths=lengths,
         )
-        writer.write(episode_scalars(record), row.env_steps, row.agent_steps, row.wall_s)
+        writer.write(episode_scalars(record), row.env_steps, row.wall_s)
     for ev in store.evaluations(run.id):
-        writer.write({EVAL_RETURN: ev.mean_return}, ev.env_steps, ev.agent_steps, ev.wall_s)
+        writer.write({EVAL_RETURN: ev.mean_return}, ev.env_steps, ev.wall_s)
 
 
 def _agent_episodes(store: Store, run_id: int) -> dict[int, tuple[list[float], list[int]]]:

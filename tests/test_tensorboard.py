@@ -98,7 +98,10 @@ def _expected(db: Path, run_id: int, sql: str) -> tuple[Points, Points]:
 def _check_against_db(db: Path, run_id: int, folder: Path) -> dict[str, Points]:
     """The run folder's eval and training curves equal the database's rows exactly."""
     found = _both(folder)
-    clocks = "select env_steps, agent_steps, wall_s, {} from {} where run_id = ? order by idx"
+    clocks = (
+        "select env_steps, env_steps / (select agents from runs where id = run_id), wall_s, "
+        "{} from {} where run_id = ? order by idx"
+    )  # the agent-step clock: env steps / agents, whole steps
     by_tag = {
         "eval/return": clocks.format("mean_return", "evaluations"),
         **{t: clocks.format(c, "episodes") for t, c in (TRAIN_TAGS | PARAM_TAGS).items()},
@@ -157,7 +160,7 @@ def test_a_multi_run_has_every_agent_s_training_return(
     found = _check_against_db(db, 2, folder)
     start = _start(db, 2)
     sql = (
-        "select e.env_steps, e.agent_steps, e.wall_s, a.episode_return from agent_episodes a "
+        "select e.env_steps, e.env_steps / 3, e.wall_s, a.episode_return from agent_episodes a "
         "join episodes e on e.run_id = a.run_id and e.idx = a.episode "
         "where a.run_id = ? and a.agent = ? order by e.idx"
     )

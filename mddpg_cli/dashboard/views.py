@@ -30,7 +30,7 @@ from mddpg_cli.errors import MddpgError
 from mddpg_cli.models import Episode, Evaluation, RunRow
 from mddpg_cli.settings import threshold
 from mddpg_cli.store import RunFilter, Store, process_alive, read_frame
-from mddpg_cli.study_file import Study, short
+from mddpg_cli.study_file import Param, Study, short
 from mddpg_cli.verdicts import p_text
 
 # The clocks a page offers: each of the figures' clocks but the pack loop's counter.
@@ -570,7 +570,7 @@ def tuning_page(src: StudySource) -> dict[str, Any]:
     """Every tuning trial of the study (a group of the tuning database): its settings,
     state and score, and which one `study tune` chose."""
     from mddpg_cli.study import read_tuned, tuned_for
-    from mddpg_cli.tuning import optuna_storage_url, trial_group, trial_score
+    from mddpg_cli.tuning import optuna_storage_url, trial_score
 
     study = src.study
     tuning = study.tune
@@ -605,23 +605,33 @@ def tuning_page(src: StudySource) -> dict[str, Any]:
             params = tuning.params(env, method)
             config = members[0].config
             values = {k: config.get(k) for p in params for k in p.settings}
-            chosen_values = tuned_for(tuned, env, method)
-            chosen = bool(chosen_values) and group == trial_group(
-                env, method, {p.name: chosen_values.get(p.name) for p in params}
-            )
+            wanted = _chosen_settings(params, tuned_for(tuned, env, method))
+            state = _trial_state([live_status(r) for r in members])
             page["trials"].append(
                 {
                     "env": env,
                     "method": method,
                     "group": group,
                     "settings": ", ".join(f"{k}={v}" for k, v in values.items()),
-                    "state": _trial_state([live_status(r) for r in members]),
+                    "state": state,
                     "seeds": len(members),
                     "score": _trial_score(store, members, tuning.score, trial_score),
-                    "chosen": chosen,
+                    # by settings, not by group name: a trial of an earlier search space
+                    # (without a setting tuned since) is read by its settings too
+                    "chosen": state == "complete"
+                    and wanted is not None
+                    and all(r.config.get(k) == v for r in members for k, v in wanted.items()),
                 }
             )
     return page
+
+
+def _chosen_settings(params: tuple[Param, ...], tuned: dict[str, Any]) -> dict[str, Any] | None:
+    """The settings `study tune` chose for a method (its params' values expanded), or None
+    before it chose them all."""
+    if not params or any(p.name not in tuned for p in params):
+        return None
+    return {k: v for p in params for k, v in p.expand(tuned[p.name]).items()}
 
 
 def _trial_state(statuses: list[str]) -> str:

@@ -2,7 +2,8 @@
 
 Each field carries a one-line help text; the CLI builds its `train` options from
 these fields, experiment files (TOML) set them by name, and the resolved config
-is stored with every run. Precedence: field default < experiment file < CLI.
+is stored with every run. Precedence: field default < the env's settings file
+(mddpg_cli/settings/ENV.toml) < experiment file (--config) < CLI.
 """
 
 from __future__ import annotations

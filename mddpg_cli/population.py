@@ -4,8 +4,9 @@ Every per-agent tensor has a leading agent dimension E (E = 1 for ddpg and
 ddpg-param): the actor, the critic, their targets, and Adam's moments and step
 counts. One `update` call trains any subset of the agents on their own
 mini-batches; agents outside the subset keep their parameters, targets and
-optimizer state exactly (the update gathers the live agents, so the cost
-follows their number).
+optimizer state exactly. By default every agent is computed and only the live ones
+step (cheapest where per-operation overhead dominates); a gathered update gathers
+the live agents' networks first, so its cost follows their number.
 
 The update backpropagates by hand (`StackedMLP.backward`), so it computes only
 the gradients DDPG needs. The critic sees `(s, a)` for its loss, eq. (4), and

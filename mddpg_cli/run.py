@@ -148,7 +148,9 @@ class Run:
         return np.flatnonzero(self.running)[: self.config.steps - self.env_steps]
 
     def noisy(self, actions: np.ndarray) -> np.ndarray:
-        """`clip(pi(s) + OU, -1, 1)` for this run's agents `[N, act]` (uniform in warm-up)."""
+        """The actions this run's agents `[N, act]` take: `clip(pi(s) + OU, -1, 1)`, or,
+        during the first `random_warmup` env steps, uniform random actions in [-1, 1]
+        that ignore the actor (no noise is added to them)."""
         c = self.config
         if self.env_steps < c.random_warmup:
             return self.np_random.uniform(-1.0, 1.0, actions.shape).astype(np.float32)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import sqlite3
 import subprocess
 import sys
@@ -444,7 +445,12 @@ def test_a_full_disk_is_one_line_and_leaves_the_database_sound(small_disk: Path)
     )
     assert result.exit_code == 1, result.output
     assert result.stderr.startswith("error: ") and "Traceback" not in result.output
-    assert "full" in result.stderr or "space" in result.stderr, result.stderr
+    # full at SQLite's next write, or at the checkpoint file's: either says the disk is full
+    assert re.fullmatch(
+        r"error: (database error: database or disk is full; check that --db is writable, "
+        r"its disk has space and its server is up|cannot write \S+: No space left on device)\n",
+        result.stderr,
+    ), result.stderr
     filler.unlink()
     assert rows(db, "PRAGMA integrity_check") == [("ok",)]
     assert rows(db, "select id, status, env_steps from runs")[: len(before)] == before

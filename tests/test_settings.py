@@ -4,7 +4,6 @@ stored versioned; mistyped options and settings answered with the closest names.
 from __future__ import annotations
 
 import shutil
-import sqlite3
 import subprocess
 import sys
 import tomllib
@@ -41,11 +40,6 @@ def stderr_text(result: Any) -> str:
 
 def stored_config(db: Path, run_id: int = 1) -> dict[str, Any]:
     return Store(str(db)).get_run(run_id).config
-
-
-def runs_rows(db: Path) -> list[tuple]:
-    with sqlite3.connect(db) as con:
-        return con.execute("select * from runs").fetchall()
 
 
 # ------------------------------------------------------------------ the env's file
@@ -98,7 +92,8 @@ def test_every_paper_env_has_its_settings_file_inside_the_package() -> None:
         assert path.is_relative_to(REPO / "mddpg_cli")
     assert sorted(p.name for p in SETTINGS_DIR.glob("*.toml")) == sorted(FILES.values())
     for path in (REPO / "experiments").rglob("*.toml"):  # studies, not env settings: one source
-        assert "methods" in tomllib.loads(path.read_text()) or path.name.endswith("tuned.toml")
+        tuned = path.name.endswith("tuned.toml")  # what `study tune` chose for a study
+        assert ("methods" in tomllib.loads(path.read_text())) != tuned, path
 
 
 def test_shipped_settings_files_do_not_point_outside_the_repo() -> None:
@@ -190,7 +185,7 @@ def test_set_with_an_unknown_key_names_it_and_the_close_settings(tmp_path: Path)
         result.stderr
     )
     assert result.stderr.count("\n") == 1
-    assert not db.exists() or runs_rows(db) == []
+    assert not db.exists()  # refused before the database is made
 
 
 def test_an_unknown_setting_in_a_config_file_names_the_close_ones(tmp_path: Path) -> None:

@@ -23,7 +23,7 @@ from mddpg_cli import study as studies
 from mddpg_cli import tuning, verdicts
 from mddpg_cli.cli import app
 from mddpg_cli.commands import grid_run
-from mddpg_cli.config import build_config
+from mddpg_cli.config import TrainConfig, build_config
 
 runner = CliRunner()
 PAPER = Path(__file__).resolve().parents[1] / "experiments" / "paper"
@@ -198,7 +198,9 @@ def test_settings_come_from_defaults_env_file_study_file_then_cli_in_that_order(
     config = build_config(cell)
     assert config.critic_layer_norm is True  # a TOML bool stays a bool
     assert config.sigma0 == 0.05  # the study file over the env file's 0.1
-    assert config.alpha == 1.01 and config.eval_every == 200  # env file, then the env table
+    assert config.eval_every == 200  # the study's env table over the env file's 2000
+    inverted = build_config(studies.cell_settings(study, "InvertedPendulum-v5", "ddpg", 0, {}))
+    assert inverted.actor_lr == 1e-4 != TrainConfig().actor_lr  # the env file's, over 1e-3
     assert config.agents == 2 and config.ou_dt == 1.0  # the method's entry, then tuned
     over = studies.cell_settings(study, "Pendulum-v1", "multi-n2", 0, {}, extra={"sigma0": 0.2})
     assert over["sigma0"] == 0.2  # the CLI over everything

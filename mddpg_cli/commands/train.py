@@ -24,6 +24,7 @@ from mddpg_cli.errors import MddpgError
 if TYPE_CHECKING:
     from mddpg_cli.records import Progress as Progress_
     from mddpg_cli.records import TrainResult
+    from mddpg_cli.run import Run
 
 HELP = (
     "Train one run: --algo ddpg | ddpg-param | multi on --env ENV_ID for --steps total "
@@ -289,18 +290,18 @@ def run_train(
 
     current: list[int] = []
 
-    def started(run_id: int, trainer: Any) -> None:
+    def started(run_id: int, run: Run) -> None:
         from mddpg_cli.population import native_bf16
 
         current.append(run_id)
-        verb = f"resuming at env step {trainer.env_steps}" if resume else "training"
-        device = str(trainer.pack.device)
+        verb = f"resuming at env step {run.env_steps}" if resume else "training"
+        device = str(run.pack.device)
         if config.precision != "fp32":
             device += f", {config.precision} matmuls"
-            if not native_bf16(trainer.pack.device):
+            if not native_bf16(run.pack.device):
                 device += " (this CPU has no bf16 units: expect them slower than fp32)"
-        if trainer.pack.compile_s:
-            device += f", update compiled in {trainer.pack.compile_s:.1f} s"
+        if run.pack.compile_s:
+            device += f", update compiled in {run.pack.compile_s:.1f} s"
         err.print(
             f"run {run_id}: {verb}, {config.algo} on {config.env}{sources}, "
             f"{config.agents} agent(s), "
@@ -309,7 +310,7 @@ def run_train(
             + " (Ctrl-C stops at the episode's end and saves a checkpoint)"
         )
         bar.start()
-        bar.update(task, completed=trainer.env_steps)
+        bar.update(task, completed=run.env_steps)
 
     def show(p: Progress_) -> None:
         bar.update(

@@ -85,14 +85,13 @@ def _no_such_option(typed: str, command: Any) -> str:
     command's options closest in words and spelling instead (`--lr` -> `--actor-lr`)."""
     import re
 
-    from mddpg_cli.suggest import close_names
+    from mddpg_cli.suggest import did_you_mean
 
     if re.fullmatch(r"-\d+", typed):  # a negative run id reads as an option
         return f"{typed} is not a run id: run ids are 1 or more (`mddpg runs` lists them)"
     options = [o for p in command.params for o in (*p.opts, *p.secondary_opts)]
-    close = close_names(typed, [o for o in options if o.startswith("--")])
-    hint = f"; did you mean {', '.join(close)}?" if close else ""
-    return f"no such option: {typed}{hint}"
+    hint = did_you_mean(typed, [o for o in options if o.startswith("--")])
+    return f"no such option: {typed}" + (f"; {hint}" if hint else "")
 
 
 app = typer.Typer(

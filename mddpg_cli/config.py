@@ -329,13 +329,10 @@ def load_experiment(path: Path, algo: str | None = None) -> dict[str, Any]:
         values.update(per_algo[chosen])
     unknown = sorted(set(values) - set(FIELDS))
     if unknown:
-        from mddpg_cli.suggest import close_names
+        from mddpg_cli.suggest import did_you_mean
 
-        close = close_names(unknown[0], FIELDS)
-        hint = (
-            f"did you mean {', '.join(close)}?"
-            if close
-            else "the settings are the options of `mddpg train --help`."
+        hint = did_you_mean(
+            unknown[0], FIELDS, "the settings are the options of `mddpg train --help`."
         )
         raise MddpgError(f"{path}: unknown setting {unknown[0]!r}; {hint}")
     return values

@@ -16,7 +16,7 @@ from typing import Any
 
 from mddpg_cli.config import FIELDS, Algo, build_config, read_toml
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.suggest import close_names
+from mddpg_cli.suggest import did_you_mean
 
 CLOCKS = ("env_steps", "agent_steps")
 SCORES = ("last_quarter", "final")
@@ -155,8 +155,7 @@ def file_error(path: Path, key: str, problem: str) -> MddpgError:
 def _table(path: Path, data: dict[str, Any], key: str, allowed: tuple[str, ...]) -> None:
     for name in data:
         if name not in allowed:
-            close = close_names(name, allowed)
-            hint = f"did you mean {', '.join(close)}?" if close else f"use {', '.join(allowed)}."
+            hint = did_you_mean(name, allowed, f"use {', '.join(allowed)}.")
             raise file_error(path, f"{key}{name}" if key else name, f"unknown key; {hint}")
 
 
@@ -170,8 +169,7 @@ def _settings(path: Path, key: str, values: Any) -> dict[str, Any]:
                 path, f"{key}.{name}", "is chosen by the study (methods, envs, seeds, budgets)."
             )
         if name not in FIELDS:
-            close = close_names(name, FIELDS)
-            hint = f"did you mean {', '.join(close)}?" if close else "see `mddpg train --help`."
+            hint = did_you_mean(name, FIELDS, "see `mddpg train --help`.")
             raise file_error(path, f"{key}.{name}", f"unknown setting; {hint}")
         try:
             build_config({name: value})
@@ -300,10 +298,10 @@ def _methods(path: Path, table: Any) -> dict[str, Method]:
             raise file_error(path, key, 'needs an algo, e.g. { algo = "multi", agents = 5 }.')
         algo = entry["algo"]
         if algo not in algos:
-            close = close_names(str(algo), algos)
-            hint = f"did you mean {', '.join(close)}?" if close else ""
+            close = did_you_mean(str(algo), algos)
+            advice = f"{close} use" if close else "use"
             raise file_error(
-                path, f"{key}.algo", f"unknown algo {algo!r}; {hint} use {', '.join(algos)}."
+                path, f"{key}.algo", f"unknown algo {algo!r}; {advice} {', '.join(algos)}."
             )
         rest = {k: v for k, v in entry.items() if k != "algo"}
         methods[name] = Method(name, algo, _settings(path, key, rest))

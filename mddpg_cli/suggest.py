@@ -29,3 +29,10 @@ def close_names(typed: str, names: Iterable[str], n: int = 3) -> list[str]:
     ]
     similar = [by_key[k] for k in difflib.get_close_matches(key, list(by_key), n=n, cutoff=0.6)]
     return list(dict.fromkeys(having + similar))[:n]
+
+
+def did_you_mean(typed: str, names: Iterable[str], otherwise: str = "") -> str:
+    """The hint after a mistyped name: "did you mean a, b?" with its `close_names`, else
+    `otherwise` (what to do instead, e.g. where the names are listed)."""
+    close = close_names(typed, names)
+    return f"did you mean {', '.join(close)}?" if close else otherwise

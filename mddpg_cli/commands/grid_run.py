@@ -228,7 +228,7 @@ def parse_sets(items: list[str], *, grid: bool = True) -> dict[str, Any]:
     import tomllib
 
     from mddpg_cli.config import FIELDS
-    from mddpg_cli.suggest import close_names
+    from mddpg_cli.suggest import did_you_mean
 
     values: dict[str, Any] = {}
     for item in items:
@@ -250,11 +250,8 @@ def parse_sets(items: list[str], *, grid: bool = True) -> dict[str, Any]:
             target = values.setdefault("per_algo", {}).setdefault(algo, {})
             key = name
         if key not in FIELDS:
-            close = close_names(key, FIELDS)
-            hint = (
-                f"did you mean {', '.join(close)}?"
-                if close
-                else "the settings are the options of `mddpg train --help`."
+            hint = did_you_mean(
+                key, FIELDS, "the settings are the options of `mddpg train --help`."
             )
             raise MddpgError(f"--set {item!r}: unknown setting {key!r}; {hint}")
         if grid and key in ("algo", "env", "seed"):

@@ -23,6 +23,9 @@ CLOCKS = {
     "loop_steps": Clock("agent_steps", "loop steps (the pack loop's counter)", "loop steps"),
     "wall": Clock("wall_s", "wall time (s)", "s of wall time"),
 }
+# The clocks a study compares its methods on: at equal total env steps, and at equal
+# steps per agent (the paper's x-axis).
+COMPARED_ON = ("env_steps", "agent_steps")
 Y_AXES = {  # name -> (table, column, label)
     "eval": ("evals", "mean_return", "evaluation return (deterministic)"),
     "train": ("episodes", "episode_return", "training episode return"),

@@ -16,9 +16,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from mddpg_cli import curves, playback, plots, stats
+from mddpg_cli.axes import COMPARED_ON
 from mddpg_cli.curves import EnvGroup, method_order
 from mddpg_cli.sparse_report import sparse_rows
-from mddpg_cli.study_file import CLOCKS
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -165,7 +165,7 @@ def _colour(method: str, k: int) -> str:
 def found_reward_figure(
     groups: Mapping[str, EnvGroup],
     path: Path,
-    x: str | Sequence[str] = CLOCKS,
+    x: str | Sequence[str] = COMPARED_ON,
     order: Sequence[str] | None = None,
 ) -> bool:
     """Per sparse env (a column) and clock in `x` (a row): the fraction of each method's

@@ -55,11 +55,10 @@ import numpy as np
 import pandas as pd
 
 from mddpg_cli import stats
-from mddpg_cli.axes import CLOCKS
+from mddpg_cli.axes import CLOCKS, COMPARED_ON
 from mddpg_cli.curves import EnvGroup, evaluated, method_order
 from mddpg_cli.settings import compare_table
 from mddpg_cli.store import Store, read_frame
-from mddpg_cli.study_file import CLOCKS as STUDY_CLOCKS
 from mddpg_cli.verdicts import cell as verdict_cell
 from mddpg_cli.verdicts import fields as verdict_fields
 from mddpg_cli.verdicts import p_text, power_text
@@ -162,7 +161,7 @@ def _first_rewards(store: Store, run_ids: list[int], above: float) -> dict[int, 
     out: dict[int, dict[str, float]] = {r: {} for r in run_ids}
     for run_id, episode in first.items():
         row = at.loc[(run_id, episode)]
-        out[int(run_id)] = {c: float(row[CLOCKS[c].column]) for c in STUDY_CLOCKS}
+        out[int(run_id)] = {c: float(row[CLOCKS[c].column]) for c in COMPARED_ON}
     return out
 
 
@@ -236,7 +235,7 @@ def _methods(g: EnvGroup, above: float, solved: float, clocks: Sequence[str]) ->
 def sparse_rows(
     groups: Mapping[str, EnvGroup],
     challenger: str | None = None,
-    clocks: Sequence[str] = STUDY_CLOCKS,
+    clocks: Sequence[str] = COMPARED_ON,
 ) -> list[SparseRow]:
     """One row per sparse env (one with success_above) and method with a finished run;
     the comparisons against `challenger` (none without one)."""

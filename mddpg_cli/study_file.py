@@ -14,11 +14,11 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
+from mddpg_cli.axes import COMPARED_ON
 from mddpg_cli.config import FIELDS, Algo, build_config, read_toml
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.suggest import did_you_mean
 
-CLOCKS = ("env_steps", "agent_steps")
 SCORES = ("last_quarter", "final")
 SAMPLERS = ("grid", "tpe")
 # Settings a study chooses itself, per cell: never set in a settings table.
@@ -326,11 +326,11 @@ def _compare(
             raise file_error(
                 path, "compare.baselines", f"{b!r} is not a method other than the challenger."
             )
-    clocks = table.get("clocks", list(CLOCKS))
+    clocks = table.get("clocks", list(COMPARED_ON))
     for c in clocks:
-        if c not in CLOCKS:
+        if c not in COMPARED_ON:
             raise file_error(
-                path, "compare.clocks", f"unknown clock {c!r}; use {', '.join(CLOCKS)}."
+                path, "compare.clocks", f"unknown clock {c!r}; use {', '.join(COMPARED_ON)}."
             )
     return challenger, tuple(baselines), tuple(clocks)
 

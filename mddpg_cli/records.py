@@ -114,7 +114,7 @@ class Progress:
 class TrainResult:
     """How a training session of a run ended."""
 
-    status: str  # finished, stopped (checkpointed on request) or diverged
+    status: str  # finished, interrupted (checkpointed on request) or diverged
     message: str | None
     env_steps: int
     agent_steps: int

@@ -100,7 +100,7 @@ class Run:
         self.eval_history: list[float] = []
         self.last_return: float | None = None
         self.best_snapshot: PolicySnapshot | None = None
-        self.status = "training"  # then finished, stopped or diverged
+        self.status = "running"  # then finished, interrupted or diverged (the database's words)
         self.message: str | None = None
         self.wall_before = 0.0  # wall time of earlier sessions of a resumed run
         self.sink: MetricsSink | None = None
@@ -108,7 +108,7 @@ class Run:
 
     @property
     def training(self) -> bool:
-        return self.status == "training"
+        return self.status == "running"
 
     # ------------------------------------------------------------ Algorithm 1
     def start_episode(self) -> np.ndarray:
@@ -250,18 +250,18 @@ class Run:
             self.evaluate()
         if self.pack.stop_requested:
             sink.checkpoint(capture(self))
-            self.end("stopped", f"interrupted at env step {self.env_steps}")
+            self.end("interrupted", f"interrupted at env step {self.env_steps}")
             return
         if self.env_steps >= self.next_checkpoint:
             self.next_checkpoint += c.checkpoint_every
             sink.checkpoint(capture(self))
 
     def end(self, status: str, message: str | None = None) -> None:
-        """The run is over (finished, diverged) or paused (stopped, with a checkpoint)."""
+        """The run is over (finished, diverged) or paused (interrupted, with a checkpoint)."""
         self.status, self.message = status, message
         self.running[:] = False
         if self.sink is not None:
-            self.sink.end("interrupted" if status == "stopped" else status, message)
+            self.sink.end(status, message)
 
     # ------------------------------------------------------------ the pieces
     def adapt_if_due(self) -> None:

@@ -238,7 +238,7 @@ class Pack:
         while any(run.training for run in self.runs):
             self.step()
         self.clock.lap("other")
-        if any(run.status == "stopped" for run in self.runs):
+        if any(run.status == "interrupted" for run in self.runs):
             raise StopRequested(
                 "stopped at env step " + ", ".join(str(run.env_steps) for run in self.runs)
             )

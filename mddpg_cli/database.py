@@ -99,6 +99,24 @@ def read_only_url(url: str, file: Path | None) -> str:
     return f"sqlite:///file:{quote(str(file.resolve()))}?mode=ro&uri=true"
 
 
+def remove_wal_companions(file: Path) -> bool:
+    """Let SQLite remove the `-wal` and `-shm` files that read-only connections leave beside
+    a WAL database, where the `-wal` holds nothing: one read, then the close, which as the
+    last connection deletes them (with another connection open, SQLite keeps them, and a
+    `-wal` with frames is left alone, so the database file is not written; a writer that
+    adds frames in the moment between the check and the close has them checkpointed, as
+    any reader's last close would). True if they are gone."""
+    wal, shm = Path(f"{file}-wal"), Path(f"{file}-shm")
+    if not wal.exists() or wal.stat().st_size > 0:
+        return not wal.exists() and not shm.exists()
+    con = sqlite3.connect(file)
+    try:
+        con.execute("PRAGMA schema_version").fetchone()
+    finally:
+        con.close()
+    return not wal.exists() and not shm.exists()
+
+
 def _read_only_session(dialect: str) -> Callable[[Any, Any], None]:
     """A connect listener that makes every connection refuse writes: SQLite's
     query_only (on top of the read-only file mode), a server's read-only sessions."""

@@ -45,12 +45,14 @@ def _client(*dbs: Path, studies: tuple[Any, ...] = ()) -> TestClient:
 
 
 def _copy(db: Path, to: Path) -> Path:
-    """A copy of a database (SQLite's backup: what is still in a WAL file comes along)."""
+    """A copy of a database in WAL mode, as mddpg writes them (SQLite's backup: what is
+    still in the source's WAL file comes along)."""
     with (
         contextlib.closing(sqlite3.connect(db)) as src,
         contextlib.closing(sqlite3.connect(to)) as dst,
     ):
         src.backup(dst)
+        assert dst.execute("PRAGMA journal_mode=WAL").fetchone() == ("wal",)
     return to
 
 
@@ -158,9 +160,10 @@ def test_it_reads_without_writing_a_byte_of_the_database(
     grid_db: tuple[Path, str, Any], tmp_path: Path
 ) -> None:
     db = _copy(grid_db[0], tmp_path / "copy.db")
-    before = hashlib.sha256(db.read_bytes()).hexdigest(), db.stat().st_mtime_ns
-    client = _client(db)
     run_id = _query(db, "SELECT run_id FROM policies WHERE kind = 'final' ORDER BY run_id")[0][0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["copy.db"]
+    before = hashlib.sha256(db.read_bytes()).hexdigest(), db.stat().st_mtime_ns
+    client = _client(db).__enter__()  # started as the server starts it, and stopped below
     for url in [
         "/", "/api/runs", f"/db/0/run/{run_id}", f"/api/db/0/run/{run_id}",
         "/db/0/group?name=tiny", "/api/db/0/group?name=tiny&x=agent_steps",
@@ -176,8 +179,10 @@ def test_it_reads_without_writing_a_byte_of_the_database(
     board = client.app.state.board  # type: ignore[attr-defined]
     with pytest.raises(Exception, match="readonly"), board.dbs["0"].store.engine.begin() as con:
         con.exec_driver_sql("UPDATE runs SET name = 'x'")
-    client.close()
+    assert (tmp_path / "copy.db-wal").exists()  # SQLite's, beside a WAL database it reads
+    client.__exit__(None, None, None)
     assert (hashlib.sha256(db.read_bytes()).hexdigest(), db.stat().st_mtime_ns) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["copy.db"]  # as it found it
 
 
 def test_a_server_database_is_read_in_read_only_sessions(postgres_url: str) -> None:

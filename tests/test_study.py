@@ -382,22 +382,43 @@ def _tuning_under_way(tmp_path: Path) -> tuple[Path, subprocess.Popen[str], Path
         text=True,
     )
     db = tmp_path / "study-tuning.db"
-    deadline = time.time() + 120
-    while time.time() < deadline:
+    while True:  # a state, however long a busy machine takes to reach it
+        assert process.poll() is None, process.communicate()[1]  # ended before it got there
         time.sleep(0.5)
         try:
             if _query(db, "select count(*) from runs where env_steps >= 400")[0][0]:
-                break
+                return path, process, db
         except sqlite3.OperationalError:  # the database or its tables are not made yet
             continue
-    return path, process, db
+
+
+def _live_in_group(group: int) -> list[int]:
+    """The processes of process group `group` that are still alive (a zombie, killed and
+    waiting for its parent to reap it, is not)."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # ended meanwhile
+        if int(fields[2]) == group and fields[0] not in ("Z", "X"):
+            alive.append(int(stat.parent.name))
+    return alive
+
+
+def _kill_9(process: subprocess.Popen[str]) -> None:
+    """kill -9 the process and every worker of its session, as in a crash, and wait until
+    none of them is alive: a worker still dying would read as a run still training."""
+    os.killpg(process.pid, signal.SIGKILL)
+    process.communicate()
+    while _live_in_group(process.pid):
+        time.sleep(0.1)
 
 
 @pytest.mark.slow
 def test_tuning_resumes_after_kill_9_without_training_a_run_twice(tmp_path: Path) -> None:
     path, process, db = _tuning_under_way(tmp_path)
-    os.killpg(process.pid, signal.SIGKILL)  # the tuning and its workers, as in a crash
-    process.communicate()
+    _kill_9(process)  # the tuning and its workers, as in a crash
     assert _query(db, "select count(*) from runs where status = 'running'")[0][0] > 0
     result = _invoke("study", "tune", str(path), "--envs", "Pendulum-v1")
     runs = _query(db, "select group_name, seed, status from runs")
@@ -513,7 +534,7 @@ def test_kill_stops_the_tuning_with_its_workers_and_the_same_command_resumes(
 ) -> None:
     path, process, db = _tuning_under_way(tmp_path)
     process.send_signal(signal.SIGTERM)  # `kill PID` of the tuning alone
-    _, stderr = process.communicate(timeout=120)
+    _, stderr = process.communicate()  # it ends once its workers stopped at an episode end
     assert process.returncode == 130 and "continue with `mddpg study tune" in stderr, stderr
     for (pid,) in _query(db, "select distinct pid from runs"):  # no worker of it is left
         with pytest.raises(ProcessLookupError):

@@ -71,6 +71,20 @@ class Dashboard:
         parts = [views.fingerprint(db.store) for db in self.dbs.values()]
         return views.hash_of(parts)
 
+    def close(self) -> None:
+        """Close every database, and let SQLite remove the `-wal` and `-shm` files that
+        the read-only connections left beside an SQLite file (where nothing else has it
+        open), so the folder is as the dashboard found it."""
+        from mddpg_cli.database import remove_wal_companions, sqlite_file
+
+        stores = [db.store for db in self.dbs.values()]
+        stores += [s for src in self.studies.values() for s in src.stores.values()]
+        for store in {id(s): s for s in stores}.values():
+            store.engine.dispose()
+            file = sqlite_file(store.url)
+            if file is not None:
+                remove_wal_companions(file)
+
     def warm(self) -> None:
         """Compute each study's and group's page once, so that the first visit is quick."""
         for src in self.studies.values():
@@ -226,6 +240,7 @@ def create_app(
         if warm:
             _warm_in_background(board)
         yield
+        board.close()
 
     app = Starlette(routes=routes, exception_handlers=handlers, lifespan=lifespan)  # type: ignore[arg-type]
     app.state.board = board

@@ -22,7 +22,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from mddpg_cli.checkpoints import restore
 from mddpg_cli.config import TrainConfig, build_config, stored_config
 from mddpg_cli.errors import DivergedError, MddpgError
 from mddpg_cli.records import MetricsSink, Progress, TrainResult
@@ -174,7 +173,7 @@ def resume_pack(
         for row, run, config in zip(rows, pack.runs, configs, strict=True):
             state = store.load_checkpoint(row)
             if state is not None:
-                restore(run, state)
+                run.restore(state)
             store.rewind(row.id, state["counters"] if state else None, run.best_snapshot)
             purges.append(purge_after(state["counters"] if state else None, row.agents))
             if config.steps != row.budget:

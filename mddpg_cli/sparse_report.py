@@ -59,13 +59,12 @@ from mddpg_cli.axes import CLOCKS, COMPARED_ON
 from mddpg_cli.curves import EnvGroup, evaluated, method_order
 from mddpg_cli.settings import compare_table
 from mddpg_cli.store import Store, read_frame
+from mddpg_cli.verdicts import SCORE_CLOCK_WORDS, Comparison, p_text, power_text
 from mddpg_cli.verdicts import cell as verdict_cell
 from mddpg_cli.verdicts import fields as verdict_fields
-from mddpg_cli.verdicts import p_text, power_text
 
 if TYPE_CHECKING:
     from mddpg_cli.study_file import Study
-    from mddpg_cli.verdicts import Comparison
 
 
 def clock_budget(runs: pd.DataFrame, clock: str) -> pd.Series:
@@ -431,3 +430,32 @@ def sparse_records(
                 record |= {f"{what}_{k}": v for k, v in verdict_fields(found).items()}
         records.append(record)
     return records
+
+
+def sparse_comparisons(rows: Sequence[SparseRow], challenger: str) -> list[Comparison]:
+    """The sparse family: each sparse env's success rate, then its first reward per clock."""
+    out: list[Comparison] = []
+    ours = {r.env: r for r in rows if r.method == challenger}
+    for r in rows:
+        mine = ours.get(r.env)
+        if mine is None or r.method == challenger:
+            continue
+        won = [1.0] * mine.successes + [0.0] * (len(mine.seeds) - mine.successes)
+        lost = [1.0] * r.successes + [0.0] * (len(r.seeds) - r.successes)
+        effect = 0.5 + (mine.rate - r.rate) / 2  # above 0.5: the challenger succeeds more
+        out.append(
+            Comparison(
+                "sparse", f"{r.env}, success", r.method, effect, r.fisher_p, won, lost,
+                extra={"row": r, "what": "success"},
+            )
+        )  # fmt: skip
+        for clock, f in r.first_reward.items():
+            times = mine.first_reward[clock].times
+            out.append(
+                Comparison(
+                    "sparse", f"{r.env}, first reward, {SCORE_CLOCK_WORDS[clock]}", r.method,
+                    f.p_sooner, f.p_value, [-t for t in times], [-t for t in f.times],
+                    extra={"row": r, "what": clock},
+                )
+            )  # fmt: skip
+    return out

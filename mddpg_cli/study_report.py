@@ -392,7 +392,7 @@ def judge(
     c = study.challenger
     aggregates = {view: _aggregate(reports, view, c) for view in study.clocks}
     scores = verdicts.score_comparisons(reports, aggregates, c, study.clocks)
-    rare = verdicts.sparse_comparisons(sparse, c)
+    rare = sparse_report.sparse_comparisons(sparse, c)
     verdicts.decide(scores + rare, c)
     for item in scores:
         if "record" in item.extra:

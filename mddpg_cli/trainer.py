@@ -252,12 +252,8 @@ class Pack:
         """Give each run its sink and start its first episode (a run at its budget is
         finished); `step` then trains them."""
         for k, (run, sink) in enumerate(zip(self.runs, sinks, strict=True)):
-            run.sink = sink
-            if progress is not None:
-                run.progress = lambda p, k=k: progress(k, p)
-            if run.env_steps >= run.config.steps:
-                run.status = "finished"
-            elif run.training:
+            told = None if progress is None else functools.partial(progress, k)
+            if run.begin(sink, told):
                 self._start_episode(run)
 
     def step(self) -> None:

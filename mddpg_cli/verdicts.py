@@ -31,7 +31,6 @@ from scipy import stats as sps
 
 if TYPE_CHECKING:
     from mddpg_cli.report import Aggregate, Report
-    from mddpg_cli.sparse_report import SparseRow
 
 ALPHA = 0.05
 POWER = 0.8
@@ -195,35 +194,6 @@ def score_comparisons(
                         a.p_improvement, a.p_value, extra={"aggregate": a, "clock": clock},
                     )
                 )  # fmt: skip
-    return out
-
-
-def sparse_comparisons(rows: Sequence[SparseRow], challenger: str) -> list[Comparison]:
-    """The sparse family: each sparse env's success rate, then its first reward per clock."""
-    out: list[Comparison] = []
-    ours = {r.env: r for r in rows if r.method == challenger}
-    for r in rows:
-        mine = ours.get(r.env)
-        if mine is None or r.method == challenger:
-            continue
-        won = [1.0] * mine.successes + [0.0] * (len(mine.seeds) - mine.successes)
-        lost = [1.0] * r.successes + [0.0] * (len(r.seeds) - r.successes)
-        effect = 0.5 + (mine.rate - r.rate) / 2  # above 0.5: the challenger succeeds more
-        out.append(
-            Comparison(
-                "sparse", f"{r.env}, success", r.method, effect, r.fisher_p, won, lost,
-                extra={"row": r, "what": "success"},
-            )
-        )  # fmt: skip
-        for clock, f in r.first_reward.items():
-            times = mine.first_reward[clock].times
-            out.append(
-                Comparison(
-                    "sparse", f"{r.env}, first reward, {SCORE_CLOCK_WORDS[clock]}", r.method,
-                    f.p_sooner, f.p_value, [-t for t in times], [-t for t in f.times],
-                    extra={"row": r, "what": clock},
-                )
-            )  # fmt: skip
     return out
 
 

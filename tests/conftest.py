@@ -12,7 +12,6 @@ from typing import Any
 import pytest
 import torch
 
-from mddpg_cli.checkpoints import restore
 from mddpg_cli.config import TrainConfig, build_config
 from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
 from mddpg_cli.trainer import Pack, StopRequested
@@ -119,7 +118,7 @@ def resumed(configs: list[TrainConfig], states: list[dict[str, Any]]) -> list[Li
     to its budget; returns the runs' sinks."""
     pack = Pack(configs)
     for run, state in zip(pack.runs, states, strict=True):
-        restore(run, state)
+        run.restore(state)
     sinks = [ListSink() for _ in configs]
     pack.run(sinks)
     return sinks

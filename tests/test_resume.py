@@ -14,7 +14,6 @@ from pathlib import Path
 
 import pytest
 
-from mddpg_cli.checkpoints import restore
 from mddpg_cli.trainer import StopRequested
 from tests.conftest import TINY_CLI, ListSink, solo
 
@@ -40,7 +39,7 @@ def test_a_run_resumed_from_its_checkpoint_equals_one_never_stopped() -> None:
         stopping.run([first], progress=stop_soon)
     assert first.episodes[-1].env_steps == 1200  # it finished the episode it was in
     resumed = solo(**SETTINGS)
-    restore(resumed.runs[0], first.checkpoints[-1])
+    resumed.runs[0].restore(first.checkpoints[-1])
     second = ListSink()
     resumed.run([second])
     assert _returns(first) + _returns(second) == _returns(reference)

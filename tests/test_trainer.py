@@ -134,7 +134,7 @@ def test_adapt_every_adapts_sigma_inside_episodes(sink: ListSink) -> None:
     distances = _count_adaptations(pack.runs[0])
     pack.run([sink])
     assert len(distances) == 4  # at env steps 50, 100, 150 and 200, none at episode end
-    assert pack.runs[0].sigma != 0.1
+    assert pack.runs[0].counters.sigma != 0.1
 
 
 @pytest.mark.parametrize("shared", [True, False])

@@ -574,16 +574,32 @@ def test_export_to_stdout_writes_the_same_csv_as_a_file(
     assert "rows" in to_stdout.stderr and not Path("-").exists()
 
 
-STUDY_PENDULUM = Path(__file__).resolve().parents[1] / "experiments" / "paper" / "pendulum.db"
+def _many_episodes(db: Path, count: int) -> None:
+    """A run with `count` episodes written through the store, as a long run's are: far more
+    CSV rows than a pipe holds."""
+    from mddpg_cli.config import build_config
+    from mddpg_cli.records import EpisodeRecord
+
+    store = Store(str(db))
+    config = build_config({"env": "Pendulum-v1", "algo": "ddpg", "steps": 200 * count}).to_dict()
+    run_id = store.create_run(config, device="cpu", group="long")
+    for k in range(count):
+        store.queue_episode(
+            run_id,
+            EpisodeRecord(k, 200 * (k + 1), 200 * (k + 1), 0.1 * k, 0, None, None, 1.0, -1.0,
+                          [-1000.0 + k], [200]),
+        )  # fmt: skip
+    store.flush_episodes()
+    store.finish_run(run_id, "finished")
 
 
-@pytest.mark.skipif(not STUDY_PENDULUM.exists(), reason="needs the study's Pendulum-v1 group")
-def test_export_to_a_reader_that_stops_early_ends_quietly() -> None:
+def test_export_to_a_reader_that_stops_early_ends_quietly(tmp_path: Path) -> None:
     import subprocess
     import sys
 
-    db = STUDY_PENDULUM
-    command = [sys.executable, "-m", "mddpg_cli.cli", "export", "--group", "paper-pendulum"]
+    db = tmp_path / "long.db"
+    _many_episodes(db, 5000)
+    command = [sys.executable, "-m", "mddpg_cli.cli", "export", "--group", "long"]
     command += ["--table", "episodes", "--out", "-", "--db", str(db)]
     # like `mddpg export --out - | head -1`: far more CSV than the pipe holds
     with subprocess.Popen(
@@ -593,9 +609,13 @@ def test_export_to_a_reader_that_stops_early_ends_quietly() -> None:
         header = proc.stdout.readline()
         proc.stdout.close()
         errors = proc.stderr.read()
-        code = proc.wait(timeout=120)
+        code = proc.wait()
     assert header.startswith("run_id,") and code == 0
     assert "error" not in errors and "Traceback" not in errors, errors
+    from mddpg_cli.store import read_frame
+
+    rows = read_frame(Store(str(db), create=False), "episodes", [1])
+    assert len(rows.to_csv()) > 4 * 65536  # the rows would not have fit the pipe
 
 
 def test_a_short_faint_stretch_gets_one_count_label_and_a_long_one_every_change() -> None:

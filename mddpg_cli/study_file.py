@@ -67,7 +67,7 @@ class Param:
         return dict(self.choices[value]) if self.bundle else {self.name: value}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Tuning:
     seeds: tuple[int, ...]
     budget: Fraction  # of each env's study budget
@@ -90,7 +90,7 @@ class Tuning:
         return self.shared.get(env, ()) + self.space.get(method, ())
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Reference:
     """Published points to mark on Figure 4, at one method's steps per agent."""
 
@@ -99,7 +99,7 @@ class Reference:
     points: dict[str, tuple[float, float]]  # env -> (agent steps, return)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ReportPlan:
     out: Path
     frames: str | None  # the env of the frame strip
@@ -107,14 +107,14 @@ class ReportPlan:
     reference: Reference | None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EnvPlan:
     steps: int
     settings: dict[str, Any]
     seeds: tuple[int, ...] | None = None  # the env's own study seeds, over the file's
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Study:
     path: Path
     name: str
@@ -259,7 +259,7 @@ def read(path: Path) -> Study:
             raise file_error(path, f"{key}.steps", "must be a whole number of env steps >= 1.")
         own = _seeds(path, f"{key}.seeds", table["seeds"]) if "seeds" in table else None
         rest = {k: v for k, v in table.items() if k not in ("steps", "seeds")}
-        envs[env_id] = EnvPlan(steps, _settings(path, key, rest), own)
+        envs[env_id] = EnvPlan(steps=steps, settings=_settings(path, key, rest), seeds=own)
     methods = _methods(path, data["methods"])
     challenger, baselines, clocks = _compare(path, data.get("compare", {}), methods)
     db = data.get("db", "{study}.db")
@@ -282,8 +282,9 @@ def read(path: Path) -> Study:
     tune = _tuning(path, data["tune"], every_seed, envs, methods) if "tune" in data else None
     report = _report(path, data.get("report", {}), envs)
     return Study(
-        path, name, seeds, settings, envs, methods, challenger, baselines, clocks, db, group,
-        tune, report, jobs, data,
+        path=path, name=name, seeds=seeds, settings=settings, envs=envs, methods=methods,
+        challenger=challenger, baselines=baselines, clocks=clocks, db=db, group=group,
+        tune=tune, report=report, jobs=jobs, raw=data,
     )  # fmt: skip
 
 
@@ -444,10 +445,11 @@ def _tuning(
     db = Path(table.get("db", f"{path.stem}-tuning.db"))
     out = Path(table.get("out", f"{path.stem}-tuned.toml"))
     return Tuning(
-        tune_seeds, _budget(path, table.get("budget", "1/3")), evaluations, score, sampler,
-        int(trials), bool(table.get("prune", False)), parallel,
-        db if db.is_absolute() else path.parent / db,
-        out if out.is_absolute() else path.parent / out, space, shared,
+        seeds=tune_seeds, budget=_budget(path, table.get("budget", "1/3")),
+        evaluations=evaluations, score=score, sampler=sampler, trials=int(trials),
+        prune=bool(table.get("prune", False)), parallel=parallel,
+        db=db if db.is_absolute() else path.parent / db,
+        out=out if out.is_absolute() else path.parent / out, space=space, shared=shared,
     )  # fmt: skip
 
 
@@ -477,7 +479,11 @@ def _report(path: Path, table: Any, envs: dict[str, EnvPlan]) -> ReportPlan:
                     "must be [agent_steps, return] for an env of the study.",
                 )
             points[env] = (float(point[0]), float(point[1]))
-        reference = Reference(str(ref.get("label", "reference")), int(ref.get("agents", 1)), points)
+        reference = Reference(
+            label=str(ref.get("label", "reference")), agents=int(ref.get("agents", 1)),
+            points=points,
+        )  # fmt: skip
     return ReportPlan(
-        out if out.is_absolute() else path.parent / out, frames, thresholds, reference
-    )
+        out=out if out.is_absolute() else path.parent / out, frames=frames,
+        thresholds=thresholds, reference=reference,
+    )  # fmt: skip

@@ -253,25 +253,44 @@ def stored_config(values: dict[str, Any]) -> TrainConfig:
     return build_config({"compile": "off", **values}).resolved()
 
 
+def check_setting(name: str, value: Any) -> Any:
+    """One setting's value as its field takes it: its type, choices and bounds, checked
+    (the rules between settings are `validate`'s)."""
+    checked = _check_type(name, value, field_type(name))
+    _check_range(name, checked)
+    return checked
+
+
+def _check_range(name: str, value: Any) -> None:
+    """Raise MddpgError if one setting's value is outside its choices or bounds."""
+    meta = FIELDS[name].metadata
+    flag = "--" + name.replace("_", "-")
+    if meta["choices"] and value not in meta["choices"]:
+        raise MddpgError(f"{flag} must be one of {', '.join(meta['choices'])}, got {value!r}.")
+    if meta["positive"] and not value > 0:
+        raise MddpgError(f"{flag} must be greater than 0, got {value!r}.")
+    if meta["minimum"] is not None and value < meta["minimum"]:
+        raise MddpgError(f"{flag} must be at least {meta['minimum']}, got {value!r}.")
+    maximum = (
+        meta["maximum"]
+        if meta["maximum"] is not None
+        else (INT_MAX if isinstance(value, int) and not isinstance(value, bool) else None)
+    )
+    if maximum is not None and value > maximum:
+        raise MddpgError(f"{flag} must be at most {maximum}, got {value!r}.")
+    if name == "env" and not value.strip():
+        raise MddpgError("--env is empty; give a Gymnasium env id such as Pendulum-v1.")
+    if name == "alpha" and value <= 1.0:
+        raise MddpgError(f"--alpha must be greater than 1, got {value}.")
+    if name in ("gamma", "tau") and value > 1.0:
+        raise MddpgError("--gamma and --tau must lie in (0, 1].")
+
+
 def validate(config: TrainConfig) -> None:
-    """Raise MddpgError naming the first setting that is out of range."""
-    for name, f in FIELDS.items():
-        value = getattr(config, name)
-        meta = f.metadata
-        flag = "--" + name.replace("_", "-")
-        if meta["choices"] and value not in meta["choices"]:
-            raise MddpgError(f"{flag} must be one of {', '.join(meta['choices'])}, got {value!r}.")
-        if meta["positive"] and not value > 0:
-            raise MddpgError(f"{flag} must be greater than 0, got {value!r}.")
-        if meta["minimum"] is not None and value < meta["minimum"]:
-            raise MddpgError(f"{flag} must be at least {meta['minimum']}, got {value!r}.")
-        maximum = (
-            meta["maximum"]
-            if meta["maximum"] is not None
-            else (INT_MAX if isinstance(value, int) and not isinstance(value, bool) else None)
-        )
-        if maximum is not None and value > maximum:
-            raise MddpgError(f"{flag} must be at most {maximum}, got {value!r}.")
+    """Raise MddpgError naming the first setting that is out of range, or the first rule
+    between settings that does not hold."""
+    for name in FIELDS:
+        _check_range(name, getattr(config, name))
     if config.algo != Algo.MULTI and config.agents not in (0, 1):
         raise MddpgError(
             f"--agents {config.agents} applies to multi only; {config.algo} has one agent "
@@ -282,14 +301,8 @@ def validate(config: TrainConfig) -> None:
             f"--perturbed-training applies to multi only; {config.algo} trains its "
             "unperturbed actor (drop --perturbed-training or use --algo multi)."
         )
-    if not config.env.strip():
-        raise MddpgError("--env is empty; give a Gymnasium env id such as Pendulum-v1.")
-    if config.alpha <= 1.0:
-        raise MddpgError(f"--alpha must be greater than 1, got {config.alpha}.")
     if config.sigma_min > config.sigma_max:
         raise MddpgError("--sigma-min is above --sigma-max; make the clamp range non-empty.")
-    if config.gamma > 1.0 or config.tau > 1.0:
-        raise MddpgError("--gamma and --tau must lie in (0, 1].")
     if config.sigma0 < config.sigma_min or config.sigma0 > config.sigma_max:
         raise MddpgError("--sigma0 lies outside [--sigma-min, --sigma-max]; widen the clamp.")
 

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from mddpg_cli.axes import COMPARED_ON
-from mddpg_cli.config import FIELDS, Algo, build_config, read_toml
+from mddpg_cli.config import FIELDS, Algo, check_setting, read_toml
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.suggest import did_you_mean
 
@@ -171,11 +171,10 @@ def _settings(path: Path, key: str, values: Any) -> dict[str, Any]:
         if name not in FIELDS:
             hint = did_you_mean(name, FIELDS, "see `mddpg train --help`.")
             raise file_error(path, f"{key}.{name}", f"unknown setting; {hint}")
-        try:
-            build_config({name: value})
+        try:  # the rules between settings are checked per cell, once a cell has them all
+            check_setting(name, value)
         except MddpgError as exc:
-            if "applies to multi only" not in str(exc):  # checked per method later
-                raise file_error(path, f"{key}.{name}", str(exc)) from None
+            raise file_error(path, f"{key}.{name}", str(exc)) from None
     return dict(values)
 
 

@@ -236,177 +236,216 @@ def tune(
 
     warm_workers(compiler=True)  # tuning budgets are long enough to compile, mostly
 
-    from mddpg_cli.config import field_type
-    from mddpg_cli.database import database_url
     from mddpg_cli.store import Store
 
-    tuning = study.tune
-    assert tuning is not None
+    assert study.tune is not None
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    tuning.db.parent.mkdir(parents=True, exist_ok=True)
-    store = Store(str(tuning.db))
+    study.tune.db.parent.mkdir(parents=True, exist_ok=True)
+    store = Store(str(study.tune.db))
     store.mark_gone_runs()
-    url = database_url(str(tuning.db))
+    tuner = _Tuner(study, store, say)
     storage = optuna.storages.RDBStorage(optuna_storage_url(study))
-    results: list[TrialResult] = []
-    sources: list[tuple[str, str, Any, int]] = []  # env, method, optuna study, trials left
-    resumed: list[tuple[str, str, Any, Any, int]] = []  # trials left running, reports made
     for env in envs:
         for method in study.methods:
-            params = tuning.params(env, method)
-            if not params:
-                continue  # nothing to tune: the method keeps the study file's settings
-            steps = tuning.steps(study.envs[env].steps)
-            if tuning.sampler == "grid":
-                space = {p.name: _optuna_choices(p) for p in params}
-                sampler: Any = _grid_sampler(space)
-            else:
-                sampler = optuna.samplers.TPESampler(seed=0)
-            pruner: Any = (
-                optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=steps // 4)
-                if tuning.prune
-                else optuna.pruners.NopPruner()
-            )
-            name = f"{study.name}-{short(env)}-{method}"
-            opt = optuna.create_study(
-                study_name=name, storage=storage, sampler=sampler, pruner=pruner,
-                direction="maximize", load_if_exists=True,
-            )  # fmt: skip
-            taken = []  # the Optuna values of trials that are done or still running
-            current = {p.name for p in params}
-            for frozen in opt.get_trials(deepcopy=False):
-                if frozen.params and set(frozen.params) != current:
-                    continue  # a trial of an earlier space: its runs are read by settings
-                if frozen.state == optuna.trial.TrialState.RUNNING:
-                    trial = optuna.trial.Trial(opt, frozen._trial_id)
-                    resumed.append((env, method, opt, trial, len(frozen.intermediate_values)))
-                    taken.append(dict(frozen.params))
-                elif frozen.state in (
-                    optuna.trial.TrialState.COMPLETE,
-                    optuna.trial.TrialState.PRUNED,
-                ):
-                    values = settings_of(params, dict(frozen.params))
-                    group = trial_group(env, method, values)
-                    state = frozen.state.name.lower()
-                    results.append(TrialResult(env, method, values, group, state, frozen.value))
-                    taken.append(dict(frozen.params))
-                elif frozen.state == optuna.trial.TrialState.WAITING:  # enqueued, not asked
-                    taken.append(dict(frozen.system_attrs.get("fixed_params", {})))
-                    sources.append((env, method, opt, 1))
-            if tuning.sampler == "grid":  # every combination not taken yet, failed ones again
-                names = [p.name for p in params]
-                for combo in itertools.product(*(_optuna_choices(p) for p in params)):
-                    chosen = dict(zip(names, combo, strict=True))
-                    if chosen not in taken:
-                        opt.enqueue_trial(chosen)
-                        sources.append((env, method, opt, 1))
-            else:
-                sources.append((env, method, opt, max(0, tuning.trials - len(taken))))
-
-    def planned(env: str, method: str) -> int:
-        """A fresh trial's env steps: every tuning seed at the tuning budget."""
-        return len(tuning.seeds) * tuning.steps(study.envs[env].steps)
-
-    def start(env: str, method: str, opt: Any, trial: Any, reported: int) -> _Running | None:
-        params = tuning.params(env, method)
-        raw = {p.name: _suggest(trial, p, None if p.bundle else field_type(p.name)) for p in params}
-        values = settings_of(params, raw)
-        group = trial_group(env, method, values)
-        jobs = trial_jobs(study, env, method, values)
-        if any(job.result.group == group or _twins(job.jobs, jobs) for job in running):
-            deferred.append((env, method, opt, trial, reported))  # the same settings: wait
-            return None
-        laid = plan(store, None, jobs)  # a run with the trial's settings, in any group
-        result = TrialResult(env, method, values, group, "complete", None)
-        if not laid.todo:  # every seed of the trial is in the database already
-            runs = [run for _, run in laid.kept]
-            if any(r.status == "pruned" for r in runs):
-                opt.tell(trial, state=optuna.trial.TrialState.PRUNED)
-                result.state = "pruned"
-            elif any(r.status != "finished" for r in runs):
-                opt.tell(trial, state=optuna.trial.TrialState.FAIL)
-                result.state = "failed"
-            else:
-                result.score = trial_score(store, [r.id for r in runs], tuning.score)
-                opt.tell(trial, result.score)
-            results.append(result)
-            progress.started(planned(env, method), None)
-            say(f"trial {group}: {result.state}, read from {tuning.db.name}")
-            return None
-        job = _Running(opt, trial, result, laid.todo, url, reported, store)
-        progress.started(planned(env, method), job)
-        steps, new = tuning.steps(study.envs[env].steps), len(laid.todo) - len(job.resumed)
-        if job.resumed:
-            at = sorted({store.get_run(i).checkpoint_env_steps or 0 for i in job.resumed})
-            line = (
-                f"resuming {len(job.resumed)} run(s) from {'/'.join(f'{n:,}' for n in at)} "
-                f"of {steps:,} env steps"
-            )
-            line += f", training {new} new" if new else ""
-        else:
-            line = f"training {new} run(s) at {steps:,} env steps"
-        say(f"trial {group}: {line}")
-        return job
-
-    fresh = [(env, method) for env, method, _, left in sources for _ in range(left)]
-    if price is not None and (fresh or resumed):
-        packs = [trial_jobs(study, env, method, {}) for env, method in fresh]
-        for env, method, _, trial, _ in resumed:
-            values = settings_of(tuning.params(env, method), dict(trial.params))
-            packs.append(plan(store, None, trial_jobs(study, env, method, values)).todo)
-        say(price([pack for pack in packs if pack], store))
-    progress = _Progress(
-        len(fresh) + len(resumed),
-        sum(planned(env, method) for env, method in fresh)
-        + sum(planned(env, method) for env, method, *_ in resumed),
-    )
-
-    workers = parallel
-    running: list[_Running] = []
-    deferred: list[tuple[str, str, Any, Any, int]] = []  # trials whose twin is training
-    queue = list(resumed)
+            if study.tune.params(env, method):  # else the method keeps the file's settings
+                tuner.load(env, method, storage)
+    tuner.announce(price)
     previous = signal.signal(signal.SIGTERM, raise_interrupt)  # `kill` stops it like Ctrl-C
     try:
-        while True:
-            while len(running) < workers:
-                reported = 0
-                if queue:
-                    env, method, opt, trial, reported = queue.pop(0)
-                else:
-                    open_sources = [k for k, s in enumerate(sources) if s[3] > 0]
-                    if not open_sources:
-                        break
-                    k = open_sources[0]
-                    env, method, opt, left = sources[k]
-                    sources[k] = (env, method, opt, left - 1)
-                    trial = opt.ask()
-                started = start(env, method, opt, trial, reported)
-                if started is not None:
-                    running.append(started)
-            if not running:
-                break
-            time.sleep(POLL_S)
-            for job in list(running):
-                if _poll(job, store, tuning, say):
-                    running.remove(job)
-                    progress.finished(job, store)
-                    results.append(job.result)
-                    queue += deferred  # a twin of a trial that ended is read, not trained
-                    deferred.clear()
-            line = progress.line(running, store)
-            if line is not None:
-                say(line)
+        tuner.run(parallel)
     except KeyboardInterrupt:
-        for job in running:
-            if job.process.is_alive():
-                job.process.terminate()  # SIGTERM: each run saves a checkpoint
-        for job in running:
-            job.process.join()
-        store.mark_gone_runs()
+        tuner.stop()
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)
-    return results
+    return tuner.results
+
+
+Waiting = tuple[str, str, Any, Any, int]  # env, method, Optuna study, trial, reports made
+
+
+class _Tuner:
+    """One `study tune`: each env and method's Optuna study and the trials it has left,
+    the trials training (one pack each, in a worker process), and every trial's result."""
+
+    def __init__(self, study: Study, store: Any, say: Callable[[str], None]) -> None:
+        from mddpg_cli.database import database_url
+
+        assert study.tune is not None
+        self.study, self.tuning, self.store, self.say = study, study.tune, store, say
+        self.url = database_url(str(study.tune.db))
+        self.results: list[TrialResult] = []
+        self.sources: list[tuple[str, str, Any, int]] = []  # env, method, study, trials left
+        self.resumed: list[Waiting] = []  # trials left running by an earlier tuning
+        self.running: list[_Running] = []
+        self.deferred: list[Waiting] = []  # trials whose twin is training
+        self.progress = _Progress(0, 0)
+
+    def load(self, env: str, method: str, storage: Any) -> None:
+        """The env and method's Optuna study: its done trials' results, its trials left
+        running (resumed first), and how many trials it has still to ask for."""
+        import optuna
+
+        tuning = self.tuning
+        params = tuning.params(env, method)
+        opt = optuna.create_study(
+            study_name=f"{self.study.name}-{short(env)}-{method}", storage=storage,
+            sampler=self._sampler(params), pruner=self._pruner(env), direction="maximize",
+            load_if_exists=True,
+        )  # fmt: skip
+        taken = []  # the Optuna values of trials that are done or still running
+        current = {p.name for p in params}
+        state = optuna.trial.TrialState
+        for frozen in opt.get_trials(deepcopy=False):
+            if frozen.params and set(frozen.params) != current:
+                continue  # a trial of an earlier space: its runs are read by settings
+            if frozen.state == state.RUNNING:
+                trial = optuna.trial.Trial(opt, frozen._trial_id)
+                self.resumed.append((env, method, opt, trial, len(frozen.intermediate_values)))
+                taken.append(dict(frozen.params))
+            elif frozen.state in (state.COMPLETE, state.PRUNED):
+                values = settings_of(params, dict(frozen.params))
+                group = trial_group(env, method, values)
+                word = frozen.state.name.lower()
+                self.results.append(TrialResult(env, method, values, group, word, frozen.value))
+                taken.append(dict(frozen.params))
+            elif frozen.state == state.WAITING:  # enqueued, not asked
+                taken.append(dict(frozen.system_attrs.get("fixed_params", {})))
+                self.sources.append((env, method, opt, 1))
+        if tuning.sampler == "grid":  # every combination not taken yet, failed ones again
+            names = [p.name for p in params]
+            for combo in itertools.product(*(_optuna_choices(p) for p in params)):
+                chosen = dict(zip(names, combo, strict=True))
+                if chosen not in taken:
+                    opt.enqueue_trial(chosen)
+                    self.sources.append((env, method, opt, 1))
+        else:
+            self.sources.append((env, method, opt, max(0, tuning.trials - len(taken))))
+
+    def _sampler(self, params: tuple[Param, ...]) -> Any:
+        import optuna
+
+        if self.tuning.sampler == "grid":
+            return _grid_sampler({p.name: _optuna_choices(p) for p in params})
+        return optuna.samplers.TPESampler(seed=0)
+
+    def _pruner(self, env: str) -> Any:
+        import optuna
+
+        if not self.tuning.prune:
+            return optuna.pruners.NopPruner()
+        steps = self.tuning.steps(self.study.envs[env].steps)
+        return optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=steps // 4)
+
+    def planned(self, env: str, method: str) -> int:
+        """A fresh trial's env steps: every tuning seed at the tuning budget."""
+        return len(self.tuning.seeds) * self.tuning.steps(self.study.envs[env].steps)
+
+    def announce(self, price: Callable[[list[list[Any]], Any], str] | None) -> None:
+        """Say what the tuning will cost (with `price`) and set up its progress lines."""
+        fresh = [(env, method) for env, method, _, left in self.sources for _ in range(left)]
+        if price is not None and (fresh or self.resumed):
+            packs = [trial_jobs(self.study, env, method, {}) for env, method in fresh]
+            for env, method, _, trial, _ in self.resumed:
+                values = settings_of(self.tuning.params(env, method), dict(trial.params))
+                packs.append(
+                    plan(self.store, None, trial_jobs(self.study, env, method, values)).todo
+                )
+            self.say(price([pack for pack in packs if pack], self.store))
+        every = fresh + [(env, method) for env, method, *_ in self.resumed]
+        self.progress = _Progress(len(every), sum(self.planned(e, m) for e, m in every))
+
+    def run(self, workers: int) -> None:
+        """Start trials while fewer than `workers` train, poll them, until none is left."""
+        queue = list(self.resumed)
+        while True:
+            while len(self.running) < workers:
+                waiting = queue.pop(0) if queue else self._ask()
+                if waiting is None:
+                    break
+                started = self.start(*waiting)
+                if started is not None:
+                    self.running.append(started)
+            if not self.running:
+                return
+            time.sleep(POLL_S)
+            for job in list(self.running):
+                if _poll(job, self.store, self.tuning, self.say):
+                    self.running.remove(job)
+                    self.progress.finished(job, self.store)
+                    self.results.append(job.result)
+                    queue += self.deferred  # a twin of a trial that ended is read, not trained
+                    self.deferred.clear()
+            line = self.progress.line(self.running, self.store)
+            if line is not None:
+                self.say(line)
+
+    def _ask(self) -> Waiting | None:
+        """A new trial of the first study with trials left, or None."""
+        for k, (env, method, opt, left) in enumerate(self.sources):
+            if left > 0:
+                self.sources[k] = (env, method, opt, left - 1)
+                return env, method, opt, opt.ask(), 0
+        return None
+
+    def start(self, env: str, method: str, opt: Any, trial: Any, reported: int) -> _Running | None:
+        """The trial in a worker (None: read from the database, or waiting for its twin)."""
+        from mddpg_cli.config import field_type
+
+        params = self.tuning.params(env, method)
+        raw = {p.name: _suggest(trial, p, None if p.bundle else field_type(p.name)) for p in params}
+        values = settings_of(params, raw)
+        group = trial_group(env, method, values)
+        jobs = trial_jobs(self.study, env, method, values)
+        if any(job.result.group == group or _twins(job.jobs, jobs) for job in self.running):
+            self.deferred.append((env, method, opt, trial, reported))  # the same settings
+            return None
+        laid = plan(self.store, None, jobs)  # a run with the trial's settings, in any group
+        result = TrialResult(env, method, values, group, "complete", None)
+        if not laid.todo:  # every seed of the trial is in the database already
+            self._read(opt, trial, result, [run for _, run in laid.kept])
+            self.progress.started(self.planned(env, method), None)
+            return None
+        job = _Running(opt, trial, result, laid.todo, self.url, reported, self.store)
+        self.progress.started(self.planned(env, method), job)
+        self.say(f"trial {group}: {self._start_line(env, job, len(laid.todo))}")
+        return job
+
+    def _read(self, opt: Any, trial: Any, result: TrialResult, runs: list[Any]) -> None:
+        """A trial whose runs are all stored: told to Optuna as they ended."""
+        import optuna
+
+        if any(r.status == "pruned" for r in runs):
+            opt.tell(trial, state=optuna.trial.TrialState.PRUNED)
+            result.state = "pruned"
+        elif any(r.status != "finished" for r in runs):
+            opt.tell(trial, state=optuna.trial.TrialState.FAIL)
+            result.state = "failed"
+        else:
+            result.score = trial_score(self.store, [r.id for r in runs], self.tuning.score)
+            opt.tell(trial, result.score)
+        self.results.append(result)
+        self.say(f"trial {result.group}: {result.state}, read from {self.tuning.db.name}")
+
+    def _start_line(self, env: str, job: _Running, todo: int) -> str:
+        steps, new = self.tuning.steps(self.study.envs[env].steps), todo - len(job.resumed)
+        if not job.resumed:
+            return f"training {new} run(s) at {steps:,} env steps"
+        at = sorted({self.store.get_run(i).checkpoint_env_steps or 0 for i in job.resumed})
+        line = (
+            f"resuming {len(job.resumed)} run(s) from {'/'.join(f'{n:,}' for n in at)} "
+            f"of {steps:,} env steps"
+        )
+        return line + (f", training {new} new" if new else "")
+
+    def stop(self) -> None:
+        """Ctrl-C or kill: each training trial's runs save a checkpoint and end."""
+        for job in self.running:
+            if job.process.is_alive():
+                job.process.terminate()  # SIGTERM: each run saves a checkpoint
+        for job in self.running:
+            job.process.join()
+        self.store.mark_gone_runs()
 
 
 def _poll(job: _Running, store: Any, tuning: Any, say: Callable[[str], None]) -> bool:

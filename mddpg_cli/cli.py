@@ -59,7 +59,7 @@ class OneLineErrors(TyperGroup):
             message = exc.format_message()
             if context is not None and hasattr(exc, "option_name"):  # Click's NoSuchOption
                 message = _no_such_option(exc.option_name, context.command)
-            message = _choice_message(exc) or message
+            message = _choice_message(exc) or _range_message(exc) or message
             typer.secho(f"error: {message}{where}", err=True, fg=typer.colors.RED)
             sys.exit(1)  # every mistake exits 1, whoever finds it (the parser or the command)
         if standalone:
@@ -78,6 +78,28 @@ def _choice_message(exc: Exception) -> str | None:
     if len(choices) < 2 or not opts:
         return None
     return f"{opts[0]} must be {', '.join(choices[:-1])} or {choices[-1]}"
+
+
+def _range_message(exc: Exception) -> str | None:
+    """`--seeds must be at least 1` for a value outside an option's bounds (its `min=` or
+    `max=`), in place of the library's `Input should be greater than or equal to 1`."""
+    import re
+
+    found = re.search(
+        r"should be (greater than or equal to|greater than|less than or equal to|less than) "
+        r"(\S+?)\.?$",
+        str(getattr(exc, "message", "")),
+    )
+    opts = [o for o in getattr(getattr(exc, "param", None), "opts", []) if o.startswith("--")]
+    if found is None or not opts:
+        return None
+    words = {
+        "greater than or equal to": "at least",
+        "greater than": "greater than",
+        "less than or equal to": "at most",
+        "less than": "less than",
+    }
+    return f"{opts[0]} must be {words[found.group(1)]} {found.group(2)}"
 
 
 def _no_such_option(typed: str, command: Any) -> str:

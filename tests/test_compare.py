@@ -254,7 +254,7 @@ def test_a_used_group_name_is_refused(grid_db: tuple[Path, str, Any]) -> None:
 BAD = [
     (["--jobs", "0"], "--jobs must be at least 1"),
     (["--seeds", "0"], "--seeds must be at least 1"),
-    (["--steps", "-1"], "--steps must be greater than 0"),
+    (["--steps", "-1"], "--steps must be at least 1"),
     (["--envs", "Nope-v0"], "unknown env id"),
     (["--envs", ""], "--envs is empty"),
     (["--algos", "ddpg,sac"], "unknown algo 'sac'"),

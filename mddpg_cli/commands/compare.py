@@ -52,11 +52,12 @@ def compare(
         str,
         typer.Option("--algos", help="all or a comma-separated list of ddpg, ddpg-param, multi."),
     ] = "all",
-    seeds: Annotated[int, typer.Option("--seeds", help="Seeds per env x method.")] = 3,
+    seeds: Annotated[int, typer.Option("--seeds", min=1, help="Seeds per env x method.")] = 3,
     first_seed: Annotated[
         int,
         typer.Option(
             "--first-seed",
+            min=0,
             help="The seeds are FIRST_SEED, FIRST_SEED + 1, ... (e.g. 100 for tuning runs "
             "kept apart from the seeds results are reported on).",
         ),
@@ -65,13 +66,14 @@ def compare(
         int | None,
         typer.Option(
             "--steps",
+            min=1,
             help="Budget per run in total env steps; without it, each env's experiment file "
             "sets it.",
         ),
     ] = None,
     jobs: Annotated[
         int | None,
-        typer.Option("--jobs", help="Runs at once; without it, one per CPU core."),
+        typer.Option("--jobs", min=1, help="Runs at once; without it, one per CPU core."),
     ] = None,
     group: Annotated[
         str | None,
@@ -191,14 +193,6 @@ def compare(
     if tensorboard is not None:
         tensorboard_package()  # before anything starts; the directory is made to train
     pack_size = runs_per_pack(pack)
-    if seeds < 1:
-        raise MddpgError(f"--seeds must be at least 1, got {seeds}.")
-    if first_seed < 0:
-        raise MddpgError(f"--first-seed must be at least 0, got {first_seed}.")
-    if jobs is not None and jobs < 1:
-        raise MddpgError(f"--jobs must be at least 1, got {jobs}.")
-    if steps is not None and steps < 1:
-        raise MddpgError(f"--steps must be greater than 0, got {steps}.")
     if backend is Backend.local and address is not None:
         raise MddpgError("--address applies to --backend ray only; drop it or add --backend ray.")
     url = database_url(db)

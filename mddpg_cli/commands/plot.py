@@ -21,7 +21,6 @@ from mddpg_cli.commands.options import (
     beside_db,
 )
 from mddpg_cli.commands.select import select_runs
-from mddpg_cli.errors import MddpgError
 from mddpg_cli.outputs import file_name
 from mddpg_cli.store import Store
 
@@ -44,7 +43,7 @@ def plot(
     x: Annotated[XAxis, typer.Option("--x", help="x-axis clock.")] = XAxis.env_steps,  # type: ignore[attr-defined]
     y: Annotated[YAxis, typer.Option("--y", help="What to plot.")] = YAxis.eval,  # type: ignore[attr-defined]
     smooth: Annotated[
-        int, typer.Option("--smooth", help="Moving-average window in points (1: none).")
+        int, typer.Option("--smooth", min=1, help="Moving-average window in points (1: none).")
     ] = 1,
     by: Annotated[
         list[str] | None,
@@ -62,8 +61,6 @@ def plot(
     over seeds with a 95% band."""
     from mddpg_cli import curves, plots  # matplotlib and scipy load only when plotting
 
-    if smooth < 1:
-        raise MddpgError(f"--smooth must be at least 1, got {smooth}.")
     keys = curves.grouping_keys(by) if by else None
     y_axis, clock = str(y.value), str(x.value)
     if out is None:  # beside the database, as compare --report's figure

@@ -43,7 +43,7 @@ class Quality(StrEnum):
 def replay(
     run_id: Annotated[int, typer.Argument(help="The run whose policy to play (see `mddpg runs`).")],
     episodes: Annotated[
-        int, typer.Option("--episodes", help="Deterministic episodes to play.")
+        int, typer.Option("--episodes", min=1, help="Deterministic episodes to play.")
     ] = 3,
     checkpoint: Annotated[
         Checkpoint,
@@ -53,7 +53,9 @@ def replay(
     ] = Checkpoint.final,
     seed: Annotated[
         int,
-        typer.Option("--seed", help="Seed of the first episode's reset (episode k uses seed + k)."),
+        typer.Option(
+            "--seed", min=0, help="Seed of the first episode's reset (episode k uses seed + k)."
+        ),
     ] = 0,
     video: Annotated[
         Path | None,
@@ -74,6 +76,7 @@ def replay(
         int | None,
         typer.Option(
             "--every",
+            min=1,
             help="Record every K-th step; the video plays at the env's fps / K, so still "
             "in real time.",
             show_default="1 for .mp4, 2 for .gif",
@@ -103,12 +106,6 @@ def replay(
     """Play a stored policy deterministically and print each return and their mean."""
     from mddpg_cli import playback  # torch and gymnasium load only here
 
-    if episodes < 1:
-        raise MddpgError(f"--episodes must be at least 1, got {episodes}.")
-    if seed < 0:
-        raise MddpgError(f"--seed must be at least 0, got {seed}.")
-    if every is not None and every < 1:
-        raise MddpgError(f"--every must be at least 1, got {every}.")
     width, height = _parse_size(size)
     if video is not None:
         playback.check_video_path(video)

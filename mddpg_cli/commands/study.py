@@ -78,6 +78,7 @@ def tune(
         int | None,
         typer.Option(
             "--parallel",
+            min=1,
             help="Trials at once, one process each; without it, the file's or one per core.",
         ),
     ] = None,
@@ -94,8 +95,6 @@ def tune(
         raise MddpgError(f"{file}: has no [tune] table; add one to tune (see docs/study-file.md).")
     chosen_envs = _envs(study, envs)
     check_envs(chosen_envs, [])  # the cells are checked by `load`
-    if parallel is not None and parallel < 1:
-        raise MddpgError(f"--parallel must be at least 1, got {parallel}.")
     workers = parallel or study.tune.parallel or cores()
     err = Console(stderr=True)
     err.print(
@@ -143,7 +142,9 @@ def run(
     envs: EnvsOption = None,
     jobs: Annotated[
         int | None,
-        typer.Option("--jobs", help="Packs at once; without it, the file's or one per core."),
+        typer.Option(
+            "--jobs", min=1, help="Packs at once; without it, the file's or one per core."
+        ),
     ] = None,
     pack: Annotated[
         str,
@@ -199,8 +200,6 @@ def run(
             f"{file}: no tuned settings yet ({study.tune.out}); run `mddpg study tune "
             f"{file}` first."
         )
-    if jobs is not None and jobs < 1:
-        raise MddpgError(f"--jobs must be at least 1, got {jobs}.")
     pack_size = runs_per_pack(pack)
     events = None if tensorboard is None or dry_run else prepare(tensorboard)
     workers = jobs or study.jobs or cores()
@@ -346,7 +345,7 @@ def plan(
         ),
     ] = None,
     jobs: Annotated[
-        int | None, typer.Option("--jobs", help="Packs at once; without it, one per core.")
+        int | None, typer.Option("--jobs", min=1, help="Packs at once; without it, one per core.")
     ] = None,
     db: DbOverride = None,
 ) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -180,32 +180,14 @@ def compare(
     if at is not None and not (math.isfinite(at) and at >= 0):
         raise MddpgError(f"--at must be a finite number of steps or seconds >= 0, got {at}.")
     if report:
-        if group is None:
-            raise MddpgError("--report needs --group NAME; `mddpg groups` lists them.")
-        if tensorboard is not None:
-            raise MddpgError(
-                "--report trains nothing, so --tensorboard has no runs to write as they "
-                f"train; write the stored ones with `mddpg export --tensorboard DIR --group "
-                f"{group}`."
-            )
+        _check_report(group, tensorboard)
+        assert group is not None
         _report(Store(db, create=False), group, out, fmt, x, at)
         return
     if tensorboard is not None:
         tensorboard_package()  # before anything starts; the directory is made to train
     pack_size = runs_per_pack(pack)
-    if backend is Backend.local and address is not None:
-        raise MddpgError("--address applies to --backend ray only; drop it or add --backend ray.")
-    url = database_url(db)
-    if address is not None and url.startswith("sqlite"):
-        raise MddpgError(
-            "a Ray cluster's workers cannot share a local SQLite file; give "
-            "--db a server URL every worker reaches (e.g. postgresql://...)."
-        )
-    if backend is Backend.ray:
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            raise MddpgError("--backend ray needs Ray: pip install 'mddpg[ray]'.") from None
+    url = _check_backend(backend, address, db)
     env_ids = grid.parse_list(envs, PAPER_ENVS, "envs")
     algo_names = grid.parse_list(algos, tuple(a.value for a in Algo), "algos")
     job_list = grid.build_grid(
@@ -215,32 +197,13 @@ def compare(
         grid.warm_workers(grid.compiles_any(job_list))
     check_envs(env_ids, job_list)
     if dry_run:
-        existing = Path(db).exists() if "://" not in db else True
-        plan_store = Store(db, create=False) if existing else None
-        if resume and plan_store is not None and group is not None:
-            job_list, _ = grid.plan_resume(plan_store, group, job_list)
-        notes: list[str] = []
-        say = Console(stderr=True).print
-        packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes, say, False)
-        print_plan(packs, plan_store, jobs, notes=notes)
+        _dry_run(db, group if resume else None, job_list, pack_size, jobs)
         return
     events = None if tensorboard is None else tensorboard_dir(tensorboard)
     store = Store(db, create=not resume)  # only now: a refused grid leaves no new file
-    kept = 0
-    if resume:
-        if group is None or not grid.group_runs(store, group):
-            raise MddpgError(
-                "--resume needs the --group NAME of a stored group; `mddpg groups` lists them."
-            )
-        job_list, kept = grid.plan_resume(store, group, job_list)
-    group = group or time.strftime("compare-%Y%m%d-%H%M%S")
-    if not resume and grid.group_runs(store, group):
-        raise MddpgError(
-            f"group {group!r} already has runs in {db}; pick another --group, --resume it, "
-            "or --report it."
-        )
+    group, job_list, kept = _group_jobs(store, group, job_list, resume)
     workers = jobs or cores()
-    notes = []
+    notes: list[str] = []
     err = Console(stderr=True)
     if backend is Backend.local:  # before packing: a wide pack is measured as it will train
         job_list = fit_grid_threads(job_list, workers, err)
@@ -256,22 +219,84 @@ def compare(
         err.print(note)
     err.print(estimate_line(grid_estimate(packs, store, workers), workers, len(packs)))
     errors = train_packs(
-        store,
-        url,
-        group,
-        packs,
-        len(job_list) + kept,
-        workers,
-        backend,
-        address,
-        err,
+        store, url, group, packs, len(job_list) + kept, workers, backend, address, err,
         tensorboard=events,
-    )
+    )  # fmt: skip
     _report(store, group, out, fmt, x, at)
     if errors:
         raise MddpgError(
             f"{len(errors)} run(s) of group {group} failed; see `mddpg runs --group {group}`."
         )
+
+
+def _check_report(group: str | None, tensorboard: Path | None) -> None:
+    """`--report` needs a group, and trains nothing for --tensorboard to write."""
+    if group is None:
+        raise MddpgError("--report needs --group NAME; `mddpg groups` lists them.")
+    if tensorboard is not None:
+        raise MddpgError(
+            "--report trains nothing, so --tensorboard has no runs to write as they "
+            f"train; write the stored ones with `mddpg export --tensorboard DIR --group "
+            f"{group}`."
+        )
+
+
+def _check_backend(backend: Backend, address: str | None, db: str) -> str:
+    """The database's URL, once the backend can reach it (and is installed)."""
+    if backend is Backend.local and address is not None:
+        raise MddpgError("--address applies to --backend ray only; drop it or add --backend ray.")
+    url = database_url(db)
+    if address is not None and url.startswith("sqlite"):
+        raise MddpgError(
+            "a Ray cluster's workers cannot share a local SQLite file; give "
+            "--db a server URL every worker reaches (e.g. postgresql://...)."
+        )
+    if backend is Backend.ray:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise MddpgError("--backend ray needs Ray: pip install 'mddpg[ray]'.") from None
+    return url
+
+
+def _dry_run(
+    db: str, resumed: str | None, job_list: list[Any], pack_size: int | None, jobs: int | None
+) -> None:
+    """Print the packs and their time estimate; nothing is trained or created. `resumed`:
+    the group a resume would continue."""
+    from mddpg_cli import grid
+
+    existing = Path(db).exists() if "://" not in db else True
+    plan_store = Store(db, create=False) if existing else None
+    if resumed is not None and plan_store is not None:
+        job_list, _ = grid.plan_resume(plan_store, resumed, job_list)
+    notes: list[str] = []
+    say = Console(stderr=True).print
+    packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes, say, False)
+    print_plan(packs, plan_store, jobs, notes=notes)
+
+
+def _group_jobs(
+    store: Store, group: str | None, job_list: list[Any], resume: bool
+) -> tuple[str, list[Any], int]:
+    """The group's name and the jobs left to train, with how many runs it keeps: a
+    resumed group's stored runs, or a new group (refused where its name is taken)."""
+    from mddpg_cli import grid
+
+    kept = 0
+    if resume:
+        if group is None or not grid.group_runs(store, group):
+            raise MddpgError(
+                "--resume needs the --group NAME of a stored group; `mddpg groups` lists them."
+            )
+        job_list, kept = grid.plan_resume(store, group, job_list)
+    group = group or time.strftime("compare-%Y%m%d-%H%M%S")
+    if not resume and grid.group_runs(store, group):
+        raise MddpgError(
+            f"group {group!r} already has runs in {store.target}; pick another --group, "
+            "--resume it, or --report it."
+        )
+    return group, job_list, kept
 
 
 def _report(

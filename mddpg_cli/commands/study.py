@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -179,8 +180,6 @@ def run(
     ones resumed, missing ones started."""
     from mddpg_cli import grid
     from mddpg_cli import study as studies
-    from mddpg_cli.database import database_url
-    from mddpg_cli.store import Store
     from mddpg_cli.tensorboard import prepare
 
     study = _load(file)
@@ -190,19 +189,9 @@ def run(
         raise MddpgError(
             "--set ALGO.KEY=VALUE is compare's; in a study, set it in the method's entry."
         )
-    untuned = study.tune is not None and not study.tune.out.exists()
-    if untuned and dry_run:
-        stdout_console().print(
-            f"not tuned yet ({study.tune.out}): the plan below has the study file's settings"
-        )
-    elif untuned:
-        raise MddpgError(
-            f"{file}: no tuned settings yet ({study.tune.out}); run `mddpg study tune "
-            f"{file}` first."
-        )
+    _check_tuned(study, file, dry_run)
     pack_size = runs_per_pack(pack)
     events = None if tensorboard is None or dry_run else prepare(tensorboard)
-    workers = jobs or study.jobs or cores()
     check_envs(chosen_envs, [])  # the cells are checked by `load`
     tuned = studies.read_tuned(study)
     cells_of = {
@@ -213,13 +202,57 @@ def run(
     }
     if backend is Backend.local and not dry_run:
         grid.warm_workers(grid.compiles_any([job for jobs in cells_of.values() for job in jobs]))
-    err = Console(stderr=True)
-    tuning = _tuning_store(study)
-    load = machine_load()  # once: a later env's grid must not read the earlier one's load
+    runner = _StudyGrid(
+        study=study, file=file, db=db, backend=backend, address=address,
+        workers=jobs or study.jobs or cores(), pack_size=pack_size, dry_run=dry_run,
+        events=events, err=Console(stderr=True), tuning=_tuning_store(study),
+        load=machine_load(),  # once: a later env's grid must not read the earlier one's load
+    )  # fmt: skip
     for env in chosen_envs:
-        path = study.db_path(env, db)
-        group = study.group_name(env)
-        cells = cells_of[env]
+        runner.env(env, cells_of[env])
+
+
+def _check_tuned(study: Any, file: Path, dry_run: bool) -> None:
+    """A study with a tuning runs with its tuned settings: refused before they exist (a
+    dry run says it plans with the file's own)."""
+    if study.tune is None or study.tune.out.exists():
+        return
+    if not dry_run:
+        raise MddpgError(
+            f"{file}: no tuned settings yet ({study.tune.out}); run `mddpg study tune "
+            f"{file}` first."
+        )
+    stdout_console().print(
+        f"not tuned yet ({study.tune.out}): the plan below has the study file's settings"
+    )
+
+
+@dataclass
+class _StudyGrid:
+    """What every env of one `study run` shares: where and how its packs train."""
+
+    study: Any
+    file: Path
+    db: str | None
+    backend: Backend
+    address: str | None
+    workers: int
+    pack_size: int | None
+    dry_run: bool
+    events: Path | None
+    err: Console
+    tuning: Any  # the tuning database, whose finished trials scale the estimate
+    load: tuple[int, float]  # the machine's load when the study started
+
+    def env(self, env: str, cells: list[Any]) -> None:
+        """Plan the env's cells against its stored group, then print the plan (a dry run)
+        or train what is left."""
+        from mddpg_cli import grid
+        from mddpg_cli import study as studies
+        from mddpg_cli.database import database_url
+        from mddpg_cli.store import Store
+
+        path, group = self.study.db_path(env, self.db), self.study.group_name(env)
         exists = "://" in path or Path(path).exists()
         store = Store(path, create=False) if exists else None
         if store is not None:
@@ -227,45 +260,56 @@ def run(
         laid = studies.plan(store, group, cells)
         notes: list[str] = []
         todo = laid.todo
-        if backend is Backend.local and not dry_run:  # before packing, as for compare
-            todo = fit_grid_threads(todo, workers, err, load)
-        packs = grid.into_packs(todo, pack_size, workers, notes, err.print, not dry_run)
-        head = (
-            f"{env}: group {group} in {path}: {len(cells)} cells, {len(laid.kept)} kept, "
-            f"{sum(j.resume_id is not None for j in laid.todo)} resumed, "
-            f"{sum(j.resume_id is None for j in laid.todo)} new, in {len(packs)} pack(s)"
+        if self.backend is Backend.local and not self.dry_run:  # before packing, as compare
+            todo = fit_grid_threads(todo, self.workers, self.err, self.load)
+        packs = grid.into_packs(
+            todo, self.pack_size, self.workers, notes, self.err.print, not self.dry_run
         )
-        if laid.stray:
-            head += (
-                f"; {len(laid.stray)} stored run(s) of the group match no cell (other "
-                "settings) and are left out:"
-            )
-            head += "".join(f"\n  {studies.left_out(run, cells)}" for run in laid.stray)
-        if dry_run:
+        head = _plan_head(env, group, path, cells, laid, len(packs))
+        if self.dry_run:
             stdout_console().print(head, markup=False)
             if packs:  # each pack, and the time from the rates of finished runs in its db
-                print_plan(packs, store, workers, tuning, notes)
-            continue
-        err.print(head, markup=False)
+                print_plan(packs, store, self.workers, self.tuning, notes)
+            return
+        self.err.print(head, markup=False)
         for note in notes:
-            err.print(note)
+            self.err.print(note)
         if not laid.todo:
-            continue
-        found = grid_estimate(packs, store, workers, tuning)
-        err.print(estimate_line(found, workers, len(packs)))
+            return
+        found = grid_estimate(packs, store, self.workers, self.tuning)
+        self.err.print(estimate_line(found, self.workers, len(packs)))
         if store is None and "://" not in path:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         store = store or Store(path)
         errors = train_packs(
-            store, database_url(path), group, packs, len(cells), workers, backend, address, err,
-            again=f"`mddpg study run {file}`", methods={j.label: j.method for j in cells},
-            tensorboard=events,
+            store, database_url(path), group, packs, len(cells), self.workers, self.backend,
+            self.address, self.err, again=f"`mddpg study run {self.file}`",
+            methods={j.label: j.method for j in cells}, tensorboard=self.events,
         )  # fmt: skip
         if errors:
             raise MddpgError(
                 f"{len(errors)} run(s) of {group} failed; see `mddpg runs --db {path} "
                 f"--group {group}`."
             )
+
+
+def _plan_head(env: str, group: str, path: str, cells: list[Any], laid: Any, packs: int) -> str:
+    """The env's line: its cells, those kept, resumed and new, and the stored runs of its
+    group that match no cell, each with how it differs."""
+    from mddpg_cli import study as studies
+
+    head = (
+        f"{env}: group {group} in {path}: {len(cells)} cells, {len(laid.kept)} kept, "
+        f"{sum(j.resume_id is not None for j in laid.todo)} resumed, "
+        f"{sum(j.resume_id is None for j in laid.todo)} new, in {packs} pack(s)"
+    )
+    if laid.stray:
+        head += (
+            f"; {len(laid.stray)} stored run(s) of the group match no cell (other "
+            "settings) and are left out:"
+        )
+        head += "".join(f"\n  {studies.left_out(run, cells)}" for run in laid.stray)
+    return head
 
 
 def _tuning_store(study: Any) -> Any:

@@ -22,6 +22,7 @@ from mddpg_cli.config import FIELDS, field_type
 from mddpg_cli.errors import MddpgError
 
 if TYPE_CHECKING:
+    from mddpg_cli.config import TrainConfig
     from mddpg_cli.records import Progress as Progress_
     from mddpg_cli.records import TrainResult
     from mddpg_cli.run import Run
@@ -251,70 +252,132 @@ def run_train(
     `config_file` < `settings`. With `tensorboard`, the run's curves go there too.
     """
     from mddpg_cli import runner  # torch and gymnasium load only here
-    from mddpg_cli.config import stored_config
-    from mddpg_cli.settings import train_settings
     from mddpg_cli.store import Store
     from mddpg_cli.tensorboard import prepare
 
     events = prepare(tensorboard) if tensorboard is not None else None
-
-    sources = ""
-    if resume is not None:
-        stored = Store(db, create=False).get_run(resume).config
-        config = stored_config({**stored, **settings})  # settings: only --steps
-    else:
-        chosen = train_settings(settings, config_file, env_settings=env_settings)
-        config = runner.resolve(chosen.values)
-        sources = f", settings: {chosen.sources()}"
+    config, sources = _config(settings, config_file, env_settings, db, resume)
     err = Console(stderr=True)
     if resume is None:  # a resumed run keeps its own threads (its bits depend on them)
-        cores, load = machine_load()
-        fit = threads_that_fit(config.threads, 1, cores, load)
-        if fit < (config.threads or cores):
+        config = _fit_threads(config, err)
+    bar = _TrainBar(config, err, resumed=resume is not None, sources=sources, db=db, events=events)
+    if config.compile == "on":
+        err.print("compiling the update for this run's shapes (--compile off trains eager)...")
+    try:
+        if resume is not None:
+            run_id, result = runner.resume(
+                resume, db, steps=settings.get("steps"), progress=bar.show,
+                on_start=bar.started, tensorboard=events,
+            )  # fmt: skip
+        else:
+            run_id, result = runner.execute(
+                config, db, name=name, progress=bar.show, on_start=bar.started,
+                tensorboard=events,
+            )  # fmt: skip
+        bar.ended(result)
+    except KeyboardInterrupt:
+        bar.stop()
+        if bar.run_ids:
             err.print(
-                fewer_threads(f"--threads {config.threads}", config.threads, fit, 1, cores, load)
+                f"run {bar.run_ids[0]} interrupted; resume it with: mddpg train --resume "
+                f"{bar.run_ids[0]} --db {db}"
             )
-            config = dataclasses.replace(config, threads=fit)
-    columns = (
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("ep {task.fields[episodes]}"),
-        TextColumn("ret {task.fields[ret]}"),
-        TextColumn("sigma {task.fields[sigma]}"),
-        TextColumn("{task.fields[sps]} steps/s"),
-        TimeElapsedColumn(),
-    )
-    bar = Progress(*columns, console=err)  # shown once the env is checked and the run exists
-    task = bar.add_task("env steps", total=config.steps, episodes=0, ret="-", sigma="-", sps="-")
+        raise typer.Exit(130) from None
+    finally:
+        bar.stop()
+    # wall time and rate as the run's row holds them, so `show` says the same
+    wall = Store(db, create=False).get_run(run_id).wall_s
+    _print_summary(run_id, config.algo, config.env, result, wall)
+    return run_id
 
-    current: list[int] = []
 
-    def started(run_id: int, run: Run) -> None:
+def _config(
+    settings: dict[str, Any],
+    config_file: Path | None,
+    env_settings: bool,
+    db: str,
+    resume: int | None,
+) -> tuple[TrainConfig, str]:
+    """The run's config, and where its settings came from (for the start line): the
+    resumed run's own (with --steps), or defaults < env file < config file < options."""
+    from mddpg_cli import runner
+    from mddpg_cli.config import stored_config
+    from mddpg_cli.settings import train_settings
+    from mddpg_cli.store import Store
+
+    if resume is not None:
+        stored = Store(db, create=False).get_run(resume).config
+        return stored_config({**stored, **settings}), ""  # settings: only --steps
+    chosen = train_settings(settings, config_file, env_settings=env_settings)
+    return runner.resolve(chosen.values), f", settings: {chosen.sources()}"
+
+
+def _fit_threads(config: TrainConfig, err: Console) -> TrainConfig:
+    """The config with no more threads than the free cores hold (said when fewer)."""
+    cores, load = machine_load()
+    fit = threads_that_fit(config.threads, 1, cores, load)
+    if fit >= (config.threads or cores):
+        return config
+    err.print(fewer_threads(f"--threads {config.threads}", config.threads, fit, 1, cores, load))
+    return dataclasses.replace(config, threads=fit)
+
+
+class _TrainBar:
+    """`train`'s progress on stderr: the start line once the run exists, then a bar."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        err: Console,
+        *,
+        resumed: bool,
+        sources: str,  # where the settings came from, for the start line
+        db: str,
+        events: Path | None,
+    ) -> None:
+        self.config, self.err, self.resumed = config, err, resumed
+        self.sources, self.db, self.events = sources, db, events
+        columns = (
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("ep {task.fields[episodes]}"),
+            TextColumn("ret {task.fields[ret]}"),
+            TextColumn("sigma {task.fields[sigma]}"),
+            TextColumn("{task.fields[sps]} steps/s"),
+            TimeElapsedColumn(),
+        )
+        self.bar = Progress(*columns, console=err)  # shown once the run exists
+        self.task = self.bar.add_task(
+            "env steps", total=config.steps, episodes=0, ret="-", sigma="-", sps="-"
+        )
+        self.run_ids: list[int] = []
+
+    def started(self, run_id: int, run: Run) -> None:
         from mddpg_cli.population import native_bf16
 
-        current.append(run_id)
-        verb = f"resuming at env step {run.env_steps}" if resume else "training"
+        c = self.config
+        self.run_ids.append(run_id)
+        verb = f"resuming at env step {run.env_steps}" if self.resumed else "training"
         device = str(run.pack.device)
-        if config.precision != "fp32":
-            device += f", {config.precision} matmuls"
+        if c.precision != "fp32":
+            device += f", {c.precision} matmuls"
             if not native_bf16(run.pack.device):
                 device += " (this CPU has no bf16 units: expect them slower than fp32)"
         if run.pack.compile_s:
             device += f", update compiled in {run.pack.compile_s:.1f} s"
-        err.print(
-            f"run {run_id}: {verb}, {config.algo} on {config.env}{sources}, "
-            f"{config.agents} agent(s), "
-            f"{config.steps} env steps, seed {config.seed}, {device} -> {db}"
-            + ("" if events is None else f" and TensorBoard files under {events}")
+        self.err.print(
+            f"run {run_id}: {verb}, {c.algo} on {c.env}{self.sources}, {c.agents} agent(s), "
+            f"{c.steps} env steps, seed {c.seed}, {device} -> {self.db}"
+            + ("" if self.events is None else f" and TensorBoard files under {self.events}")
             + " (Ctrl-C stops at the episode's end and saves a checkpoint)"
         )
-        bar.start()
-        bar.update(task, completed=run.env_steps)
+        self.bar.start()
+        self.bar.update(self.task, completed=run.env_steps)
 
-    def show(p: Progress_) -> None:
-        bar.update(
-            task,
+    def show(self, p: Progress_) -> None:
+        self.bar.update(
+            self.task,
             completed=p.env_steps,
             episodes=p.episodes,
             ret="-" if p.last_return is None else f"{p.last_return:.1f}",
@@ -322,41 +385,14 @@ def run_train(
             sps=f"{p.steps_per_s:.0f}",
         )
 
-    if config.compile == "on":
-        err.print("compiling the update for this run's shapes (--compile off trains eager)...")
-    try:
-        if resume is not None:
-            run_id, result = runner.resume(
-                resume,
-                db,
-                steps=settings.get("steps"),
-                progress=show,
-                on_start=started,
-                tensorboard=events,
-            )
-        else:
-            run_id, result = runner.execute(
-                config, db, name=name, progress=show, on_start=started, tensorboard=events
-            )
+    def ended(self, result: TrainResult) -> None:
         # The last progress report comes before the last episode is counted: end the bar
         # on the stored numbers.
-        bar.update(task, completed=result.env_steps, episodes=result.episodes)
-    except KeyboardInterrupt:
-        if bar.live.is_started:
-            bar.stop()
-        if current:
-            err.print(
-                f"run {current[0]} interrupted; resume it with: mddpg train --resume "
-                f"{current[0]} --db {db}"
-            )
-        raise typer.Exit(130) from None
-    finally:
-        if bar.live.is_started:
-            bar.stop()
-    # wall time and rate as the run's row holds them, so `show` says the same
-    wall = Store(db, create=False).get_run(run_id).wall_s
-    _print_summary(run_id, config.algo, config.env, result, wall)
-    return run_id
+        self.bar.update(self.task, completed=result.env_steps, episodes=result.episodes)
+
+    def stop(self) -> None:
+        if self.bar.live.is_started:
+            self.bar.stop()
 
 
 def _print_summary(run_id: int, algo: str, env: str, r: TrainResult, wall_s: float) -> None:

@@ -377,42 +377,8 @@ def _tuning(
     sampler = table.get("sampler", "grid")
     if sampler not in SAMPLERS:
         raise file_error(path, "tune.sampler", f"must be one of {', '.join(SAMPLERS)}.")
-    space_table = table.get("space", {})
-    if not isinstance(space_table, dict):
-        raise file_error(
-            path, "tune.space", "must hold one table per method, e.g. [tune.space.multi]."
-        )
-    space = {}
-    for method, params in space_table.items():
-        if method not in methods:
-            raise file_error(
-                path, f"tune.space.{method}", f"is not a method; use one of {', '.join(methods)}."
-            )
-        space[method] = _params(path, f"tune.space.{method}", params)
-        overlap_keys = [
-            k for p in space[method] for k in p.settings if k in methods[method].settings
-        ]
-        if overlap_keys:
-            raise file_error(
-                path,
-                f"tune.space.{method}.{overlap_keys[0]}",
-                "is fixed by the method's entry; tune it or fix it, not both.",
-            )
-    shared = {}
-    for env, params in table.get("shared", {}).items():
-        if env not in envs:
-            raise file_error(
-                path,
-                f'tune.shared."{env}"',
-                f"is not an env of the study; use one of {', '.join(envs)}.",
-            )
-        shared[env] = _params(path, f'tune.shared."{env}"', params)
-        if any(p.is_range for p in shared[env]):
-            raise file_error(
-                path,
-                f'tune.shared."{env}"',
-                "shared settings take choices only (every method is tuned at each).",
-            )
+    space = _space(path, table.get("space", {}), methods)
+    shared = _shared(path, table.get("shared", {}), envs)
     if not space and not shared:
         raise file_error(
             path,
@@ -450,6 +416,52 @@ def _tuning(
         db=db if db.is_absolute() else path.parent / db,
         out=out if out.is_absolute() else path.parent / out, space=space, shared=shared,
     )  # fmt: skip
+
+
+def _space(path: Path, table: Any, methods: dict[str, Method]) -> dict[str, tuple[Param, ...]]:
+    """`[tune.space.METHOD]`: each method's own search space, none of it fixed by its entry."""
+    if not isinstance(table, dict):
+        raise file_error(
+            path, "tune.space", "must hold one table per method, e.g. [tune.space.multi]."
+        )
+    space = {}
+    for method, params in table.items():
+        if method not in methods:
+            raise file_error(
+                path, f"tune.space.{method}", f"is not a method; use one of {', '.join(methods)}."
+            )
+        space[method] = _params(path, f"tune.space.{method}", params)
+        overlap_keys = [
+            k for p in space[method] for k in p.settings if k in methods[method].settings
+        ]
+        if overlap_keys:
+            raise file_error(
+                path,
+                f"tune.space.{method}.{overlap_keys[0]}",
+                "is fixed by the method's entry; tune it or fix it, not both.",
+            )
+    return space
+
+
+def _shared(path: Path, table: Any, envs: dict[str, EnvPlan]) -> dict[str, tuple[Param, ...]]:
+    """`[tune.shared."ENV"]`: settings every method of an env is tuned at together
+    (choices only)."""
+    shared = {}
+    for env, params in table.items():
+        if env not in envs:
+            raise file_error(
+                path,
+                f'tune.shared."{env}"',
+                f"is not an env of the study; use one of {', '.join(envs)}.",
+            )
+        shared[env] = _params(path, f'tune.shared."{env}"', params)
+        if any(p.is_range for p in shared[env]):
+            raise file_error(
+                path,
+                f'tune.shared."{env}"',
+                "shared settings take choices only (every method is tuned at each).",
+            )
+    return shared
 
 
 def _report(path: Path, table: Any, envs: dict[str, EnvPlan]) -> ReportPlan:

@@ -91,7 +91,7 @@ def replay(
         ),
     ] = None,
     frames: Annotated[
-        int, typer.Option("--frames", help="Frames in the --strip image.")
+        int, typer.Option("--frames", min=1, max=24, help="Frames in the --strip image.")
     ] = STRIP_FRAMES,
     quality: Annotated[
         Quality,
@@ -107,14 +107,7 @@ def replay(
     from mddpg_cli import playback  # torch and gymnasium load only here
 
     width, height = _parse_size(size)
-    if video is not None:
-        playback.check_video_path(video)
-    if strip is not None:
-        check_output_file(strip, "--strip", STRIP_SUFFIXES)
-    if not 1 <= frames <= 24:
-        raise MddpgError(f"--frames must be 1 to 24, got {frames}.")
-    if frames != STRIP_FRAMES and strip is None:
-        raise MddpgError("--frames is the number of frames of --strip FILE; give --strip too.")
+    _check_outputs(video, strip, frames)
     if render:
         playback.check_display()
     store = Store(db, create=False)
@@ -127,26 +120,8 @@ def replay(
         every=every or (2 if gif else 1),  # a GIF of every step is large and slow to play
         fast=quality is Quality.fast,
     )
-    bar = Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        # frames counts video frames; a --strip alone renders after this pass, not in it
-        TextColumn("steps, {task.fields[frames]} frames" if video is not None else "steps"),
-        TimeElapsedColumn(),
-        console=Console(stderr=True),
-    )
-    tasks: list[TaskID] = []
-
-    def show(p: ReplayProgress) -> None:
-        if len(tasks) <= p.episode:
-            tasks.append(
-                bar.add_task(f"episode {p.episode + 1}/{episodes}", total=p.max_steps, frames=0)
-            )
-        total = p.steps if p.done else p.max_steps  # an episode may end before its limit
-        bar.update(tasks[p.episode], completed=p.steps, total=total, frames=p.frames)
-
-    with bar:
+    bar = _EpisodeBars(episodes, video is not None)
+    with bar.bar:
         result = playback.replay(
             policy,
             run.env_id,
@@ -156,7 +131,7 @@ def replay(
             render=render,
             max_episode_steps=int(run.config.get("max_episode_steps", 0)),
             options=options,
-            progress=show,
+            progress=bar.show,
         )
     if strip is not None:
         _write_strip(policy, run, strip, result.lengths[0], frames, seed, options)
@@ -173,6 +148,45 @@ def replay(
         out.print(f"video {video} ({result.frames} frames)")
     if strip is not None:
         out.print(f"frames {strip} ({frames} stills of episode 0)")
+
+
+def _check_outputs(video: Path | None, strip: Path | None, frames: int) -> None:
+    """The files asked for can be written, and --frames goes with --strip."""
+    from mddpg_cli import playback
+
+    if video is not None:
+        playback.check_video_path(video)
+    if strip is not None:
+        check_output_file(strip, "--strip", STRIP_SUFFIXES)
+    if frames != STRIP_FRAMES and strip is None:
+        raise MddpgError("--frames is the number of frames of --strip FILE; give --strip too.")
+
+
+class _EpisodeBars:
+    """One progress bar per episode on stderr, with the video frames written so far."""
+
+    def __init__(self, episodes: int, video: bool) -> None:
+        self.episodes = episodes
+        self.bar = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            # frames counts video frames; a --strip alone renders after this pass, not in it
+            TextColumn("steps, {task.fields[frames]} frames" if video else "steps"),
+            TimeElapsedColumn(),
+            console=Console(stderr=True),
+        )
+        self.tasks: list[TaskID] = []
+
+    def show(self, p: ReplayProgress) -> None:
+        if len(self.tasks) <= p.episode:
+            self.tasks.append(
+                self.bar.add_task(
+                    f"episode {p.episode + 1}/{self.episodes}", total=p.max_steps, frames=0
+                )
+            )
+        total = p.steps if p.done else p.max_steps  # an episode may end before its limit
+        self.bar.update(self.tasks[p.episode], completed=p.steps, total=total, frames=p.frames)
 
 
 def _write_strip(

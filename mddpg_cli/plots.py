@@ -152,23 +152,7 @@ def draw(
             legend.setdefault(_legend_text(line.label, all_lines), drawn)
         if any(line.single for line in panel):
             legend.setdefault(f"1 {_point_name(y)} (a run's only point)", _single_handle())
-        level = next((line.threshold for line in panel if line.threshold is not None), None)
-        if level is not None:
-            ax.axhline(level, color=THRESHOLD_COLOUR, ls="--", lw=1.2)
-            ax.annotate(
-                f"threshold {level:g}",  # at the left: the curves start below it, marks end right
-                (0.0, level),
-                xycoords=("axes fraction", "data"),
-                xytext=(4, 3),
-                textcoords="offset points",
-                ha="left",
-                fontsize=7,
-                color=THRESHOLD_COLOUR,
-            )
-            legend.setdefault(
-                "return threshold (the env's experiment file)",
-                Line2D([], [], color=THRESHOLD_COLOUR, ls="--", lw=1.2),
-            )
+        _threshold(ax, panel, legend)
         alone = len(panel) == 1 and len(panel[0].run_ids) == 1
         if y == "train" and alone and panel[0].agents:
             for agent_x, agent_y in panel[0].agents:
@@ -191,9 +175,35 @@ def draw(
         ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
     for ax in list(axes.flat)[len(envs) :]:
         ax.set_visible(False)
-    # One legend for the whole figure, below the panels, so it never covers data: in two
-    # columns, or one where two would be wider than the figure (long labels).
-    note = band_note(all_lines)
+    _legend(fig, legend, band_note(all_lines))
+    # Wrapped to the figure's width (about 9 characters an inch at the title's size), so
+    # a long group name is not cut at both edges.
+    text = title or f"{Y_AXES[y][2]} vs {CLOCKS[x].label}"
+    fig.suptitle(textwrap.fill(text, width=int(9 * fig.get_figwidth())))
+    return fig
+
+
+def _threshold(ax: plt.Axes, panel: list[Line], legend: dict[str, Artist]) -> None:
+    """The env's return threshold that the panel's lines carry, labelled at the left (the
+    curves start below it, the reference marks sit at the right)."""
+    level = next((line.threshold for line in panel if line.threshold is not None), None)
+    if level is None:
+        return
+    ax.axhline(level, color=THRESHOLD_COLOUR, ls="--", lw=1.2)
+    ax.annotate(
+        f"threshold {level:g}", (0.0, level), xycoords=("axes fraction", "data"),
+        xytext=(4, 3), textcoords="offset points", ha="left", fontsize=7,
+        color=THRESHOLD_COLOUR,
+    )  # fmt: skip
+    legend.setdefault(
+        "return threshold (the env's experiment file)",
+        Line2D([], [], color=THRESHOLD_COLOUR, ls="--", lw=1.2),
+    )
+
+
+def _legend(fig: Figure, legend: dict[str, Artist], note: str | None) -> None:
+    """One legend for the whole figure, below the panels, so it never covers data: in two
+    columns, or one where two would be wider than the figure (long labels)."""
     for ncols in range(min(len(legend), 2), 0, -1):
         box = fig.legend(
             list(legend.values()),
@@ -209,11 +219,6 @@ def draw(
         if ncols == 1 or width <= fig.bbox.width:
             break
         box.remove()
-    # Wrapped to the figure's width (about 9 characters an inch at the title's size), so
-    # a long group name is not cut at both edges.
-    text = title or f"{Y_AXES[y][2]} vs {CLOCKS[x].label}"
-    fig.suptitle(textwrap.fill(text, width=int(9 * fig.get_figwidth())))
-    return fig
 
 
 def _point_name(y: str) -> str:

@@ -442,18 +442,12 @@ def _note_loop_verdicts(
         record["loop_verdict"] = None if same else theirs.word  # type: ignore[index]
 
 
-def markdown(
-    study: Study,
-    reports: dict[str, dict[str, Report]],
-    judged: Judged,
-    extra: list[str],
-    empty: list[str] | None = None,
-) -> tuple[str, list[dict[str, Any]]]:
-    """The report's text and records; `empty`: the envs and methods with no runs (see
-    `empty_methods`), said at the top."""
+def _introduction(study: Study) -> list[str]:
+    """The report's title and how to read it: seeds, scores, verdicts, tests, intervals,
+    power and the clocks."""
     c = study.challenger
     families = "; ".join(f"{name}: {what}" for name, what in verdicts.FAMILIES.items())
-    md = [
+    return [
         f"# Study {study.name}: the report",
         "",
         f"Written by `mddpg study report {study.path.name}` from the study's databases. "
@@ -477,6 +471,47 @@ def markdown(
         "says so. The last-quarter mean is each run's mean evaluation return over the last "
         "quarter of its evaluations (less noisy than the final one).",
     ]
+
+
+def _view_section(
+    study: Study,
+    reports: dict[str, dict[str, Report]],
+    judged: Judged,
+    view: str,
+    records: list[dict[str, Any]],
+) -> list[str]:
+    """One clock's section: each env's table, then the aggregate's; their records are
+    added to `records`."""
+    md = ["", f"## {VIEWS[view]}", ""]
+    for env, by_view in reports.items():
+        report = by_view[view]
+        at = report.records[0]["at"]
+        head = f"### {env} at {at:,.0f} {CLOCKS[view].words}"
+        md += [head, "", *env_table(study, report, env), ""]
+        records += report.records
+    aggregates = judged.aggregates
+    md += [
+        "### All envs: normalized score (0: a random policy, 1: the stated best return)",
+        "",
+        *aggregate_lines(study, aggregates[view], reports, view, judged.by_aggregate),
+    ]
+    algos = {m: study.methods[m].algo for m in study.methods}
+    for record in aggregate_records(aggregates[view], view, algos):
+        found = judged.by_aggregate.get((view, record["method"]))
+        records.append(record | (verdicts.fields(found) if found is not None else {}))
+    return md
+
+
+def markdown(
+    study: Study,
+    reports: dict[str, dict[str, Report]],
+    judged: Judged,
+    extra: list[str],
+    empty: list[str] | None = None,
+) -> tuple[str, list[dict[str, Any]]]:
+    """The report's text and records; `empty`: the envs and methods with no runs (see
+    `empty_methods`), said at the top."""
+    md = _introduction(study)
     missing = [
         f"{env} {row.algo} {row.seeds} of {len(study.seeds_of(env))}"
         for env, by_view in reports.items()
@@ -496,22 +531,7 @@ def markdown(
     md += ["", "## Verdicts", "", *verdict_lines(study, judged)]
     records: list[dict[str, Any]] = []
     for view in study.clocks:
-        md += ["", f"## {VIEWS[view]}", ""]
-        for env, by_view in reports.items():
-            report = by_view[view]
-            at = report.records[0]["at"]
-            head = f"### {env} at {at:,.0f} {CLOCKS[view].words}"
-            md += [head, "", *env_table(study, report, env), ""]
-            records += report.records
-        md += [
-            "### All envs: normalized score (0: a random policy, 1: the stated best return)",
-            "",
-            *aggregate_lines(study, aggregates[view], reports, view, judged.by_aggregate),
-        ]
-        algos = {m: study.methods[m].algo for m in study.methods}
-        for record in aggregate_records(aggregates[view], view, algos):
-            found = judged.by_aggregate.get((view, record["method"]))
-            records.append(record | (verdicts.fields(found) if found is not None else {}))
+        md += _view_section(study, reports, judged, view, records)
     if any(r.get("ci_quality") == "rough" for r in records):
         md += ["", ROUGH_WHY.replace(ROUGH, "A seed count marked " + ROUGH + ":", 1)]
     while extra and extra[0] == "":

@@ -74,12 +74,18 @@ def interval_quality(seeds: int) -> Literal["none", "rough", "ok"]:
 
 
 # ------------------------------------------------------------- the vectorized bootstrap
-def _percentile_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def percentile_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The percentile bootstrap interval of the resampled statistic `values` [...,
     resamples]: its central quantiles (linear interpolation, as np.percentile in
-    scipy.stats.bootstrap)."""
+    scipy.stats.bootstrap). An end whose interpolation touches a +inf resample is +inf
+    (numpy's interpolation would give nan there)."""
     alpha = (1 - CONFIDENCE) / 2
-    low, high = np.quantile(values, [alpha, 1 - alpha], axis=-1)
+    with np.errstate(invalid="ignore"):  # inf - inf beside a +inf resample: set below
+        low, high = np.quantile(values, [alpha, 1 - alpha], axis=-1)
+    if np.isposinf(values).any():
+        upper = np.quantile(values, [alpha, 1 - alpha], axis=-1, method="higher")
+        low = np.where(np.isposinf(upper[0]), np.inf, low)
+        high = np.where(np.isposinf(upper[1]), np.inf, high)
     return low, high
 
 
@@ -91,22 +97,32 @@ def _draws(rng: np.random.Generator, sizes: Sequence[int]) -> Iterator[list[np.n
         yield [rng.integers(0, size, size=(rows, size)) for size in sizes]
 
 
+def resampled(
+    samples: Sequence[np.ndarray],
+    statistic: Callable[[list[np.ndarray]], np.ndarray],
+    seed: int,
+) -> np.ndarray:
+    """`statistic` of RESAMPLES resamples [RESAMPLES], every sample resampled with
+    replacement on its own: the one resampler of every bootstrap here (and of the
+    variance's ratio of spreads).
+
+    `statistic` takes one [chunk, size] array per sample (a resample per row) and gives
+    the chunk's [chunk] values. The draws depend only on `seed` and the samples' sizes,
+    so the same inputs give the same resamples."""
+    rng = np.random.default_rng(seed)
+    draws = _draws(rng, [a.size for a in samples])
+    return np.concatenate(
+        [statistic([a[d] for a, d in zip(samples, chunk, strict=True)]) for chunk in draws]
+    )
+
+
 def _bootstrap(
     samples: Sequence[np.ndarray],
     statistic: Callable[[list[np.ndarray]], np.ndarray],
     seed: int,
 ) -> tuple[float, float]:
-    """Percentile interval of `statistic` with every sample resampled on its own.
-
-    `statistic` takes one [chunk, size] array per sample (a resample per row) and gives
-    the chunk's [chunk] values. The draws depend only on `seed` and the samples' sizes,
-    so the same inputs give the same interval."""
-    rng = np.random.default_rng(seed)
-    draws = _draws(rng, [a.size for a in samples])
-    values = np.concatenate(
-        [statistic([a[d] for a, d in zip(samples, chunk, strict=True)]) for chunk in draws]
-    )
-    low, high = _percentile_interval(values)
+    """Percentile interval of `statistic` over the resamples of `samples` (`resampled`)."""
+    low, high = percentile_interval(resampled(samples, statistic, seed))
     return float(low), float(high)
 
 
@@ -173,7 +189,7 @@ def mean_ci_columns(values: ArrayLike, seed: int = 0) -> tuple[np.ndarray, np.nd
         if probabilities is not None:
             low[block], high[block] = _law_intervals(means, probabilities)
         else:
-            low[block], high[block] = _percentile_interval(means)
+            low[block], high[block] = percentile_interval(means)
     return low, high
 
 
@@ -193,6 +209,20 @@ def _resample_counts(n: int) -> tuple[np.ndarray, np.ndarray]:
     probabilities = np.exp(log_p)
     probabilities.flags.writeable = False
     return counts, probabilities
+
+
+def exact_resamples(values: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """Every distinct resample of `values` (up to EXACT_VALUES of them) as a row of its
+    values in ascending order [K, n], with its probability [K]: the exact bootstrap
+    distribution of any statistic of one sample is the statistic of these rows."""
+    ordered = np.sort(np.asarray(values, dtype=float))
+    n = ordered.size
+    if n > EXACT_VALUES:
+        raise ValueError(f"{n} values: more than {EXACT_VALUES} are resampled, not counted")
+    counts, probabilities = _resample_counts(n)
+    ends = np.cumsum(counts, axis=1)  # row k: its first c_1 draws are value 1, and so on
+    which = (ends[:, None, :] <= np.arange(n)[None, :, None]).sum(axis=2)  # [K, n]
+    return ordered[which], probabilities
 
 
 def iqm(values: ArrayLike) -> float:

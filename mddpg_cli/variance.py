@@ -14,15 +14,22 @@ linear interpolation).
 
 Ratio of spreads, for every method m other than the challenger c and each spread S
 (std, IQR) of each score: R = S(c) / S(m); below 1 the challenger's seeds agree more.
-Its 95% interval is a percentile bootstrap: `RESAMPLES` resamples, each method's seeds
-resampled with replacement on their own (the same draws for the std and the IQR of a
-score), from numpy's default_rng(`SEED`), vectorized; the interval's ends are the 2.5%
-and 97.5% quantiles of the resampled ratios (linear interpolation, as `stats`). A
-resample whose S(m) is 0 has R = +inf when S(c) > 0 and no R at all when S(c) is 0 too
-(0 / 0: neither resample spreads); those 0 / 0 resamples are dropped and counted, and
-an end whose interpolation touches a +inf resample is unbounded (+inf; "inf" in
-report.md, None with `..._unbounded` True in report.json). The point ratio is +inf (or
-undefined) in the same way. No interval below `stats.MIN_SEEDS` seeds on either side.
+Its 95% interval is the percentile bootstrap of `stats`, each method's seeds resampled
+with replacement on their own. Up to `stats.EXACT_VALUES` seeds a side it is counted
+exactly (every distinct resample of each side with its probability,
+`stats.exact_resamples`; the limit of infinitely many resamples, which no rng seed
+moves): an end is the least R whose CDF exceeds 2.5% or 97.5%. Beyond, it is resampled
+(`stats.resampled`: `stats.RESAMPLES` resamples from rng seed `SEED`, the same draws
+for the std and the IQR of a score), its ends the quantiles of the resampled ratios
+(linear interpolation). The IQR of a few seeds takes few values and the ratio of two
+spreads has a long upper tail, so resampled ends move: at 200,000 resamples an upper
+end of the paper study's 10-seed ratios moved by up to 2.4 (on 125) between rng seeds
+0..4 and by 0.11 on one near 4.5, where the counted ones do not move. A resample whose S(m) is 0 has
+R = +inf when S(c) > 0 and no R at all when S(c) is 0 too (0 / 0: neither resample
+spreads); those 0 / 0 resamples are left out and their share said, and an end that
+touches a +inf resample is unbounded (+inf; "inf" in report.md, None with
+`..._unbounded` True in report.json). The point ratio is +inf (or undefined) in the
+same way. No interval below `stats.MIN_SEEDS` seeds on either side.
 
 Instability within a run. T is the env's threshold (the study's `[report.threshold]`,
 else `settings.threshold`), r the env's random_return (`settings.score_range`),
@@ -55,19 +62,20 @@ from mddpg_cli.settings import score_range, threshold
 if TYPE_CHECKING:
     from mddpg_cli.study_file import Study
 
-RESAMPLES = 50_000
+RESAMPLES = stats.RESAMPLES
 SEED = 0
 SCORES = ("final", "last_quarter")
 SPREADS = ("std", "iqr")
 SCORE_WORDS = {"final": "final", "last_quarter": "last-quarter"}
 SPREAD_WORDS = {"std": "std", "iqr": "IQR"}
+SAID_DROPPED = 1e-4  # the least 0 / 0 share report.md names
 DIP = 0.5  # a dip: below this share of the way from the random return to the best so far
 
 
 def spread(values: np.ndarray, kind: str) -> np.ndarray:
     """The spread `kind` (std, iqr) of each row of `values` [..., seeds]."""
-    if kind == "std":
-        return np.std(values, axis=-1, ddof=1)
+    if kind == "std":  # equal values spread 0 exactly (their float mean may round off them)
+        return np.where(np.ptp(values, axis=-1) == 0, 0.0, np.std(values, axis=-1, ddof=1))
     q75, q25 = np.percentile(values, [75, 25], axis=-1)
     return np.asarray(q75 - q25)
 
@@ -79,13 +87,10 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     return np.where((den == 0) & (num == 0), np.nan, out)
 
 
-def _quantile(ordered: np.ndarray, q: float) -> float:
-    """The q quantile of sorted values (linear interpolation); +inf where it touches one."""
-    at = q * (ordered.size - 1)
-    low, high = ordered[math.floor(at)], ordered[math.ceil(at)]
-    if math.isinf(high):
-        return math.inf
-    return float(low + (high - low) * (at - math.floor(at)))
+def ratio_of_spreads(ours: np.ndarray, theirs: np.ndarray, kind: str) -> np.ndarray:
+    """spread(ours) / spread(theirs) of each row [..., seeds] (`_ratio`: +inf, or nan
+    for 0 / 0)."""
+    return _ratio(spread(ours, kind), spread(theirs, kind))
 
 
 @dataclass(frozen=True)
@@ -95,28 +100,72 @@ class Ratio:
     value: float | None  # +inf: the method's seeds do not spread, the challenger's do
     low: float | None  # None: no interval (too few seeds, or every resample 0 / 0)
     high: float | None  # +inf: unbounded above
-    dropped: int  # 0 / 0 resamples left out
+    dropped: float  # the share of resamples left out as 0 / 0
 
 
-def ratio_interval(
-    ours: np.ndarray, theirs: np.ndarray, kind: str, resamples: int = RESAMPLES, seed: int = SEED
-) -> Ratio:
+def ratio_interval(ours: np.ndarray, theirs: np.ndarray, kind: str, seed: int = SEED) -> Ratio:
     """spread(ours) / spread(theirs) with its percentile bootstrap interval (module
-    docstring)."""
-    value = float(_ratio(spread(ours, kind), spread(theirs, kind)))
+    docstring): counted exactly up to `stats.EXACT_VALUES` seeds a side, else
+    resampled with `seed`."""
+    value = float(ratio_of_spreads(ours, theirs, kind))
     point = None if math.isnan(value) else value
     if min(ours.size, theirs.size) < stats.MIN_SEEDS:
-        return Ratio(point, None, None, 0)
-    rng = np.random.default_rng(seed)
-    a = ours[rng.integers(0, ours.size, (resamples, ours.size))]
-    b = theirs[rng.integers(0, theirs.size, (resamples, theirs.size))]
-    ratios = _ratio(spread(a, kind), spread(b, kind))
-    kept = np.sort(ratios[~np.isnan(ratios)])
-    dropped = resamples - kept.size
+        return Ratio(point, None, None, 0.0)
+    if max(ours.size, theirs.size) <= stats.EXACT_VALUES:
+        return Ratio(point, *_counted_interval(ours, theirs, kind))
+    ratios = stats.resampled([ours, theirs], lambda s: ratio_of_spreads(s[0], s[1], kind), seed)
+    kept = ratios[~np.isnan(ratios)]
+    dropped = 1 - kept.size / RESAMPLES
     if kept.size == 0:
         return Ratio(point, None, None, dropped)
+    low, high = stats.percentile_interval(kept)
+    return Ratio(point, float(low), float(high), dropped)
+
+
+def _spread_law(values: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """The exact bootstrap distribution of spread(values): its distinct values in
+    ascending order and their probabilities."""
+    rows, probabilities = stats.exact_resamples(values)
+    spreads, which = np.unique(spread(rows, kind), return_inverse=True)
+    return spreads, np.bincount(which, probabilities)
+
+
+def _counted_interval(
+    ours: np.ndarray, theirs: np.ndarray, kind: str
+) -> tuple[float | None, float | None, float]:
+    """The interval's ends and the share of 0 / 0 resamples, counted exactly: the
+    bootstrap distribution of R = A / B with A and B the two sides' spread laws
+    (independent), 0 / 0 left out. Each end is, as in `stats`, the least R whose CDF
+    exceeds the quantile: found by bisection on the CDF, P(R <= t) = sum over B's
+    values b > 0 of P(B = b) P(A <= t b), then set to the ratio a / b where it jumps."""
+    a, pa = _spread_law(ours, kind)
+    b, pb = _spread_law(theirs, kind)
+    dropped = float(pa[a == 0].sum() * pb[b == 0].sum())
+    if dropped >= 1 - 1e-12:
+        return None, None, dropped
+    at_most = np.cumsum(pa)  # P(A <= a_i)
+    spreads = b > 0
+    b, pb = b[spreads], pb[spreads]
+
+    def cdf(t: float) -> float:
+        below = np.searchsorted(a, t * b, side="right")
+        return float(np.where(below > 0, at_most[below - 1], 0.0) @ pb) / (1 - dropped)
+
+    def end(q: float) -> float:
+        q += 1e-12  # a CDF that equals q in exact arithmetic stays below it
+        if not b.size or cdf(a[-1] / b[0]) <= q:
+            return math.inf  # B = 0 (R = +inf) holds more than the quantile leaves
+        low, high = 0.0, float(a[-1] / b[0])
+        if cdf(low) > q:
+            return 0.0
+        while high - low > 1e-12 * high:
+            middle = (low + high) / 2
+            low, high = (low, middle) if cdf(middle) > q else (middle, high)
+        below = np.searchsorted(a, high * b, side="right") - 1
+        return float(np.max(a[below[below >= 0]] / b[below >= 0]))
+
     alpha = (1 - stats.CONFIDENCE) / 2
-    return Ratio(point, _quantile(kept, alpha), _quantile(kept, 1 - alpha), dropped)
+    return end(alpha), end(1 - alpha), dropped
 
 
 def dip_fraction(y: np.ndarray, threshold: float, random_return: float) -> float | None:
@@ -251,8 +300,10 @@ def variance_lines(study: Study, groups: Mapping[str, EnvGroup]) -> list[str]:
         "standard deviation over seeds (ddof 1); IQR: the 75th minus the 25th percentile; of "
         "the final evaluation return and of the last-quarter mean. "
         f"{c}/method: the ratio of {c}'s spread to the method's (below 1: {c}'s seeds agree "
-        f"more), with a 95% percentile bootstrap interval over {RESAMPLES:,} resamples "
-        f"(rng seed {SEED}), each method's seeds resampled on their own; inf: the method's "
+        f"more), with a 95% percentile bootstrap interval, each method's seeds resampled on "
+        f"their own: counted exactly (every distinct resample with its probability) where "
+        f"both have at most {stats.EXACT_VALUES} seeds, else over {RESAMPLES:,} resamples "
+        f"(rng seed {SEED}); inf: the method's "
         "spread is 0 in over 2.5% of the resamples (its resampled seeds, or for the IQR its "
         "middle ones, all equal), so the interval is unbounded above. Dips: after a "
         "run first reaches the threshold, the share of its later evaluations below "
@@ -286,9 +337,9 @@ def variance_lines(study: Study, groups: Mapping[str, EnvGroup]) -> list[str]:
                 for k in SPREADS:
                     ratio = r.ratios.get((s, k))
                     cells += [_num(r.spreads[(s, k)], 1), _ratio_text(ratio)]
-                    if ratio is not None and ratio.dropped:
+                    if ratio is not None and ratio.dropped >= SAID_DROPPED:
                         dropped.append(
-                            f"{method}, {SCORE_WORDS[s]} {SPREAD_WORDS[k]}: {ratio.dropped:,}"
+                            f"{method}, {SCORE_WORDS[s]} {SPREAD_WORDS[k]}: {ratio.dropped:.2%}"
                         )
             cells += [
                 f"{r.reached}/{n}",
@@ -299,8 +350,8 @@ def variance_lines(study: Study, groups: Mapping[str, EnvGroup]) -> list[str]:
         if dropped:
             lines += [
                 "",
-                f"Resamples dropped as 0/0 (both methods' resampled seeds all equal), of "
-                f"{RESAMPLES:,}: " + "; ".join(dropped) + ".",
+                "Share of the resamples dropped as 0/0 (both methods' resampled seeds all "
+                f"equal), where {SAID_DROPPED:.2%} or more: " + "; ".join(dropped) + ".",
             ]
     return lines
 
@@ -346,7 +397,7 @@ def variance_records(study: Study, groups: Mapping[str, EnvGroup]) -> list[dict[
                     f"{key}_ratio_ci_high_unbounded": bool(
                         ratio and ratio.high is not None and math.isinf(ratio.high)
                     ),
-                    f"{key}_ratio_dropped": ratio.dropped if ratio else None,
+                    f"{key}_ratio_dropped_share": ratio.dropped if ratio else None,
                 }
         records.append(record)
     return records

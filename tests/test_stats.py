@@ -112,6 +112,24 @@ def test_the_mean_interval_of_3_values_is_the_quantile_of_all_27_resamples() -> 
     assert mean_ci(values) == pytest.approx(_quantile_of_law(means, [1 / 27] * 27))
 
 
+def test_every_distinct_resample_of_3_values_is_counted_once_with_its_probability() -> None:
+    rows, probabilities = stats.exact_resamples([3.0, 1.0, 2.0])
+    drawn = sorted(tuple(sorted(r)) for r in itertools.product([1.0, 2.0, 3.0], repeat=3))
+    distinct = sorted(set(drawn))  # the 27 ordered draws fall into 10 multisets
+    assert sorted(tuple(r) for r in rows.tolist()) == distinct
+    for row, p in zip(rows.tolist(), probabilities, strict=True):
+        assert p == pytest.approx(drawn.count(tuple(row)) / 27)
+
+
+def test_an_interval_end_that_touches_a_plus_inf_resample_is_plus_inf() -> None:
+    values = np.concatenate([np.arange(100.0), np.full(3, np.inf)])  # 2.9% at +inf
+    low, high = stats.percentile_interval(values)
+    assert high == math.inf  # numpy's interpolation alone gives nan here
+    assert low == pytest.approx(np.quantile(np.arange(103.0), 0.025))
+    finite = stats.percentile_interval(np.arange(100.0))
+    assert tuple(finite) == pytest.approx(np.quantile(np.arange(100.0), [0.025, 0.975]))
+
+
 @pytest.mark.parametrize("size", [8, 30])  # counted exactly, and resampled
 def test_the_mean_interval_agrees_with_scipy_bootstraps_percentile_interval(size: int) -> None:
     values = np.random.default_rng(size).normal(9340.0, 15.0, size)

@@ -14,16 +14,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mddpg_cli import stats
 from mddpg_cli import study as studies
 from mddpg_cli.curves import EnvGroup, groups_of_runs
 from mddpg_cli.records import EvalRecord
 from mddpg_cli.runner import execute_pack
 from mddpg_cli.store import Store
 from mddpg_cli.variance import (
-    RESAMPLES,
     VarianceRow,
     dip_fraction,
     ratio_interval,
+    ratio_of_spreads,
     spread,
     variance_lines,
     variance_records,
@@ -107,6 +108,8 @@ def _rows(group: EnvGroup, thresholds: dict[str, float] | None = None) -> dict[s
 
 
 def test_spread_is_the_sample_std_and_the_linear_interquartile_range() -> None:
+    assert np.std([0.1] * 7, ddof=1) > 0  # the float mean of seven 0.1 is not 0.1
+    assert spread(np.array([0.1] * 7), "std") == 0.0  # equal values do not spread
     values = np.array(DDPG_FINALS)
     assert spread(values, "std") == pytest.approx(np.sqrt(np.sum((values + 390) ** 2) / 4))
     # sorted -900, -400, -300, -200, -150: the quartiles are the 2nd and 4th values
@@ -126,15 +129,40 @@ def test_final_and_last_quarter_spreads_are_over_the_finished_seeds(group: EnvGr
     assert multi.spreads[("final", "std")] == pytest.approx(np.std(MULTI_FINALS, ddof=1))
 
 
-def test_the_ratio_is_challenger_over_method_with_a_fixed_seed_bootstrap(group: EnvGroup) -> None:
+def test_the_ratio_is_challenger_over_method_with_a_seedless_interval(group: EnvGroup) -> None:
     ratio = _rows(group)["ddpg-param"].ratios[("final", "std")]
     assert ratio.value == pytest.approx(np.std(MULTI_FINALS, ddof=1) / np.std(DDPG_FINALS, ddof=1))
     assert ratio.value is not None and ratio.low is not None and ratio.high is not None
     assert ratio.low < ratio.value < ratio.high < 1  # multi's seeds agree more, clearly
     assert ratio_interval(np.array(MULTI_FINALS), np.array(DDPG_FINALS), "std") == ratio
-    other = ratio_interval(np.array(MULTI_FINALS), np.array(DDPG_FINALS), "std", seed=1)
-    assert other != ratio and other.high == pytest.approx(ratio.high, rel=0.05)
+    # 5 seeds a side: every resample is counted, so the rng seed is not used
+    assert ratio_interval(np.array(MULTI_FINALS), np.array(DDPG_FINALS), "std", seed=1) == ratio
     assert _rows(group)["multi"].ratios == {}  # the challenger is not compared with itself
+
+
+@pytest.mark.parametrize("kind", ["std", "iqr"])
+def test_the_counted_interval_is_where_many_resamples_settle(kind: str) -> None:
+    rng = np.random.default_rng(3)
+    ours, theirs = rng.normal(0.0, 1.0, 4), rng.normal(0.0, 2.0, 7)
+    counted = ratio_interval(ours, theirs, kind)
+    resampled = np.concatenate(
+        [
+            stats.resampled([ours, theirs], lambda s: ratio_of_spreads(s[0], s[1], kind), seed)
+            for seed in range(5)
+        ]
+    )  # 1,000,000 resamples
+    low, high = stats.percentile_interval(resampled[~np.isnan(resampled)])  # 0 / 0 left out
+    assert counted.low == pytest.approx(low, rel=0.01)
+    assert counted.high == pytest.approx(high, rel=0.01)
+
+
+def test_beyond_ten_seeds_a_side_the_interval_is_resampled_with_a_fixed_seed() -> None:
+    rng = np.random.default_rng(4)
+    ours, theirs = rng.normal(0.0, 1.0, 12), rng.normal(0.0, 2.0, 12)
+    ratio = ratio_interval(ours, theirs, "std")
+    assert ratio_interval(ours, theirs, "std") == ratio
+    other = ratio_interval(ours, theirs, "std", seed=1)
+    assert other != ratio and other.high == pytest.approx(ratio.high, rel=0.01)
 
 
 def test_a_method_whose_seeds_all_agree_leaves_the_ratio_unbounded_above() -> None:
@@ -146,13 +174,16 @@ def test_a_method_whose_seeds_all_agree_leaves_the_ratio_unbounded_above() -> No
     assert some.low < some.value and some.high == math.inf
 
 
-def test_resamples_where_neither_method_spreads_are_dropped_and_counted() -> None:
+def test_resamples_where_neither_method_spreads_are_left_out_and_their_share_said() -> None:
     ratio = ratio_interval(np.array([1.0, 1, 1, 1, 2]), np.array([5.0, 5, 5, 5, 6]), "std")
-    # each side resamples all-equal with probability 0.8^5: both at once 0.8^10 = 10.7%
-    assert ratio.dropped / RESAMPLES == pytest.approx(0.8**10, abs=0.01)
+    # a side's resample is all equal (all ones, or all twos) with probability 0.8^5 + 0.2^5
+    assert ratio.dropped == pytest.approx((0.8**5 + 0.2**5) ** 2, rel=1e-9)
     assert ratio.value == pytest.approx(1.0)
+    # distinct values: a side draws one value only in n of its n^n resamples
+    distinct = ratio_interval(np.array([0.1, 0.2, 0.3, 0.4]), np.arange(7.0) / 10, "std")
+    assert distinct.dropped == pytest.approx(4**-3 * 7**-6, rel=1e-9)
     same = ratio_interval(np.array([3.0, 3.0, 3.0]), np.array([5.0, 5.0, 5.0]), "std")
-    assert same.value is None and same.low is None and same.dropped == RESAMPLES
+    assert same.value is None and same.low is None and same.dropped == pytest.approx(1.0)
 
 
 def test_below_three_seeds_a_ratio_has_no_interval() -> None:

@@ -31,11 +31,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mddpg_cli.config import TrainConfig
+
+if TYPE_CHECKING:
+    from mddpg_cli.trainer import Pack
 
 # The settings a pack's speed depends on; two packs that share them share their rates.
 # Compile is not among them: the stored packs scale the rates as a factor of this
@@ -194,6 +197,41 @@ def stored_packs(store: Any, config: TrainConfig) -> list[StoredPack]:
 
 
 # ------------------------------------------------------------------ measured
+def _probe(c: TrainConfig) -> TrainConfig:
+    """`c` as the measurement trains it: updating from its first step, never evaluating
+    or checkpointing, with no budget of its own (the measurement ends its runs)."""
+    return dataclasses.replace(
+        c,
+        steps=10**9,
+        buffer_size=min(c.buffer_size, c.steps, 50_000),
+        learning_starts=1,
+        random_warmup=0,
+        eval_every=0,
+        eval_episodes=1,
+        checkpoint_every=0,
+        keep_checkpoint=False,
+    )
+
+
+def _timed_stage(pack: Pack, seconds: float) -> tuple[tuple[int, int, float, float], float]:
+    """About `seconds` of the pack's loop steps (5 at least, after 3 untimed ones: first
+    calls allocate, and compile a gathered size): (agent steps, loop steps, stepping s,
+    updating s) and the env's share of the seconds."""
+    for _ in range(3):
+        pack.step()
+    before = dict(pack.clock.totals)
+    stepped = sum(r.env_steps for r in pack.runs)
+    started, loops = time.perf_counter(), 0
+    while loops < 5 or time.perf_counter() - started < seconds:
+        pack.step()
+        loops += 1
+    spent = {n: t - before.get(n, 0.0) for n, t in pack.clock.totals.items()}
+    updating = spent.get("sample", 0.0) + spent.get("update", 0.0)
+    stepping = sum(spent.values()) - updating
+    stepped = sum(r.env_steps for r in pack.runs) - stepped
+    return (stepped, loops, stepping, updating), spent.get("env", 0.0)
+
+
 def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Measured:
     """Rates from about `seconds` of real training steps of a pack like `configs`.
 
@@ -206,20 +244,7 @@ def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Mea
     from mddpg_cli.records import NullSink
     from mddpg_cli.trainer import Pack
 
-    def probe(c: TrainConfig) -> TrainConfig:
-        return dataclasses.replace(
-            c,
-            steps=10**9,
-            buffer_size=min(c.buffer_size, c.steps, 50_000),
-            learning_starts=1,
-            random_warmup=0,
-            eval_every=0,
-            eval_episodes=1,
-            checkpoint_every=0,
-            keep_checkpoint=False,
-        )
-
-    pack = Pack([probe(c) for c in configs])
+    pack = Pack([_probe(c) for c in configs])
     # A compiled pack gathers its live agents once it has met their number 100 times,
     # which a training run soon has; the few loop steps timed here would not, and would
     # time every agent computed where the run computes the live ones: gather at once,
@@ -235,21 +260,10 @@ def measure(configs: list[TrainConfig], seconds: float = MEASURE_SECONDS) -> Mea
     try:
         pack.begin([NullSink() for _ in configs])
         for k, end in enumerate(ends):
-            for _ in range(3):  # untimed: first calls allocate (and compile a gathered size)
-                pack.step()
             share = seconds / 2 if k == 0 else seconds / 2 / max(len(ends) - 1, 1)
-            before = dict(pack.clock.totals)
-            stepped = sum(r.env_steps for r in pack.runs)
-            started, loops = time.perf_counter(), 0
-            while loops < 5 or time.perf_counter() - started < share:
-                pack.step()
-                loops += 1
-            spent = {n: t - before.get(n, 0.0) for n, t in pack.clock.totals.items()}
-            env_time += spent.get("env", 0.0)
-            updating = spent.get("sample", 0.0) + spent.get("update", 0.0)
-            stepping = sum(spent.values()) - updating
-            stepped = sum(r.env_steps for r in pack.runs) - stepped
-            stages.append((stepped, loops, stepping, updating))
+            stage, env_seconds = _timed_stage(pack, share)
+            stages.append(stage)
+            env_time += env_seconds
             for run, at in zip(pack.runs, loops_to_budget, strict=True):
                 if at == end and run.training:
                     run.end("finished")

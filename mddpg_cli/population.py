@@ -117,6 +117,13 @@ def adam(
     )
 
 
+# The buffers Adam and the target update step one agent at a time (`_member_views`).
+STEPPED_ALONE = (
+    "actor", "actor_target", "actor_m", "actor_v", "actor_grad32",
+    "critic", "critic_target", "critic_m", "critic_v", "critic_grad32",
+)  # fmt: skip
+
+
 class Population:
     """The running agents: actor/critic stacks `[E, P]` with targets and Adam state."""
 
@@ -179,19 +186,8 @@ class Population:
         # (a kernel treats the ends of a long buffer differently from its middle): an
         # agent steps bit for bit alike alone, in any pack, and when resumed elsewhere.
         self._member_views = {
-            name: [net.member_views(getattr(self, name), [e]) for e in range(agents)]
-            for name, net in (
-                ("actor", self.actor_net),
-                ("actor_target", self.actor_net),
-                ("actor_m", self.actor_net),
-                ("actor_v", self.actor_net),
-                ("actor_grad32", self.actor_net),
-                ("critic", self.critic_net),
-                ("critic_target", self.critic_net),
-                ("critic_m", self.critic_net),
-                ("critic_v", self.critic_net),
-                ("critic_grad32", self.critic_net),
-            )
+            name: [self._net(name).member_views(getattr(self, name), [e]) for e in range(agents)]
+            for name in STEPPED_ALONE
         }
         self._step_views = [self.adam_step[e, 0] for e in range(agents)]
         self._all_agents = self._layer_views(
@@ -216,6 +212,11 @@ class Population:
 
     def tensors(self) -> dict[str, Tensor]:
         return {name: getattr(self, name) for name in AGENT_TENSORS}
+
+    def _net(self, name: str) -> StackedMLP:
+        net = self.net_of(name)
+        assert net is not None, name
+        return net
 
     def net_of(self, name: str) -> StackedMLP | None:
         """The network whose parameter buffer `name` is (None for the Adam step counts)."""

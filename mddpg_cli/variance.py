@@ -311,48 +311,53 @@ def variance_lines(study: Study, groups: Mapping[str, EnvGroup]) -> list[str]:
     ]
     order = [m for m in method_order(study) if any(r.method == m for r in rows)]
     for env in dict.fromkeys(r.env for r in rows):
-        mine = {r.method: r for r in rows if r.env == env}
-        first = next(iter(mine.values()))
-        head = ["method", "seeds"]
+        lines += _env_table(env, {r.method: r for r in rows if r.env == env}, order, c)
+    return lines
+
+
+def _env_table(env: str, mine: dict[str, VarianceRow], order: list[str], c: str) -> list[str]:
+    """One env's variance table (method -> its row), with the 0 / 0 shares it has."""
+    first = next(iter(mine.values()))
+    head = ["method", "seeds"]
+    for s in SCORES:
+        for k in SPREADS:
+            head += [f"{SCORE_WORDS[s]} {SPREAD_WORDS[k]}", f"{c}/method {SPREAD_WORDS[k]}"]
+    limit = "the threshold" if first.threshold is None else f"{first.threshold:g}"
+    head += [f"runs reaching {limit}", "mean dip share [runs]", "runs that dip"]
+    lines = [
+        "",
+        f"### {env}",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|---|" + "---:|" * (len(head) - 1),
+    ]
+    dropped = []
+    for method in order:
+        r = mine.get(method)
+        if r is None:
+            continue
+        n = len(r.seeds)
+        cells = [method, str(n)]
         for s in SCORES:
             for k in SPREADS:
-                head += [f"{SCORE_WORDS[s]} {SPREAD_WORDS[k]}", f"{c}/method {SPREAD_WORDS[k]}"]
-        limit = "the threshold" if first.threshold is None else f"{first.threshold:g}"
-        head += [f"runs reaching {limit}", "mean dip share [runs]", "runs that dip"]
+                ratio = r.ratios.get((s, k))
+                cells += [_num(r.spreads[(s, k)], 1), _ratio_text(ratio)]
+                if ratio is not None and ratio.dropped >= SAID_DROPPED:
+                    dropped.append(
+                        f"{method}, {SCORE_WORDS[s]} {SPREAD_WORDS[k]}: {ratio.dropped:.2%}"
+                    )
+        cells += [
+            f"{r.reached}/{n}",
+            f"{_num(r.mean_dip)} [{len(r.dips)}]",
+            f"{r.dipped}/{len(r.dips)}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    if dropped:
         lines += [
             "",
-            f"### {env}",
-            "",
-            "| " + " | ".join(head) + " |",
-            "|---|" + "---:|" * (len(head) - 1),
+            "Share of the resamples dropped as 0/0 (both methods' resampled seeds all "
+            f"equal), where {SAID_DROPPED:.2%} or more: " + "; ".join(dropped) + ".",
         ]
-        dropped = []
-        for method in order:
-            r = mine.get(method)
-            if r is None:
-                continue
-            n = len(r.seeds)
-            cells = [method, str(n)]
-            for s in SCORES:
-                for k in SPREADS:
-                    ratio = r.ratios.get((s, k))
-                    cells += [_num(r.spreads[(s, k)], 1), _ratio_text(ratio)]
-                    if ratio is not None and ratio.dropped >= SAID_DROPPED:
-                        dropped.append(
-                            f"{method}, {SCORE_WORDS[s]} {SPREAD_WORDS[k]}: {ratio.dropped:.2%}"
-                        )
-            cells += [
-                f"{r.reached}/{n}",
-                f"{_num(r.mean_dip)} [{len(r.dips)}]",
-                f"{r.dipped}/{len(r.dips)}",
-            ]
-            lines.append("| " + " | ".join(cells) + " |")
-        if dropped:
-            lines += [
-                "",
-                "Share of the resamples dropped as 0/0 (both methods' resampled seeds all "
-                f"equal), where {SAID_DROPPED:.2%} or more: " + "; ".join(dropped) + ".",
-            ]
     return lines
 
 

@@ -80,99 +80,50 @@ def _setting_parameters(name: str) -> list[inspect.Parameter]:
     return params
 
 
+def _run_option(name: str, kind: Any, default: Any, flag: str, **option: Any) -> inspect.Parameter:
+    """A keyword option of the Run panel: `name` of type `kind`, given as `flag`."""
+    annotation = Annotated[kind, typer.Option(flag, rich_help_panel="Run", **option)]
+    return inspect.Parameter(
+        name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation
+    )
+
+
 def _fixed_parameters() -> list[inspect.Parameter]:
-    kw = inspect.Parameter.KEYWORD_ONLY
+    """The options that are no config field: where settings come from, and the run's own."""
     return [
-        inspect.Parameter(
-            "config_file",
-            kw,
-            default=None,
-            annotation=Annotated[
-                Path | None,
-                typer.Option(
-                    "--config",
-                    help="Settings file (TOML) over the env's; CLI options override it. A "
-                    "bare name such as half_cheetah is one of the shipped env files.",
-                    rich_help_panel="Run",
-                ),
-            ],
+        _run_option(
+            "config_file", Path | None, None, "--config",
+            help="Settings file (TOML) over the env's; CLI options override it. A bare "
+            "name such as half_cheetah is one of the shipped env files.",
         ),
-        inspect.Parameter(
-            "no_env_settings",
-            kw,
-            default=False,
-            annotation=Annotated[
-                bool,
-                typer.Option(
-                    "--no-env-settings",
-                    help="Leave out the env's shipped settings file (the one compare uses, "
-                    "e.g. inverted_pendulum.toml), which otherwise applies under --config "
-                    "and the CLI options.",
-                    rich_help_panel="Run",
-                ),
-            ],
+        _run_option(
+            "no_env_settings", bool, False, "--no-env-settings",
+            help="Leave out the env's shipped settings file (the one compare uses, e.g. "
+            "inverted_pendulum.toml), which otherwise applies under --config and the CLI "
+            "options.",
         ),
         # Hidden like every --no-SWITCH: a second flag column would squeeze the help text.
-        inspect.Parameter(
-            "env_settings",
-            kw,
-            default=False,
-            annotation=Annotated[bool, typer.Option("--env-settings", hidden=True)],
+        _run_option("env_settings", bool, False, "--env-settings", hidden=True),
+        _run_option(
+            "overrides", list[str] | None, None, "--set",
+            help="A setting as KEY=VALUE (repeatable), as compare and study run take it, "
+            "e.g. --set critic_layer_norm=true; the same as its option.",
         ),
         inspect.Parameter(
-            "overrides",
-            kw,
-            default=None,
-            annotation=Annotated[
-                list[str] | None,
-                typer.Option(
-                    "--set",
-                    help="A setting as KEY=VALUE (repeatable), as compare and study run "
-                    "take it, e.g. --set critic_layer_norm=true; the same as its option.",
-                    rich_help_panel="Run",
-                ),
-            ],
+            "db", inspect.Parameter.KEYWORD_ONLY, default=DEFAULT_DB, annotation=DbOption
         ),
-        inspect.Parameter("db", kw, default=DEFAULT_DB, annotation=DbOption),
-        inspect.Parameter(
-            "tensorboard",
-            kw,
-            default=None,
-            annotation=Annotated[
-                Path | None,
-                typer.Option(
-                    "--tensorboard",
-                    metavar="<dir>",
-                    help=TENSORBOARD_HELP,
-                    rich_help_panel="Run",
-                ),
-            ],
+        _run_option(
+            "tensorboard", Path | None, None, "--tensorboard", metavar="<dir>",
+            help=TENSORBOARD_HELP,
         ),
-        inspect.Parameter(
-            "name",
-            kw,
-            default=None,
-            annotation=Annotated[
-                str | None,
-                typer.Option("--name", help="A label stored with the run.", rich_help_panel="Run"),
-            ],
+        _run_option("name", str | None, None, "--name", help="A label stored with the run."),
+        _run_option(
+            "resume", int | None, None, "--resume",
+            help="Continue interrupted run RUN_ID to its budget from its last checkpoint; "
+            "with --steps N, continue it (finished too, if trained with --keep-checkpoint) "
+            "to that larger budget. Takes no other setting.",
         ),
-        inspect.Parameter(
-            "resume",
-            kw,
-            default=None,
-            annotation=Annotated[
-                int | None,
-                typer.Option(
-                    "--resume",
-                    help="Continue interrupted run RUN_ID to its budget from its last "
-                    "checkpoint; with --steps N, continue it (finished too, if trained with "
-                    "--keep-checkpoint) to that larger budget. Takes no other setting.",
-                    rich_help_panel="Run",
-                ),
-            ],
-        ),
-    ]
+    ]  # fmt: skip
 
 
 def command() -> Any:

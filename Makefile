@@ -53,7 +53,8 @@ docs: install
 	$(DOCS_ENV) $(BIN)/mkdocs serve
 
 check-learning: install
-	$(BIN)/python experiments/check_learning.py
+	$(BIN)/mddpg study run experiments/learning.toml
+	$(BIN)/mddpg study report experiments/learning.toml
 
 # ddpg 256-256 on HalfCheetah-v5, 200k steps, 3 seeds, tuned on seed 100 (a study file).
 check-halfcheetah: install
@@ -62,11 +63,13 @@ check-halfcheetah: install
 	$(BIN)/mddpg study report experiments/halfcheetah_256.toml
 
 check-bf16: install
-	$(BIN)/python experiments/check_bf16.py
+	$(BIN)/mddpg study run experiments/bf16.toml
+	$(BIN)/mddpg study report experiments/bf16.toml
 
 # bf16 in the actor alone and in the critic alone, multi on HalfCheetah-v5 (about 1.5 h).
 check-bf16-parts: install
-	$(BIN)/python experiments/check_bf16_parts.py
+	$(BIN)/mddpg study run experiments/bf16_parts.toml
+	$(BIN)/mddpg study report experiments/bf16_parts.toml
 
 # Every shipped study report regenerated into a temporary folder and compared with the
 # shipped one (a stale report fails), and the tree checked unchanged by the reads.

@@ -220,6 +220,8 @@ def _check_sqlite_file(path: Path, target: str, *, create: bool) -> None:
         )
     if path.is_dir():
         raise MddpgError(f"--db {target} is a directory; give a file path such as {path}/runs.db.")
+    if _open_here(path):
+        return  # checked when it was opened; a handle of our own would drop SQLite's locks
     with open(path, "rb") as f:
         header = f.read(len(SQLITE_HEADER))
     if header and header != SQLITE_HEADER:  # an empty file is an empty SQLite database
@@ -227,6 +229,21 @@ def _check_sqlite_file(path: Path, target: str, *, create: bool) -> None:
             f"cannot open --db {target}: it is not an SQLite database and was left as it "
             "was; point --db at an mddpg database or a new file."
         )
+
+
+def _open_here(path: Path) -> bool:
+    """Whether an engine of this process is open on the SQLite file `path`. Its header is
+    then not read by a file handle of our own: POSIX record locks belong to a process, so
+    closing any handle on the file drops the locks SQLite's connections hold on it, and
+    another process's last close would then checkpoint and delete a WAL that our
+    connections still read from, taking the rows they had not checkpointed with it (a
+    study with two envs in one database lost its second env's runs so)."""
+    mine = path.resolve()
+    for engine in list(_OPEN):
+        file = sqlite_file(engine.url.render_as_string(hide_password=False))
+        if file is not None and file.resolve() == mine:
+            return True
+    return False
 
 
 def _plain_engine(url: str, target: str) -> Engine:

@@ -10,6 +10,7 @@ only; the parent polls it for the live view, so both backends look the same from
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import signal
 import sys
@@ -19,8 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mddpg_cli.config import Algo
-from mddpg_cli.errors import MddpgError
+from mddpg_cli.config import FIELDS, Algo
+from mddpg_cli.errors import MddpgError, still_running
 from mddpg_cli.settings import resolve_settings
 from mddpg_cli.store import RunFilter, Store
 
@@ -34,7 +35,6 @@ class Job:
     seed: int
     settings: dict[str, Any]
     resume_id: int | None = None  # an interrupted run of the group to continue instead
-
     pack: str | None = None  # the stored pack id of an interrupted run (resumed together)
     method: str | None = None  # a study's name of the method (e.g. multi-n5); else the algo
 
@@ -184,27 +184,85 @@ def run_pack(jobs: PackJobs, db: str, group: str, tensorboard: Path | None) -> l
     ]
 
 
-def plan_resume(store: Store, group: str, jobs: list[Job]) -> tuple[list[Job], int]:
-    """For `compare --resume`: keep finished cells, resume interrupted ones, start missing
-    ones. Returns the jobs to run and how many finished cells were kept."""
-    runs = {(r.env_id, r.algo, r.seed): r for r in group_runs(store, group)}
-    todo, kept = [], 0
+# ---------------------------------------------------------- the planner: stored runs
+# Settings that never change what a run learns or how it is measured: a stored run
+# matches a cell whatever these are (the compiled and the eager update compute the same
+# step, to float rounding).
+NOT_COMPARED = frozenset({"device", "threads", "compile", "checkpoint_every", "keep_checkpoint"})
+
+
+def matches(stored: dict[str, Any], wanted: dict[str, Any]) -> bool:
+    """Whether a stored run's config is the cell's: every setting that changes what a run
+    learns or how it is measured is equal (settings newer than the run at their default)."""
+    return not differences(stored, wanted)
+
+
+def differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """The settings where a stored run's config is not the cell's: (name, the run's
+    value, the cell's), a setting newer than the run at its default."""
+    found = []
+    for name, value in wanted.items():
+        if name in NOT_COMPARED:
+            continue
+        had = stored.get(name, FIELDS[name].default)
+        if had != value:
+            found.append((name, had, value))
+    return found
+
+
+def left_out(run: Any, jobs: list[Any]) -> str:
+    """A stored run that matches no cell, in one line: its id, the method of the nearest
+    cell (the fewest settings apart, its own algo and seed first), and how it differs."""
+    from mddpg_cli.runner import resolve
+
+    def apart(job: Any) -> tuple[int, int, int]:
+        diff = differences(run.config, resolve(job.settings).to_dict())
+        return (len(diff), job.algo != run.algo, job.seed != run.seed)
+
+    near = min(jobs, key=apart, default=None)
+    if near is None:
+        return f"run {run.id} ({run.algo} seed {run.seed}): no cell of its env"
+    diff = differences(run.config, resolve(near.settings).to_dict())
+    said = ", ".join(f"{name} {had} (the cell's {value})" for name, had, value in diff[:4])
+    more = f" and {len(diff) - 4} more" if len(diff) > 4 else ""
+    return (
+        f"run {run.id} ({run.algo} seed {run.seed}, nearest {near.method or near.algo} "
+        f"seed {near.seed}): {said}{more}"
+    )
+
+
+@dataclass
+class Plan:
+    todo: list[Any]  # Jobs to train: new ones, and interrupted runs to resume
+    kept: list[tuple[Any, Any]]  # (job, its finished, failed, diverged or pruned run)
+    stray: list[Any]  # stored runs of the group that match no cell (other settings)
+
+
+def plan(store: Any, group: str | None, jobs: list[Any]) -> Plan:
+    """Match every cell to the group's stored run with its settings (any group's, with
+    `group` None): a finished one is kept, an interrupted one resumed, a missing one
+    started; a running one is refused."""
+    from mddpg_cli.runner import resolve
+
+    runs = store.runs(RunFilter(group=group)) if store is not None else []
+    used: set[int] = set()
+    todo: list[Any] = []
+    kept: list[tuple[Any, Any]] = []
     for job in jobs:
-        run = runs.get((job.env, job.algo, job.seed))
+        wanted = resolve(job.settings).to_dict()
+        found = [r for r in runs if r.id not in used and matches(r.config, wanted)]
+        run = min(found, key=lambda r: r.id, default=None)
         if run is None:
             todo.append(job)
-        elif run.status == "interrupted":
-            todo.append(
-                Job(job.env, job.algo, job.seed, job.settings, resume_id=run.id, pack=run.pack)
-            )
-        elif run.status == "running":
-            raise MddpgError(
-                f"run {run.id} of group {group!r} is still running (pid "
-                f"{run.pid}); wait for it or stop it first."
-            )
+            continue
+        used.add(run.id)
+        if run.status == "running":
+            raise still_running(run)
+        if run.status == "interrupted":
+            todo.append(dataclasses.replace(job, resume_id=run.id, pack=run.pack))
         else:
-            kept += 1  # finished, or failed/diverged: kept as they ended
-    return todo, kept
+            kept.append((job, run))
+    return Plan(todo, kept, [r for r in runs if r.id not in used])
 
 
 def raise_interrupt(_signum: int, _frame: Any) -> None:
@@ -255,6 +313,44 @@ def worker_context() -> Any:
     return mp.get_context("spawn")
 
 
+class PackWorker:
+    """One pack training in a worker process of its own (`worker_context`): the one way
+    `compare`, `study run` and `study tune` train a pack on this machine."""
+
+    def __init__(
+        self, jobs: PackJobs, db: str, group: str, tensorboard: Path | None = None
+    ) -> None:
+        self.jobs = jobs
+        self.process = worker_context().Process(
+            target=run_in_child, args=(jobs, db, group, tensorboard), name=pack_label(jobs)
+        )
+        self.process.start()
+
+    @property
+    def alive(self) -> bool:
+        return self.process.is_alive()
+
+    def stop(self) -> None:
+        """SIGTERM: each of its runs ends its episode, saves a checkpoint and is marked
+        interrupted (`wait` for it)."""
+        if self.process.is_alive():
+            self.process.terminate()
+
+    def wait(self) -> int:
+        """Until the worker has ended; its exit code."""
+        self.process.join()
+        assert self.process.exitcode is not None
+        return self.process.exitcode
+
+
+def stop_all(workers: list[PackWorker]) -> None:
+    """Stop every worker, then wait for each: their runs save checkpoints side by side."""
+    for worker in workers:
+        worker.stop()
+    for worker in workers:
+        worker.wait()
+
+
 def compiles_any(jobs: list[Job]) -> bool:
     """Whether any of the jobs asks to compile its update (`compile auto` on a CPU would;
     on a CUDA machine the compiler's imports are preloaded for nothing)."""
@@ -288,39 +384,26 @@ def run_local(
     Returns one line per pack that failed. On Ctrl-C no new pack starts; the running
     ones finish their episodes, save checkpoints and are marked interrupted.
     """
-    context = worker_context()
     previous = signal.signal(signal.SIGTERM, raise_interrupt)  # `kill` stops the grid too
     waiting = list(packs)
-    running: dict[Any, PackJobs] = {}
+    running: list[PackWorker] = []
     errors: list[str] = []
     polled = 0.0  # the progress table reads the database: once per POLL_S is enough
     try:
         while waiting or running:
             while waiting and len(running) < workers:
-                jobs = waiting.pop(0)
-                process = context.Process(
-                    target=run_in_child,
-                    args=(jobs, db, group, tensorboard),
-                    name=pack_label(jobs),
-                )
-                process.start()
-                running[process] = jobs
+                running.append(PackWorker(waiting.pop(0), db, group, tensorboard))
             time.sleep(POLL_S / 4)
-            for process in [p for p in running if not p.is_alive()]:
-                jobs = running.pop(process)
-                if process.exitcode != 0:
-                    errors.append(
-                        f"{pack_label(jobs)}: the worker exited with code {process.exitcode}"
-                    )
+            for worker in [w for w in running if not w.alive]:
+                running.remove(worker)
+                code = worker.wait()
+                if code != 0:
+                    errors.append(f"{pack_label(worker.jobs)}: the worker exited with code {code}")
             if time.monotonic() - polled >= POLL_S:
                 poll()
                 polled = time.monotonic()
     except KeyboardInterrupt:
-        for process in running:
-            if process.is_alive():
-                process.terminate()  # SIGTERM: stop at the episode's end, save, mark
-        for process in running:
-            process.join()
+        stop_all(running)
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mddpg_cli.config import TrainConfig, build_config, stored_config
-from mddpg_cli.errors import DivergedError, MddpgError
+from mddpg_cli.errors import DivergedError, MddpgError, still_running
 from mddpg_cli.records import MetricsSink, Progress, TrainResult
 from mddpg_cli.run import Run
 from mddpg_cli.store import Store
@@ -136,10 +136,7 @@ def resume_pack(
     configs = []
     for row in rows:
         if row.status == "running":
-            raise MddpgError(
-                f"run {row.id} is still running (pid {row.pid} on {row.host}); stop it "
-                "first, or wait."
-            )
+            raise still_running(row)
         config = stored_config(row.config)
         if row.status == "finished" and row.checkpoint_path is None:
             raise MddpgError(

@@ -1,6 +1,6 @@
 """A study's cells and their runs: one run's settings through the one precedence of every
 command (defaults < the env's settings file < the study file < CLI), the tuned settings,
-the grid's jobs, and the plan that matches each cell to its stored run.
+and the grid's jobs (`grid.plan` matches each cell to its stored run).
 
 `load` reads a study file (`study_file.read`) and checks every cell's settings.
 """
@@ -8,18 +8,13 @@ the grid's jobs, and the plan that matches each cell to its stored run.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mddpg_cli.config import FIELDS, build_config
+from mddpg_cli.config import build_config
 from mddpg_cli.errors import MddpgError
+from mddpg_cli.grid import matches
 from mddpg_cli.study_file import Study, file_error, read
-
-# Settings that never change what a run learns or how it is measured: a stored run
-# matches a cell whatever these are (the compiled and the eager update compute the same
-# step, to float rounding).
-NOT_COMPARED = frozenset({"device", "threads", "compile", "checkpoint_every", "keep_checkpoint"})
 
 
 def load(path: Path) -> Study:
@@ -111,46 +106,6 @@ def cell_settings(
     return values
 
 
-def matches(stored: dict[str, Any], wanted: dict[str, Any]) -> bool:
-    """Whether a stored run's config is the cell's: every setting that changes what a run
-    learns or how it is measured is equal (settings newer than the run at their default)."""
-    return not differences(stored, wanted)
-
-
-def differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list[tuple[str, Any, Any]]:
-    """The settings where a stored run's config is not the cell's: (name, the run's
-    value, the cell's), a setting newer than the run at its default."""
-    found = []
-    for name, value in wanted.items():
-        if name in NOT_COMPARED:
-            continue
-        had = stored.get(name, FIELDS[name].default)
-        if had != value:
-            found.append((name, had, value))
-    return found
-
-
-def left_out(run: Any, jobs: list[Any]) -> str:
-    """A stored run that matches no cell, in one line: its id, the method of the nearest
-    cell (the fewest settings apart, its own algo and seed first), and how it differs."""
-    from mddpg_cli.runner import resolve
-
-    def apart(job: Any) -> tuple[int, int, int]:
-        diff = differences(run.config, resolve(job.settings).to_dict())
-        return (len(diff), job.algo != run.algo, job.seed != run.seed)
-
-    near = min(jobs, key=apart, default=None)
-    if near is None:
-        return f"run {run.id} ({run.algo} seed {run.seed}): no cell of its env"
-    diff = differences(run.config, resolve(near.settings).to_dict())
-    said = ", ".join(f"{name} {had} (the cell's {value})" for name, had, value in diff[:4])
-    more = f" and {len(diff) - 4} more" if len(diff) > 4 else ""
-    return (
-        f"run {run.id} ({run.algo} seed {run.seed}, nearest {near.method or near.algo} "
-        f"seed {near.seed}): {said}{more}"
-    )
-
-
 # ------------------------------------------------------------------- the cells' runs
 def jobs_for(
     study: Study,
@@ -174,47 +129,6 @@ def jobs_for(
             values = cell_settings(study, env, method, seed, chosen, steps=steps, extra=extra)
             jobs.append(Job(values["env"], values["algo"], seed, values, method=method))
     return jobs
-
-
-@dataclass
-class Plan:
-    todo: list[Any]  # Jobs to train: new ones, and interrupted runs to resume
-    kept: list[tuple[Any, Any]]  # (job, its finished, failed, diverged or pruned run)
-    stray: list[Any]  # stored runs of the group that match no cell (other settings)
-
-
-def plan(store: Any, group: str | None, jobs: list[Any]) -> Plan:
-    """Match every cell to the group's stored run with its settings (any group's, with
-    `group` None): a finished one is kept, an interrupted one resumed, a missing one
-    started; a running one is refused."""
-    from mddpg_cli.grid import Job
-    from mddpg_cli.runner import resolve
-    from mddpg_cli.store import RunFilter
-
-    runs = store.runs(RunFilter(group=group)) if store is not None else []
-    used: set[int] = set()
-    todo: list[Any] = []
-    kept: list[tuple[Any, Any]] = []
-    for job in jobs:
-        wanted = resolve(job.settings).to_dict()
-        found = [r for r in runs if r.id not in used and matches(r.config, wanted)]
-        run = min(found, key=lambda r: r.id, default=None)
-        if run is None:
-            todo.append(job)
-            continue
-        used.add(run.id)
-        if run.status == "running":
-            raise MddpgError(
-                f"run {run.id} of group {run.group_name!r} is still running (pid {run.pid}); "
-                "wait for it or stop it first."
-            )
-        if run.status == "interrupted":
-            todo.append(
-                Job(job.env, job.algo, job.seed, job.settings, run.id, run.pack, job.method)
-            )
-        else:
-            kept.append((job, run))
-    return Plan(todo, kept, [r for r in runs if r.id not in used])
 
 
 def method_of_runs(study: Study, env: str, tuned: Tuned, runs: list[Any]) -> dict[int, str]:

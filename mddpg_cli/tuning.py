@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from mddpg_cli.grid import raise_interrupt
-from mddpg_cli.study import jobs_for, plan
+from mddpg_cli.grid import plan, raise_interrupt, stop_all
+from mddpg_cli.study import jobs_for
 from mddpg_cli.study_file import Param, Study, short
 
 POLL_S = 1.0
@@ -125,7 +125,7 @@ class _Running:
         reported: int,
         store: Any,
     ) -> None:
-        from mddpg_cli.grid import run_in_child, worker_context
+        from mddpg_cli.grid import PackWorker
         from mddpg_cli.store import RunFilter
 
         self.opt, self.trial, self.result, self.jobs = opt, trial, result, jobs
@@ -138,10 +138,7 @@ class _Running:
             self.resumed
         )  # the group's runs before it started (kept seeds)
         self.steps = sum(job.settings["steps"] for job in jobs) - self.start  # to train
-        self.process = worker_context().Process(
-            target=run_in_child, args=(jobs, db, result.group), name=result.group
-        )
-        self.process.start()
+        self.worker = PackWorker(jobs, db, result.group)
 
 
 PROGRESS_EVERY_S = 60.0  # a progress line at least this often while trials train
@@ -198,8 +195,8 @@ def _trained(job: _Running, store: Any) -> int:
 def _twins(training: list[Any], planned: list[Any]) -> bool:
     """Whether a cell of `planned` has the settings of one `training` (another method's
     trial can: its run would be read, once that trial has trained it)."""
+    from mddpg_cli.grid import matches
     from mddpg_cli.runner import resolve
-    from mddpg_cli.study import matches
 
     wanted = {job.seed: resolve(job.settings).to_dict() for job in planned}
     return any(
@@ -440,11 +437,7 @@ class _Tuner:
 
     def stop(self) -> None:
         """Ctrl-C or kill: each training trial's runs save a checkpoint and end."""
-        for job in self.running:
-            if job.process.is_alive():
-                job.process.terminate()  # SIGTERM: each run saves a checkpoint
-        for job in self.running:
-            job.process.join()
+        stop_all([job.worker for job in self.running])
         self.store.mark_gone_runs()
 
 
@@ -464,9 +457,9 @@ def _poll(job: _Running, store: Any, tuning: Any, say: Callable[[str], None]) ->
         step = curves[0][k][0]
         job.trial.report(float(np.mean([c[k][1] for c in curves])), step)
         job.reported = k + 1
-        if job.process.is_alive() and job.trial.should_prune():
-            job.process.terminate()
-            job.process.join()
+        if job.worker.alive and job.trial.should_prune():
+            job.worker.stop()
+            job.worker.wait()
             for run in store.runs(RunFilter(group=job.result.group)):
                 if run.status in ("interrupted", "running"):
                     store.finish_run(
@@ -477,16 +470,16 @@ def _poll(job: _Running, store: Any, tuning: Any, say: Callable[[str], None]) ->
             job.result.state = "pruned"
             say(f"trial {job.result.group}: pruned at {step:,} env steps")
             return True
-    if job.process.is_alive():
+    if job.worker.alive:
         return False
-    job.process.join()
+    code = job.worker.wait()
     runs = store.runs(RunFilter(group=job.result.group))
     finished = [r for r in runs if r.status == "finished"]
-    if job.process.exitcode != 0 or len(finished) < len(tuning.seeds):
+    if code != 0 or len(finished) < len(tuning.seeds):
         opt.tell(job.trial, state=optuna.trial.TrialState.FAIL)
         job.result.state = "failed"
         ended = ", ".join(f"run {r.id} {r.status}" for r in runs) or "no runs"
-        say(f"trial {job.result.group}: failed ({ended}; worker exit code {job.process.exitcode})")
+        say(f"trial {job.result.group}: failed ({ended}; worker exit code {code})")
         return True
     job.result.score = trial_score(store, [r.id for r in finished], tuning.score)
     opt.tell(job.trial, job.result.score)

@@ -651,6 +651,23 @@ def test_runs_whose_evaluations_share_no_stretch_of_the_clock_are_refused(
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.output
 
 
+def test_a_resume_with_other_settings_is_refused_and_trains_nothing(tmp_path: Path) -> None:
+    db = tmp_path / "grid.db"
+    grid = [*SMALL, "--group", "g", "--db", str(db), "--out", str(tmp_path / "g.png")]
+    assert runner.invoke(app, ["compare", *grid]).exit_code == 0
+    before = _statuses(str(db), "g")
+    other = runner.invoke(app, ["compare", *grid, "--resume", "--set", "hidden=16"])
+    assert other.exit_code == 1
+    said = " ".join(other.stderr.split())
+    assert "group 'g' has 2 run(s) that are no cell of this grid" in said
+    assert "hidden 32 (the cell's 16)" in said and "pick another --group" in said
+    assert _statuses(str(db), "g") == before  # nothing trained, nothing marked
+    same = runner.invoke(app, ["compare", *grid, "--resume"])  # as it started: all kept
+    assert same.exit_code == 0, same.output
+    assert "2 kept, 0 resumed" in " ".join(same.stderr.split())
+    assert _statuses(str(db), "g") == before
+
+
 def test_report_csv_has_one_row_per_env_and_method(grid_db: tuple[Path, str, Any]) -> None:
     import csv
     import io

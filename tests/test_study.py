@@ -332,6 +332,26 @@ def test_an_env_of_its_own_seeds_gets_them_and_the_other_envs_the_files(tmp_path
     assert "small-inverted_pendulum" in out and "6 cells, 0 kept, 0 resumed, 6 new" in out
 
 
+def test_a_study_of_two_envs_in_one_database_keeps_the_runs_of_both(tmp_path: Path) -> None:
+    # The command opens the database once per env while the first env's store is still
+    # open: reading the file's header through a handle of its own dropped SQLite's locks,
+    # and the second env's runs were lost from the WAL as their workers closed it.
+    one_file = SMALL.split("[tune]")[0].replace('db = "{env}.db"', 'db = "runs.db"')
+    path = _write(tmp_path, one_file.replace("seeds = 3", "seeds = 1"))
+    done = subprocess.run(
+        [sys.executable, "-m", "mddpg_cli.cli", "study", "run", str(path)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    stored = _query(tmp_path / "runs.db", "select group_name, status from runs order by id")
+    assert (
+        stored
+        == [("small-pendulum", "finished")] * 2 + [("small-inverted_pendulum", "finished")] * 2
+    )
+    said = " ".join(done.stderr.split())  # off a terminal: a line per run that ends
+    assert re.search(r"run [34] \(InvertedPendulum-v5 \S+ seed 0\) finished", said), said
+
+
 def test_plan_without_a_report_is_one_line_naming_the_report_to_write(tmp_path: Path) -> None:
     path = _write(tmp_path)
     result = runner.invoke(app, ["study", "plan", str(path)])

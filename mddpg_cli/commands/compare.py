@@ -269,11 +269,28 @@ def _dry_run(
     existing = Path(db).exists() if "://" not in db else True
     plan_store = Store(db, create=False) if existing else None
     if resumed is not None and plan_store is not None:
-        job_list, _ = grid.plan_resume(plan_store, resumed, job_list)
+        job_list, _ = _resumed(plan_store, resumed, job_list)
     notes: list[str] = []
     say = Console(stderr=True).print
     packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes, say, False)
     print_plan(packs, plan_store, jobs, notes=notes)
+
+
+def _resumed(store: Store, group: str, job_list: list[Any]) -> tuple[list[Any], int]:
+    """`--resume`: the grid's cells planned against its group's stored runs (the planner
+    of `study run`: finished runs kept, interrupted ones resumed, missing ones started),
+    with how many are kept. A stored run that is no cell of this grid is refused:
+    resuming would mix two grids' settings in one group."""
+    from mddpg_cli import grid
+
+    laid = grid.plan(store, group, job_list)
+    if laid.stray:
+        raise MddpgError(
+            f"group {group!r} has {len(laid.stray)} run(s) that are no cell of this grid, "
+            f"e.g. {grid.left_out(laid.stray[0], job_list)}; --resume it with the options "
+            "it started with, or pick another --group."
+        )
+    return laid.todo, len(laid.kept)
 
 
 def _group_jobs(
@@ -289,7 +306,7 @@ def _group_jobs(
             raise MddpgError(
                 "--resume needs the --group NAME of a stored group; `mddpg groups` lists them."
             )
-        job_list, kept = grid.plan_resume(store, group, job_list)
+        job_list, kept = _resumed(store, group, job_list)
     group = group or time.strftime("compare-%Y%m%d-%H%M%S")
     if not resume and grid.group_runs(store, group):
         raise MddpgError(

@@ -248,7 +248,6 @@ class _StudyGrid:
         """Plan the env's cells against its stored group, then print the plan (a dry run)
         or train what is left."""
         from mddpg_cli import grid
-        from mddpg_cli import study as studies
         from mddpg_cli.database import database_url
         from mddpg_cli.store import Store
 
@@ -257,7 +256,7 @@ class _StudyGrid:
         store = Store(path, create=False) if exists else None
         if store is not None:
             store.mark_gone_runs()
-        laid = studies.plan(store, group, cells)
+        laid = grid.plan(store, group, cells)
         notes: list[str] = []
         todo = laid.todo
         if self.backend is Backend.local and not self.dry_run:  # before packing, as compare
@@ -296,7 +295,7 @@ class _StudyGrid:
 def _plan_head(env: str, group: str, path: str, cells: list[Any], laid: Any, packs: int) -> str:
     """The env's line: its cells, those kept, resumed and new, and the stored runs of its
     group that match no cell, each with how it differs."""
-    from mddpg_cli import study as studies
+    from mddpg_cli import grid
 
     head = (
         f"{env}: group {group} in {path}: {len(cells)} cells, {len(laid.kept)} kept, "
@@ -308,7 +307,7 @@ def _plan_head(env: str, group: str, path: str, cells: list[Any], laid: Any, pac
             f"; {len(laid.stray)} stored run(s) of the group match no cell (other "
             "settings) and are left out:"
         )
-        head += "".join(f"\n  {studies.left_out(run, cells)}" for run in laid.stray)
+        head += "".join(f"\n  {grid.left_out(run, cells)}" for run in laid.stray)
     return head
 
 
@@ -424,7 +423,7 @@ def plan(
         cells = studies.jobs_for(study, env, list(study.methods), seeds, tuned)
         target = study.db_path(env, db)
         store = Store(target, create=False) if "://" in target or Path(target).exists() else None
-        laid = studies.plan(store, study.group_name(env), cells)
+        laid = grid.plan(store, study.group_name(env), cells)
         notes: list[str] = []
         packs = grid.into_packs(laid.todo, None, workers, notes, out.print, False)
         line = (

@@ -6,6 +6,11 @@ and update settings, trained in one process as one batched population (see
 torch thread each, all writing to the same database) and `ray` (one Ray task per
 pack, on a local Ray instance or a cluster). Workers report through the database
 only; the parent polls it for the live view, so both backends look the same from here.
+
+One planner (`plan`) matches a grid's cells to the stored runs of its group by their
+settings, for `compare --resume`, `study run` and `study tune` alike: a finished run is
+kept, an interrupted one resumed, a missing one started; one `PackWorker` trains a pack
+in a worker process for each of them.
 """
 
 from __future__ import annotations

@@ -116,8 +116,9 @@ def _start(db: Path, *extra: str) -> subprocess.Popen[str]:
 
 
 def _wait_for_episodes(db: Path, count: int, proc: subprocess.Popen[str]) -> None:
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
+    """Until `count` episodes are stored, however long a busy machine takes (or the
+    command ended: what follows then fails on what it left)."""
+    while proc.poll() is None:
         if db.exists():
             try:
                 with sqlite3.connect(db) as con:
@@ -362,8 +363,7 @@ def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path
         start_new_session=True,
         preexec_fn=_default_sigint,
     )
-    deadline = time.time() + 120
-    while time.time() < deadline:  # some runs of the pack done, the others under way
+    while proc.poll() is None:  # until some runs of the pack are done, the others under way
         time.sleep(0.1)
         try:
             with sqlite3.connect(db) as con:

@@ -59,6 +59,7 @@ from mddpg_cli.axes import CLOCKS, COMPARED_ON
 from mddpg_cli.curves import EnvGroup, evaluated, method_order
 from mddpg_cli.settings import compare_table
 from mddpg_cli.store import Store, read_frame
+from mddpg_cli.tables import markdown_table_head
 from mddpg_cli.verdicts import SCORE_CLOCK_WORDS, Comparison, p_text, power_text
 from mddpg_cli.verdicts import cell as verdict_cell
 from mddpg_cli.verdicts import fields as verdict_fields
@@ -337,13 +338,9 @@ def _env_lines(study: Study, rows: list[SparseRow], order: list[str], judged: Ju
             f"found by {h:,.0f} {words}", f"median {words} to first reward",
             f"P({c} sooner), {words}", "exact p", "verdict",
         ]  # fmt: skip
-    lines = [
-        "",
-        f"### {first.env}: solved at {first.solved:g}, reward above {first.above:g}",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|---|" + "---:|" * (len(head) - 1),
-    ]
+    lines = markdown_table_head(
+        f"{first.env}: solved at {first.solved:g}, reward above {first.above:g}", head
+    )
     notes: list[str] = []
     for method in order:
         r = mine.get(method)

@@ -3,7 +3,7 @@
 A column that identifies a run (id, algo, env, seed, status) or is the point of the
 table is never cut; the least important of the others are left out, and the caption
 says which, until the rest fits. Cells wrap at spaces, never inside a word; nothing
-ends in "…".
+ends in "…". The head of a report.md table is here too (`markdown_table_head`).
 """
 
 from __future__ import annotations
@@ -112,3 +112,10 @@ def _table(
     for row in zip(*(c.cells for c in columns), strict=True):
         table.add_row(*row)
     return table
+
+
+def markdown_table_head(title: str, head: list[str]) -> list[str]:
+    """A report.md section's table under its `### title`: the header row and the rule,
+    the first column left-aligned (names), the others right-aligned (numbers)."""
+    rule = "|---|" + "---:|" * (len(head) - 1)
+    return ["", f"### {title}", "", "| " + " | ".join(head) + " |", rule]

@@ -58,6 +58,7 @@ from mddpg_cli import stats
 from mddpg_cli.curves import EnvGroup, evaluated, method_order
 from mddpg_cli.scores import last_quarter_mean
 from mddpg_cli.settings import score_range, threshold
+from mddpg_cli.tables import markdown_table_head
 
 if TYPE_CHECKING:
     from mddpg_cli.study_file import Study
@@ -324,13 +325,7 @@ def _env_table(env: str, mine: dict[str, VarianceRow], order: list[str], c: str)
             head += [f"{SCORE_WORDS[s]} {SPREAD_WORDS[k]}", f"{c}/method {SPREAD_WORDS[k]}"]
     limit = "the threshold" if first.threshold is None else f"{first.threshold:g}"
     head += [f"runs reaching {limit}", "mean dip share [runs]", "runs that dip"]
-    lines = [
-        "",
-        f"### {env}",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|---|" + "---:|" * (len(head) - 1),
-    ]
+    lines = markdown_table_head(env, head)
     dropped = []
     for method in order:
         r = mine.get(method)

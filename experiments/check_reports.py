@@ -29,6 +29,7 @@ STUDIES = [
     HERE / "paper" / "adapt_every.toml",
     HERE / "halfcheetah_256.toml",
     HERE / "bf16_parts.toml",
+    HERE / "learning.toml",
 ]
 COMPARED = ("report.md", "report.json")
 

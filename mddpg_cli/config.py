@@ -184,6 +184,11 @@ class TrainConfig:
         return config
 
     @property
+    def is_resolved(self) -> bool:
+        """Whether `resolved` has filled the automatic values (what a pack trains)."""
+        return self.agents > 0 and self.compile != "auto"
+
+    @property
     def asks_to_compile(self) -> bool:
         """`compile on`, or `compile auto` with a budget long enough to earn the compile
         back (which then compiles on a CPU: see `resolved`)."""

@@ -157,7 +157,10 @@ class Pack:
     """K runs of one env trained over one population of E = sum of their agents."""
 
     def __init__(self, configs: list[TrainConfig]) -> None:
-        configs = [c.resolved() for c in configs]
+        """`configs` resolved once, where they were built (`runner.resolve`): a pack does
+        not fill automatic values of its own."""
+        if not all(c.is_resolved for c in configs):
+            raise ValueError("a pack trains resolved configs: build them with runner.resolve")
         if not configs:
             raise MddpgError("a pack needs at least one run.")
         c = configs[0]

@@ -71,9 +71,9 @@ def test_a_run_evaluates_at_most_once_per_episode_end() -> None:
 def test_the_model_counts_what_a_real_pack_does() -> None:
     configs = [
         TrainConfig(algo="ddpg", steps=1000, hidden=16, batch_size=8, learning_starts=10,
-                    eval_every=300, eval_episodes=1),
+                    eval_every=300, eval_episodes=1).resolved(),
         TrainConfig(algo="multi", steps=900, hidden=16, batch_size=8, learning_starts=9,
-                    eval_every=300, eval_episodes=1),
+                    eval_every=300, eval_episodes=1).resolved(),
     ]  # fmt: skip
     pack = Pack(configs)
     sinks = [ListSink(), ListSink()]

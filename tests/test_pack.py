@@ -7,6 +7,7 @@ from typing import Any
 import pytest
 import torch
 
+from mddpg_cli.config import build_config
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.trainer import Pack
 from tests.conftest import ListSink, resumed, solo, stopped_at, tiny_config
@@ -113,6 +114,13 @@ def test_runs_that_differ_in_an_update_setting_cannot_share_a_pack() -> None:
         Pack([tiny_config(actor_lr=1e-3), tiny_config(actor_lr=1e-4)])
     with pytest.raises(MddpgError, match="env"):
         Pack([tiny_config(env="Pendulum-v1"), tiny_config(env="InvertedPendulum-v5")])
+
+
+def test_a_pack_takes_configs_resolved_where_they_were_built() -> None:
+    unresolved = build_config({"algo": "multi", "env": "Pendulum-v1"})  # agents 0: automatic
+    assert not unresolved.is_resolved and unresolved.resolved().is_resolved
+    with pytest.raises(ValueError, match="resolved configs"):
+        Pack([unresolved])
 
 
 def test_a_budget_that_ends_inside_an_episode_selects_among_agents_that_stepped() -> None:

@@ -220,14 +220,10 @@ def left_out(run: Any, jobs: list[Any]) -> str:
     cell (the fewest settings apart, its own algo and seed first), and how it differs."""
     from mddpg_cli.runner import resolve
 
-    def apart(job: Any) -> tuple[int, int, int]:
-        diff = differences(run.config, resolve(job.settings).to_dict())
-        return (len(diff), job.algo != run.algo, job.seed != run.seed)
-
-    near = min(jobs, key=apart, default=None)
-    if near is None:
+    if not jobs:
         return f"run {run.id} ({run.algo} seed {run.seed}): no cell of its env"
-    diff = differences(run.config, resolve(near.settings).to_dict())
+    apart = [(differences(run.config, resolve(job.settings).to_dict()), job) for job in jobs]
+    diff, near = min(apart, key=lambda d: (len(d[0]), d[1].algo != run.algo, d[1].seed != run.seed))
     said = ", ".join(f"{name} {had} (the cell's {value})" for name, had, value in diff[:4])
     more = f" and {len(diff) - 4} more" if len(diff) > 4 else ""
     return (

@@ -13,7 +13,7 @@ from typing import Any
 
 from mddpg_cli.config import build_config
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.grid import matches
+from mddpg_cli.grid import Job, matches
 from mddpg_cli.study_file import Study, file_error, read
 
 
@@ -120,8 +120,6 @@ def jobs_for(
 ) -> list[Any]:
     """The grid cells of one env's group: every method x seed (`trial`: a tuning trial's
     values, in place of the tuned settings)."""
-    from mddpg_cli.grid import Job
-
     jobs = []
     for method in methods:
         chosen = trial if trial is not None else tuned_for(tuned, env, method)  # type: ignore[arg-type]

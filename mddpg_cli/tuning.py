@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from mddpg_cli.grid import plan, raise_interrupt, stop_all
+from mddpg_cli.grid import PackWorker, matches, plan, raise_interrupt, stop_all, warm_workers
 from mddpg_cli.study import jobs_for
 from mddpg_cli.study_file import Param, Study, short
 
@@ -125,7 +125,6 @@ class _Running:
         reported: int,
         store: Any,
     ) -> None:
-        from mddpg_cli.grid import PackWorker
         from mddpg_cli.store import RunFilter
 
         self.opt, self.trial, self.result, self.jobs = opt, trial, result, jobs
@@ -195,7 +194,6 @@ def _trained(job: _Running, store: Any) -> int:
 def _twins(training: list[Any], planned: list[Any]) -> bool:
     """Whether a cell of `planned` has the settings of one `training` (another method's
     trial can: its run would be read, once that trial has trained it)."""
-    from mddpg_cli.grid import matches
     from mddpg_cli.runner import resolve
 
     wanted = {job.seed: resolve(job.settings).to_dict() for job in planned}
@@ -228,8 +226,6 @@ def tune(
     time-estimate line of packs, given the tuning's store (said before the first trial
     starts)."""
     import optuna
-
-    from mddpg_cli.grid import warm_workers
 
     warm_workers(compiler=True)  # tuning budgets are long enough to compile, mostly
 

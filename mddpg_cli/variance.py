@@ -24,8 +24,8 @@ for the std and the IQR of a score), its ends the quantiles of the resampled rat
 (linear interpolation). The IQR of a few seeds takes few values and the ratio of two
 spreads has a long upper tail, so resampled ends move: at 200,000 resamples an upper
 end of the paper study's 10-seed ratios moved by up to 2.4 (on 125) between rng seeds
-0..4 and by 0.11 on one near 4.5, where the counted ones do not move. A resample whose S(m) is 0 has
-R = +inf when S(c) > 0 and no R at all when S(c) is 0 too (0 / 0: neither resample
+0..4 and by 0.11 on one near 4.5, where the counted ones do not move. A resample whose
+S(m) is 0 has R = +inf when S(c) > 0 and no R at all when S(c) is 0 too (0 / 0: neither resample
 spreads); those 0 / 0 resamples are left out and their share said, and an end that
 touches a +inf resample is unbounded (+inf; "inf" in report.md, None with
 `..._unbounded` True in report.json). The point ratio is +inf (or undefined) in the
@@ -152,11 +152,13 @@ def _counted_interval(
         below = np.searchsorted(a, t * b, side="right")
         return float(np.where(below > 0, at_most[below - 1], 0.0) @ pb) / (1 - dropped)
 
+    top = float(a[-1] / b[0]) if b.size else math.inf  # the largest finite R
+
     def end(q: float) -> float:
         q += 1e-12  # a CDF that equals q in exact arithmetic stays below it
-        if not b.size or cdf(a[-1] / b[0]) <= q:
+        if not b.size or cdf(top) <= q:
             return math.inf  # B = 0 (R = +inf) holds more than the quantile leaves
-        low, high = 0.0, float(a[-1] / b[0])
+        low, high = 0.0, top
         if cdf(low) > q:
             return 0.0
         while high - low > 1e-12 * high:

@@ -42,6 +42,17 @@ PARAM_TAGS = {"train/sigma": "sigma", "train/distance": "distance"}
 Points = list[tuple[int, float, float]]  # (step, value, wall time) of one tag
 
 
+def _grouped_folders(out: Path) -> list[str]:
+    """The run folders under `out` of runs in a group: GROUP/ENV/METHOD/seedSEED-runID."""
+    return sorted(str(p.relative_to(out)) for p in out.glob("*/*/*/*"))
+
+
+def _check_folders(db: Path, out: Path, folders: list[str]) -> None:
+    """Each run folder's curves are its run's in the database (the run id ends the name)."""
+    for folder in folders:
+        _check_against_db(db, int(folder.rsplit("run", 1)[1]), out / folder)
+
+
 def _invoke(*args: str) -> Result:
     result = runner.invoke(app, list(args))
     assert result.exit_code == 0, result.output
@@ -317,13 +328,12 @@ def test_compare_writes_one_folder_per_run_under_its_group(tmp_path: Path) -> No
     )  # fmt: skip
     runs = dict(_query(db, "select algo, id from runs"))
     assert set(runs) == {"ddpg", "multi"}
-    folders = sorted(str(p.relative_to(out)) for p in out.glob("*/*/*/*"))
+    folders = _grouped_folders(out)
     assert folders == [
         f"tb_grid/Pendulum-v1/ddpg/seed0-run{runs['ddpg']}",
         f"tb_grid/Pendulum-v1/multi/seed0-run{runs['multi']}",
     ]
-    for folder in folders:
-        _check_against_db(db, int(folder.rsplit("run", 1)[1]), out / folder)
+    _check_folders(db, out, folders)
 
 
 STUDY = """
@@ -355,13 +365,12 @@ def test_study_run_writes_one_folder_per_run_named_by_its_method(tmp_path: Path)
     (db,) = tmp_path.glob("*.db")
     ((group,),) = _query(db, "select distinct group_name from runs")
     runs = dict(_query(db, "select algo, id from runs"))
-    folders = sorted(str(p.relative_to(out)) for p in out.glob("*/*/*/*"))
+    folders = _grouped_folders(out)
     assert folders == [
         f"{group}/Pendulum-v1/ddpg/seed0-run{runs['ddpg']}",
         f"{group}/Pendulum-v1/multi-n2/seed0-run{runs['multi']}",
     ]
-    for folder in folders:
-        _check_against_db(db, int(folder.rsplit("run", 1)[1]), out / folder)
+    _check_folders(db, out, folders)
 
 
 @pytest.mark.parametrize(

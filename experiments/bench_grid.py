@@ -73,20 +73,20 @@ def settings(env: str, hidden: int, steps: int, compiled: bool) -> dict[str, Any
 
 
 def grid_jobs(env: str, hidden: int, steps: int, threads: int, compiled: bool) -> list[Any]:
+    from mddpg_cli.config import build_config
     from mddpg_cli.grid import Job
 
     return [
         Job(
-            env,
-            algo,
-            seed,
-            {
-                **settings(env, hidden, steps, compiled),
-                "algo": algo,
-                "env": env,
-                "seed": seed,
-                "threads": threads,
-            },
+            build_config(
+                {
+                    **settings(env, hidden, steps, compiled),
+                    "algo": algo,
+                    "env": env,
+                    "seed": seed,
+                    "threads": threads,
+                }
+            )
         )
         for algo in ALGOS
         for seed in range(SEEDS)
@@ -155,9 +155,9 @@ def grid_seconds(variant: str, env: str, hidden: int, budget: int) -> float:
 
 
 GRID_PACK = """
-from mddpg_cli.runner import resolve
+from mddpg_cli.config import build_config
 from mddpg_cli.trainer import Pack
-configs = [resolve({"algo": a, "env": "HalfCheetah-v5", "seed": s, "steps": 210_000,
+configs = [build_config({"algo": a, "env": "HalfCheetah-v5", "seed": s, "steps": 210_000,
                     "eval_every": 0, "eval_episodes": 10, "threads": 1})
            for a in ("ddpg", "ddpg-param", "multi") for s in range(5)]
 pack = Pack(configs)

@@ -83,7 +83,7 @@ def configs(env: str, runs: int, hidden: int) -> list[Any]:
             algo="ddpg", env=env, seed=seed, hidden=hidden, steps=10**9, buffer_size=20_000,
             learning_starts=1, eval_every=0, eval_episodes=EVAL_EPISODES, compile="on",
             threads=1, checkpoint_every=0,
-        ).resolved()
+        )
         for seed in range(runs)
     ]  # fmt: skip
 

@@ -32,9 +32,10 @@ SETTINGS = {
 
 def train(settings: dict[str, Any], db: str) -> None:
     """One run, as `mddpg train` trains it, in the process that calls it."""
-    from mddpg_cli.runner import execute, resolve
+    from mddpg_cli.config import build_config
+    from mddpg_cli.runner import execute
 
-    execute(resolve({**SETTINGS, **settings}), db)
+    execute(build_config({**SETTINGS, **settings}), db)
 
 
 def start(settings: dict[str, Any], db: str) -> Any:

@@ -77,7 +77,8 @@ def measure_mddpg(
     algo: str, env: str, threads: int, precision: str, warmup: int, timed: int
 ) -> dict[str, Any]:
     """Env steps/s of `mddpg train`'s code path over the timed window."""
-    from mddpg_cli.runner import execute, resolve
+    from mddpg_cli.config import build_config
+    from mddpg_cli.runner import execute
 
     settings: dict[str, Any] = {
         "algo": algo,
@@ -93,7 +94,7 @@ def measure_mddpg(
         "eval_episodes": 1,
         "device": "cpu",
     }
-    config = resolve(settings)
+    config = build_config(settings)
     marks: list[tuple[float, int, dict[str, float]]] = []
     holder: dict[str, Any] = {}
 
@@ -230,13 +231,13 @@ def full_pack_probe(build: str, steps: int) -> list[int]:
 ONE_FULL_BUFFER = """
 import torch
 from mddpg_cli.buffer import ReplayBuffers
-from mddpg_cli.runner import resolve
+from mddpg_cli.config import build_config
 from mddpg_cli.trainer import Pack
 buffer = ReplayBuffers([1_000_000], 17, 6, torch.device("cpu"))
 print(sum(t.numel() * t.element_size() for t in (buffer.obs, buffer.act, buffer.rew,
           buffer.next_obs, buffer.terminated)))
 del buffer
-config = resolve({"algo": "multi", "env": "HalfCheetah-v5", "steps": 1_000_000,
+config = build_config({"algo": "multi", "env": "HalfCheetah-v5", "steps": 1_000_000,
                   "buffer_size": 1_000_000, "threads": 1, "eval_every": 0})
 pack = Pack([config])  # its buffer full, as after 1M steps
 """

@@ -32,6 +32,7 @@ from typing import Any
 from machine import cpu
 
 from mddpg_cli import grid
+from mddpg_cli.config import build_config
 from mddpg_cli.store import Store
 
 PAPER = Path(__file__).parent / "paper"
@@ -68,9 +69,7 @@ def grid_seconds(packs: list[list[dict[str, Any]]], extra: int, compiled: bool) 
         steps = c["learning_starts"] + extra
         switch = "on" if compiled else "off"
         off = {"eval_every": 0, "checkpoint_every": 0}
-        return grid.Job(
-            c["env"], c["algo"], c["seed"], {**c, "steps": steps, **off, "compile": switch}
-        )
+        return grid.Job(build_config({**c, "steps": steps, **off, "compile": switch}))
 
     jobs = [[job(c) for c in pack] for pack in packs]
     with tempfile.TemporaryDirectory() as folder:

@@ -2,8 +2,9 @@
 
 Each field carries a one-line help text; the CLI builds its `train` options from
 these fields, experiment files (TOML) set them by name, and the resolved config
-is stored with every run. Precedence: field default < the env's settings file
-(mddpg_cli/settings/ENV.toml) < experiment file (--config) < CLI.
+is stored with every run. `settings.resolve` layers them: field default < the env's
+settings file (mddpg_cli/settings/ENV.toml) < experiment file (--config) or a study
+file's tables < CLI.
 """
 
 from __future__ import annotations
@@ -171,27 +172,16 @@ class TrainConfig:
         "continue the finished run to a larger budget.",
     )
 
-    def resolved(self) -> TrainConfig:
-        """The config with automatic values filled in (agents, compile)."""
-        config = self
-        if config.agents == 0:
-            config = dataclasses.replace(config, agents=3 if config.algo == Algo.MULTI else 1)
-        if config.compile == "auto":
-            compiles = config.asks_to_compile and (
-                config.device == "cpu" or (config.device == "auto" and not _cuda())
-            )
-            config = dataclasses.replace(config, compile="on" if compiles else "off")
-        return config
-
     @property
     def is_resolved(self) -> bool:
-        """Whether `resolved` has filled the automatic values (what a pack trains)."""
+        """Whether its automatic values are filled, as `build_config` (and so
+        `settings.resolve`) fills them: what a pack trains."""
         return self.agents > 0 and self.compile != "auto"
 
     @property
     def asks_to_compile(self) -> bool:
         """`compile on`, or `compile auto` with a budget long enough to earn the compile
-        back (which then compiles on a CPU: see `resolved`)."""
+        back (which then compiles on a CPU: see `_filled`)."""
         return self.compile == "on" or (self.compile == "auto" and self.steps >= COMPILE_FROM)
 
     @property
@@ -240,7 +230,8 @@ def field_type(name: str) -> type:
 
 
 def build_config(values: dict[str, Any], base: TrainConfig | None = None) -> TrainConfig:
-    """Apply `values` (by field name) over `base`, checking names, types and bounds."""
+    """Apply `values` (by field name) over `base`, checking names, types and bounds, and
+    fill the automatic values (agents, compile): the typed step of `settings.resolve`."""
     unknown = sorted(set(values) - set(FIELDS))
     if unknown:
         raise MddpgError(
@@ -249,13 +240,26 @@ def build_config(values: dict[str, Any], base: TrainConfig | None = None) -> Tra
     checked = {k: _check_type(k, v, field_type(k)) for k, v in values.items()}
     config = dataclasses.replace(base or TrainConfig(), **checked)
     validate(config)
+    return _filled(config)
+
+
+def _filled(config: TrainConfig) -> TrainConfig:
+    """The config with its automatic values filled: agents 0 is 3 for multi and 1
+    otherwise; compile auto compiles a CPU run that `asks_to_compile`."""
+    if config.agents == 0:
+        config = dataclasses.replace(config, agents=3 if config.algo == Algo.MULTI else 1)
+    if config.compile == "auto":
+        compiles = config.asks_to_compile and (
+            config.device == "cpu" or (config.device == "auto" and not _cuda())
+        )
+        config = dataclasses.replace(config, compile="on" if compiles else "off")
     return config
 
 
 def stored_config(values: dict[str, Any]) -> TrainConfig:
-    """The resolved config of a stored run; a run stored before the `compile` setting
-    existed trained with the eager update, and continues so."""
-    return build_config({"compile": "off", **values}).resolved()
+    """The config of a stored run; a run stored before the `compile` setting existed
+    trained with the eager update, and continues so."""
+    return build_config({"compile": "off", **values})
 
 
 def check_setting(name: str, value: Any) -> Any:

@@ -447,7 +447,7 @@ def rates_of(
 
 def _packing_probe(config: TrainConfig, runs: int) -> tuple[TrainConfig, list[TrainConfig]]:
     """One run of `config`'s shapes alone, and a pack of `runs` of them."""
-    one = dataclasses.replace(config, algo="ddpg", agents=0).resolved()
+    one = dataclasses.replace(config, algo="ddpg", agents=1)
     return one, [dataclasses.replace(one, seed=one.seed + k) for k in range(runs)]
 
 

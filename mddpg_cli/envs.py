@@ -127,7 +127,7 @@ def _made_id(asked: str, env: gym.Env) -> str:
     return f"{module}:{env.spec.id}" if sep else env.spec.id
 
 
-def resolve_env_id(env_id: str) -> str:
+def versioned_id(env_id: str) -> str:
     """The versioned id of `env_id` (`HalfCheetah` -> `HalfCheetah-v5`), checked drivable."""
     env, info = make_env(env_id)
     env.close()

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mddpg_cli.config import FIELDS, Algo
+from mddpg_cli.config import FIELDS, Algo, TrainConfig
 from mddpg_cli.errors import MddpgError, still_running
-from mddpg_cli.settings import resolve_settings
+from mddpg_cli.settings import resolve
 from mddpg_cli.store import RunFilter, Store
 
 POLL_S = 1.0
@@ -35,17 +35,46 @@ POLL_S = 1.0
 
 @dataclass(frozen=True)
 class Job:
-    env: str
-    algo: str
-    seed: int
-    settings: dict[str, Any]
+    """One cell of a grid: the run's config, resolved where the grid was built."""
+
+    config: TrainConfig
     resume_id: int | None = None  # an interrupted run of the group to continue instead
     pack: str | None = None  # the stored pack id of an interrupted run (resumed together)
     method: str | None = None  # a study's name of the method (e.g. multi-n5); else the algo
 
     @property
+    def env(self) -> str:
+        return self.config.env
+
+    @property
+    def algo(self) -> str:
+        return self.config.algo
+
+    @property
+    def seed(self) -> int:
+        return self.config.seed
+
+    @property
     def label(self) -> str:
         return f"{self.env} {self.method or self.algo} seed {self.seed}"
+
+
+def cell(
+    env: str,
+    algo: str,
+    seed: int,
+    *layers: dict[str, Any],
+    steps: int | None = None,
+    given: dict[str, Any] | None = None,
+    method: str | None = None,
+) -> Job:
+    """One cell of a grid, `compare`'s and a study's alike: its run's settings resolved
+    (`settings.resolve`): one torch thread < `layers` (lowest first) < the env, method,
+    seed and budget (None: the env file's) < `given` (the command line's --set)."""
+    cli: dict[str, Any] = {"algo": algo, "env": env, "seed": seed}
+    if steps is not None:
+        cli["steps"] = steps
+    return Job(resolve({**cli, **(given or {})}, {"threads": 1}, *layers).config, method=method)
 
 
 PackJobs = list[Job]  # the cells one worker trains together as one pack
@@ -81,17 +110,15 @@ def into_packs(
     shape never measured here is planned packed, and the note says a run measures it.
     """
     from mddpg_cli import cost
-    from mddpg_cli.runner import resolve
     from mddpg_cli.trainer import pack_key
 
     groups: dict[Any, list[Job]] = {}
     first: dict[Any, Any] = {}
     for job in jobs:
-        config = resolve(job.settings)
         key = ("resume", job.pack or job.resume_id) if job.resume_id is not None else None
-        key = key or pack_key(config)
+        key = key or pack_key(job.config)
         groups.setdefault(key, []).append(job)
-        first.setdefault(key, config)
+        first.setdefault(key, job.config)
     packs: list[PackJobs] = []
     for key, members in groups.items():
         config, count = first[key], min(workers, len(members))
@@ -144,8 +171,8 @@ def build_grid(
     overrides: dict[str, Any] | None = None,
     first_seed: int = 0,
 ) -> list[Job]:
-    """Every env x algo x seed: one torch thread and the overrides (`per_algo`: {algo:
-    {key: value}} for one method's runs) as the file layer of `resolve_settings`."""
+    """`compare`'s cells, every env x algo x seed: the overrides over the env file, and
+    `per_algo` ({algo: {key: value}}) over them for one method's runs."""
     valid = {a.value for a in Algo}
     for algo in algos:
         if algo not in valid:
@@ -155,17 +182,12 @@ def build_grid(
             )
     common = dict(overrides or {})
     per_algo = common.pop("per_algo", {})
-    jobs = []
-    for env in envs:
-        for algo in algos:
-            layer = {"threads": 1, **common, **per_algo.get(algo, {})}
-            for seed in range(first_seed, first_seed + seeds):
-                cli: dict[str, Any] = {"algo": algo, "env": env, "seed": seed}
-                if steps is not None:
-                    cli["steps"] = steps
-                settings = resolve_settings(cli, layer).values
-                jobs.append(Job(settings["env"], algo, seed, settings))
-    return jobs
+    return [
+        cell(env, algo, seed, common, per_algo.get(algo, {}), steps=steps)
+        for env in envs
+        for algo in algos
+        for seed in range(first_seed, first_seed + seeds)
+    ]
 
 
 def run_pack(jobs: PackJobs, db: str, group: str, tensorboard: Path | None) -> list[str]:
@@ -173,13 +195,13 @@ def run_pack(jobs: PackJobs, db: str, group: str, tensorboard: Path | None) -> l
     Returns one line per run that diverged (the others went on). `tensorboard`: the
     directory the runs' curves are written to as well, if any."""
     signal.signal(signal.SIGTERM, raise_interrupt)
-    from mddpg_cli.runner import execute_pack, resolve, resume_pack
+    from mddpg_cli.runner import execute_pack, resume_pack
 
     if jobs[0].resume_id is not None:
         resumed = [job.resume_id for job in jobs if job.resume_id is not None]
         results = resume_pack(resumed, db, tensorboard=tensorboard)
     else:
-        configs = [resolve(job.settings) for job in jobs]
+        configs = [job.config for job in jobs]
         names: list[str | None] = [job.label for job in jobs]
         results = execute_pack(configs, db, names=names, group=group, tensorboard=tensorboard)
     return [
@@ -218,11 +240,9 @@ def differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list[tuple[st
 def left_out(run: Any, jobs: list[Any]) -> str:
     """A stored run that matches no cell, in one line: its id, the method of the nearest
     cell (the fewest settings apart, its own algo and seed first), and how it differs."""
-    from mddpg_cli.runner import resolve
-
     if not jobs:
         return f"run {run.id} ({run.algo} seed {run.seed}): no cell of its env"
-    apart = [(differences(run.config, resolve(job.settings).to_dict()), job) for job in jobs]
+    apart = [(differences(run.config, job.config.to_dict()), job) for job in jobs]
     diff, near = min(apart, key=lambda d: (len(d[0]), d[1].algo != run.algo, d[1].seed != run.seed))
     said = ", ".join(f"{name} {had} (the cell's {value})" for name, had, value in diff[:4])
     more = f" and {len(diff) - 4} more" if len(diff) > 4 else ""
@@ -243,14 +263,12 @@ def plan(store: Any, group: str | None, jobs: list[Any]) -> Plan:
     """Match every cell to the group's stored run with its settings (any group's, with
     `group` None): a finished one is kept, an interrupted one resumed, a missing one
     started; a running one is refused."""
-    from mddpg_cli.runner import resolve
-
     runs = store.runs(RunFilter(group=group)) if store is not None else []
     used: set[int] = set()
     todo: list[Any] = []
     kept: list[tuple[Any, Any]] = []
     for job in jobs:
-        wanted = resolve(job.settings).to_dict()
+        wanted = job.config.to_dict()
         found = [r for r in runs if r.id not in used and matches(r.config, wanted)]
         run = min(found, key=lambda r: r.id, default=None)
         if run is None:
@@ -353,11 +371,9 @@ def stop_all(workers: list[PackWorker]) -> None:
 
 
 def compiles_any(jobs: list[Job]) -> bool:
-    """Whether any of the jobs asks to compile its update (`compile auto` on a CPU would;
-    on a CUDA machine the compiler's imports are preloaded for nothing)."""
-    from mddpg_cli.config import build_config
-
-    return any(build_config(job.settings).asks_to_compile for job in jobs)
+    """Whether any of the jobs compiles its update (then the compiler's imports are
+    preloaded for the workers)."""
+    return any(job.config.compile == "on" for job in jobs)
 
 
 def warm_workers(compiler: bool) -> None:

@@ -1,9 +1,9 @@
-"""Training runs from resolved settings to finished rows in the store.
+"""Training runs from resolved configs to finished rows in the store.
 
-Shared by `mddpg train` (a pack of one) and the `compare` workers (one pack each, in
-local processes or Ray tasks): resolve the configs, check the env, create (or resume)
-the runs, train them as one pack, and record how each ended (finished, interrupted,
-diverged or failed) whatever happens.
+Shared by `mddpg train` (a pack of one) and the grid's workers (one pack each, in local
+processes or Ray tasks): from the configs `settings.resolve` made (or the stored ones of
+resumed runs), check the env, create (or resume) the runs, train them as one pack, and
+record how each ended (finished, interrupted, diverged or failed) whatever happens.
 
 Ctrl-C or SIGTERM asks the pack to stop: each run finishes its current episode, writes
 its rows, saves a resumable checkpoint and is `interrupted`. A second Ctrl-C stops at
@@ -31,12 +31,6 @@ from mddpg_cli.tensorboard import Purge, live_sinks, purge_after
 from mddpg_cli.trainer import Pack
 
 OnStart = Callable[[int, Run], None]
-
-
-def resolve(settings: dict[str, Any]) -> TrainConfig:
-    """The typed config of layered `settings` (see `settings.resolve_settings`), checked
-    and with automatic values filled."""
-    return build_config(settings).resolved()
 
 
 def execute(

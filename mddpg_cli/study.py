@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from mddpg_cli.config import build_config
+from mddpg_cli import grid
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.grid import Job, matches
 from mddpg_cli.study_file import Study, file_error, read
@@ -20,21 +20,20 @@ from mddpg_cli.study_file import Study, file_error, read
 def load(path: Path) -> Study:
     """Read and check a study file: the file itself, then every cell's settings (and that
     every budget, and every tuning budget, is above learning_starts)."""
-    from mddpg_cli.envs import resolve_env_id
+    from mddpg_cli.envs import versioned_id
 
     study = read(path)
     tune = study.tune
     for env in study.envs:  # an env id that makes no env is the env table's mistake
         try:
-            resolve_env_id(env)
+            versioned_id(env)
         except MddpgError as exc:
             raise file_error(path, f'env."{env}"', str(exc)) from None
     for env in study.envs:  # every cell's settings are valid, and every budget can learn
         seen: dict[str, dict[str, Any]] = {}  # method -> its cell's config on this env
         for method in study.methods:
-            cell = cell_settings(study, env, method, study.seeds[0], {}, check=True)
-            config = build_config(cell)
-            mine = config.resolved().to_dict()
+            config = cell(study, env, method, study.seeds[0], {}).config
+            mine = config.to_dict()
             twin = next((m for m, c in seen.items() if matches(c, mine)), None)
             if twin is not None:  # its runs would be the other's: the comparison is void
                 raise file_error(
@@ -79,7 +78,7 @@ def tuned_for(tuned: Tuned, env: str, method: str) -> dict[str, Any]:
     return {**chosen.get("shared", {}), **chosen.get(method, {})}
 
 
-def cell_settings(
+def cell(
     study: Study,
     env: str,
     method: str,
@@ -88,22 +87,19 @@ def cell_settings(
     *,
     steps: int | None = None,
     extra: dict[str, Any] | None = None,
-    check: bool = False,
-) -> dict[str, Any]:
-    """One run's settings: defaults < the env's settings file < the study file (its
-    settings, the env's table, the method's entry, then `tuned`) < `extra` (the CLI's)."""
-    from mddpg_cli.settings import resolve_settings
-
+) -> Job:
+    """One run of the study (`grid.cell`): defaults < the env's settings file < the study
+    file (its settings, the env's table, the method's entry, then `tuned`) < `extra` (the
+    CLI's). A setting the study file gets wrong is said with the method and env."""
     m = study.methods[method]
-    layer = {"threads": 1, **study.settings, **study.envs[env].settings, **m.settings, **tuned}
-    cli = {"algo": m.algo, "env": env, "seed": seed, "steps": steps or study.envs[env].steps}
+    layers = (study.settings, study.envs[env].settings, m.settings, tuned)
     try:
-        values = resolve_settings({**cli, **(extra or {})}, layer).values
-        if check:
-            build_config(values)
+        return grid.cell(
+            env, m.algo, seed, *layers, steps=steps or study.envs[env].steps, given=extra,
+            method=method,
+        )  # fmt: skip
     except MddpgError as exc:
         raise MddpgError(f"{study.path}: methods.{method} on {env}: {exc}") from None
-    return values
 
 
 # ------------------------------------------------------------------- the cells' runs
@@ -117,27 +113,23 @@ def jobs_for(
     steps: int | None = None,
     extra: dict[str, Any] | None = None,
     trial: dict[str, Any] | None = None,
-) -> list[Any]:
+) -> list[Job]:
     """The grid cells of one env's group: every method x seed (`trial`: a tuning trial's
     values, in place of the tuned settings)."""
     jobs = []
     for method in methods:
         chosen = trial if trial is not None else tuned_for(tuned, env, method)  # type: ignore[arg-type]
-        for seed in seeds:
-            values = cell_settings(study, env, method, seed, chosen, steps=steps, extra=extra)
-            jobs.append(Job(values["env"], values["algo"], seed, values, method=method))
+        jobs += [cell(study, env, method, seed, chosen, steps=steps, extra=extra) for seed in seeds]
     return jobs
 
 
 def method_of_runs(study: Study, env: str, tuned: Tuned, runs: list[Any]) -> dict[int, str]:
     """run id -> the study method whose cell (at the run's seed) the run is."""
-    from mddpg_cli.runner import resolve
-
     found: dict[int, str] = {}
     for method in study.methods:
         for seed in study.seeds_of(env):
             (job,) = jobs_for(study, env, [method], (seed,), tuned)
-            wanted = resolve(job.settings).to_dict()
+            wanted = job.config.to_dict()
             for run in runs:
                 if run.id not in found and run.seed == seed and matches(run.config, wanted):
                     found[run.id] = method

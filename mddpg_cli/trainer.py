@@ -105,7 +105,8 @@ class StopRequested(KeyboardInterrupt):
     """The pack stopped at its runs' episode ends after `request_stop` (Ctrl-C, SIGTERM)."""
 
 
-def resolve_device(name: str) -> torch.device:
+def torch_device(name: str) -> torch.device:
+    """The torch device of the `device` setting (auto: CUDA where torch sees a GPU)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
@@ -157,10 +158,10 @@ class Pack:
     """K runs of one env trained over one population of E = sum of their agents."""
 
     def __init__(self, configs: list[TrainConfig]) -> None:
-        """`configs` resolved once, where they were built (`runner.resolve`): a pack does
-        not fill automatic values of its own."""
+        """`configs` resolved once, where they were built (`settings.resolve`, or
+        `build_config` of settings by name): a pack fills no automatic value of its own."""
         if not all(c.is_resolved for c in configs):
-            raise ValueError("a pack trains resolved configs: build them with runner.resolve")
+            raise ValueError("a pack trains resolved configs: make them with settings.resolve")
         if not configs:
             raise MddpgError("a pack needs at least one run.")
         c = configs[0]
@@ -172,7 +173,7 @@ class Pack:
                     "separate packs."
                 )
         self.configs = configs
-        self.device = resolve_device(c.device)
+        self.device = torch_device(c.device)
         if c.threads:
             torch.set_num_threads(c.threads)
         keep_freed_memory()  # no page faults on every update's fresh tensors

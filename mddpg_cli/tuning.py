@@ -136,7 +136,7 @@ class _Running:
         self.before = {r.id for r in store.runs(RunFilter(group=result.group))} - set(
             self.resumed
         )  # the group's runs before it started (kept seeds)
-        self.steps = sum(job.settings["steps"] for job in jobs) - self.start  # to train
+        self.steps = sum(job.config.steps for job in jobs) - self.start  # to train
         self.worker = PackWorker(jobs, db, result.group)
 
 
@@ -194,12 +194,9 @@ def _trained(job: _Running, store: Any) -> int:
 def _twins(training: list[Any], planned: list[Any]) -> bool:
     """Whether a cell of `planned` has the settings of one `training` (another method's
     trial can: its run would be read, once that trial has trained it)."""
-    from mddpg_cli.runner import resolve
-
-    wanted = {job.seed: resolve(job.settings).to_dict() for job in planned}
+    wanted = {job.seed: job.config.to_dict() for job in planned}
     return any(
-        job.seed in wanted and matches(resolve(job.settings).to_dict(), wanted[job.seed])
-        for job in training
+        job.seed in wanted and matches(job.config.to_dict(), wanted[job.seed]) for job in training
     )
 
 

@@ -59,7 +59,7 @@ def fresh_rates(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.Mo
 
 
 def tiny_config(**overrides: Any) -> TrainConfig:
-    return build_config({**TINY, **overrides}).resolved()
+    return build_config({**TINY, **overrides})
 
 
 def solo(**overrides: Any) -> Pack:

@@ -294,7 +294,7 @@ def test_shipped_experiment_files_load(path: Path) -> None:
     from mddpg_cli.settings import FILES
 
     for algo in ("ddpg", "ddpg-param", "multi"):
-        config = build_config({**load_experiment(path, algo), "algo": algo}).resolved()
+        config = build_config({**load_experiment(path, algo), "algo": algo})
         assert FILES[config.env] == path.name and config.steps > 0  # the file of its own env
 
 

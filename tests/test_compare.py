@@ -16,7 +16,6 @@ from typer.testing import CliRunner
 from mddpg_cli import cost, grid
 from mddpg_cli.cli import app
 from mddpg_cli.commands import grid_run
-from mddpg_cli.runner import resolve
 from mddpg_cli.stats import iqm, mean_ci, probability_of_improvement
 from tests.conftest import GRID_ARGS
 
@@ -159,8 +158,8 @@ def test_auto_packs_wide_networks_where_a_pack_measured_faster_on_this_machine(
 ) -> None:
     """The measured rates decide: kept rates that price an agent step at 1 ms alone and
     `pack_s` in a pack of 3 pack the runs (or not), and the note says why."""
-    (config,) = (resolve(job.settings) for job in _wide_jobs(1))
-    one = dataclasses.replace(config, algo="ddpg", agents=0).resolved()
+    (config,) = (job.config for job in _wide_jobs(1))
+    one = dataclasses.replace(config, algo="ddpg", agents=1)
     cost.keep_rates([one], cost.Measured(cost.Rates(1e-3, 0.0, 0.0, 1e-5), 1, 1))
     trio = [dataclasses.replace(one, seed=k) for k in range(3)]
     cost.keep_rates(trio, cost.Measured(cost.Rates(pack_s, 0.0, 0.0, 1e-5), 1, 3))

@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from mddpg_cli import cost
-from mddpg_cli.config import TrainConfig
+from mddpg_cli.config import build_config
 from mddpg_cli.cost import Member, Work
 from mddpg_cli.runner import execute
 from mddpg_cli.store import Store
@@ -70,10 +70,10 @@ def test_a_run_evaluates_at_most_once_per_episode_end() -> None:
 
 def test_the_model_counts_what_a_real_pack_does() -> None:
     configs = [
-        TrainConfig(algo="ddpg", steps=1000, hidden=16, batch_size=8, learning_starts=10,
-                    eval_every=300, eval_episodes=1).resolved(),
-        TrainConfig(algo="multi", steps=900, hidden=16, batch_size=8, learning_starts=9,
-                    eval_every=300, eval_episodes=1).resolved(),
+        build_config(dict(algo="ddpg", steps=1000, hidden=16, batch_size=8, learning_starts=10,
+                    eval_every=300, eval_episodes=1)),
+        build_config(dict(algo="multi", steps=900, hidden=16, batch_size=8, learning_starts=9,
+                    eval_every=300, eval_episodes=1)),
     ]  # fmt: skip
     pack = Pack(configs)
     sinks = [ListSink(), ListSink()]
@@ -83,7 +83,7 @@ def test_the_model_counts_what_a_real_pack_does() -> None:
         pack.step()
         loops += 1
     pack.close()
-    members = [cost.member(c.resolved(), 200) for c in configs]  # Pendulum: 200 steps
+    members = [cost.member(c, 200) for c in configs]  # Pendulum: 200 steps
     assert loops == max(m.loops for m in members) == 1000
     assert cost.work(members).agent_steps == sum(run.env_steps for run in pack.runs) == 1900
     assert [m.evaluations(m.loops) for m in members] == [len(s.evaluations) for s in sinks]
@@ -91,8 +91,8 @@ def test_the_model_counts_what_a_real_pack_does() -> None:
 
 def test_rates_measured_on_a_real_pack_cover_the_mixes_it_goes_through() -> None:
     configs = [
-        TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved(),
-        TrainConfig(algo="multi", steps=600, hidden=16, batch_size=8).resolved(),
+        build_config(dict(algo="ddpg", steps=600, hidden=16, batch_size=8)),
+        build_config(dict(algo="multi", steps=600, hidden=16, batch_size=8)),
     ]
     measured = cost.measure(configs, seconds=0.2)
     rates = measured.rates
@@ -107,7 +107,7 @@ def test_rates_measured_on_a_real_pack_cover_the_mixes_it_goes_through() -> None
 def test_rates_are_measured_once_per_machine_and_shape_and_kept(
     monkeypatch: pytest.MonkeyPatch, fresh_rates: Path
 ) -> None:
-    configs = [TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved()]
+    configs = [build_config(dict(algo="ddpg", steps=600, hidden=16, batch_size=8))]
     first = cost.estimate([configs], workers=1, seconds=0.2)
     assert "rates measured over 0.2 s" in first.sources["Pendulum-v1"]
     kept = json.loads((fresh_rates / "rates.json").read_text())
@@ -122,7 +122,7 @@ def test_rates_are_measured_once_per_machine_and_shape_and_kept(
     assert again.seconds == first.seconds
     assert "rates measured earlier on this machine" in again.sources["Pendulum-v1"]
     # Another shape, or many more agents than were measured, is not covered: measured.
-    wider = [TrainConfig(algo="ddpg", steps=600, hidden=24, batch_size=8).resolved()]
+    wider = [build_config(dict(algo="ddpg", steps=600, hidden=24, batch_size=8))]
     with pytest.raises(AssertionError, match="measured again"):
         cost.estimate([wider], workers=1, seconds=0.2)
     with pytest.raises(AssertionError, match="measured again"):
@@ -131,7 +131,7 @@ def test_rates_are_measured_once_per_machine_and_shape_and_kept(
 
 @pytest.mark.parametrize("damaged", ["{not json", "[1, 2]", '{"key": 3}', "KEY"])
 def test_a_damaged_rates_file_is_measured_over(fresh_rates: Path, damaged: str) -> None:
-    configs = [TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved()]
+    configs = [build_config(dict(algo="ddpg", steps=600, hidden=16, batch_size=8))]
     key = cost._rates_key(configs)
     text = json.dumps({key: [{"rates": "x"}]}) if damaged == "KEY" else damaged
     (fresh_rates / "rates.json").write_text(text)
@@ -144,7 +144,7 @@ def test_a_damaged_rates_file_is_measured_over(fresh_rates: Path, damaged: str) 
 def test_kept_rates_hold_for_the_methods_and_evaluation_episodes_they_were_measured_on(
     fresh_rates: Path,
 ) -> None:
-    ddpg = [TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved()]
+    ddpg = [build_config(dict(algo="ddpg", steps=600, hidden=16, batch_size=8))]
     cost.keep_rates(ddpg, cost.Measured(cost.Rates(1e-3, 0.0, 0.0, 1e-5), 1, 1))
     assert cost.kept_rates(ddpg) is not None
     multi = [dataclasses.replace(ddpg[0], algo="multi", agents=1)]
@@ -177,14 +177,14 @@ def test_finished_packs_in_the_database_are_found_by_their_shapes(
     db, _, _ = grid_db
     store = Store(str(db), create=False)
     rows = [r for r in store.runs() if r.env_id == "Pendulum-v1"]
-    config = TrainConfig(**{**rows[0].config, "agents": 0}).resolved()
+    config = build_config({**rows[0].config, "agents": 0})
     stored = cost.stored_packs(store, config)
     assert len(stored) == 2  # the grid's two Pendulum packs of three runs
     packs = {r.pack for r in rows}
     walls = sorted(max(r.wall_s for r in rows if r.pack == p) for p in packs)
     assert sorted(p.wall for p in stored) == walls
     assert sum(c.agents for p in stored for c in p.configs) == 2 + 2 + 2 * 3
-    other = TrainConfig(**{**rows[0].config, "agents": 0, "batch_size": 7}).resolved()
+    other = build_config({**rows[0].config, "agents": 0, "batch_size": 7})
     assert cost.stored_packs(store, other) == []  # other shapes: no match
     # a run trained alone is a pack of one
     alone = tmp_path / "alone.db"
@@ -198,7 +198,7 @@ def test_stored_packs_scale_the_estimate_at_the_rates_of_their_own_mix_of_method
 ) -> None:
     """A stored pack of ddpg and multi runs prices at ddpg-and-multi rates, even when the
     planned pack is multi alone (as after an edit of one method) and costs 5x more."""
-    ddpg = TrainConfig(algo="ddpg", steps=600, hidden=16, batch_size=8).resolved()
+    ddpg = build_config(dict(algo="ddpg", steps=600, hidden=16, batch_size=8))
     multi = dataclasses.replace(ddpg, algo="multi", agents=3)
     mixed_rates = cost.Rates(1e-3, 2e-3, 1e-4, 1e-5)
     cost.keep_rates([ddpg, multi], cost.Measured(mixed_rates, 1, 8))

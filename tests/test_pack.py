@@ -7,7 +7,7 @@ from typing import Any
 import pytest
 import torch
 
-from mddpg_cli.config import build_config
+from mddpg_cli.config import TrainConfig, build_config
 from mddpg_cli.errors import MddpgError
 from mddpg_cli.trainer import Pack
 from tests.conftest import ListSink, resumed, solo, stopped_at, tiny_config
@@ -117,8 +117,9 @@ def test_runs_that_differ_in_an_update_setting_cannot_share_a_pack() -> None:
 
 
 def test_a_pack_takes_configs_resolved_where_they_were_built() -> None:
-    unresolved = build_config({"algo": "multi", "env": "Pendulum-v1"})  # agents 0: automatic
-    assert not unresolved.is_resolved and unresolved.resolved().is_resolved
+    unresolved = TrainConfig(algo="multi", env="Pendulum-v1")  # agents 0: automatic
+    assert not unresolved.is_resolved and build_config(unresolved.to_dict()).is_resolved
+    assert build_config(unresolved.to_dict()).agents == 3
     with pytest.raises(ValueError, match="resolved configs"):
         Pack([unresolved])
 

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from mddpg_cli import sparse
 from mddpg_cli.cli import app
 from mddpg_cli.config import Algo, build_config, load_experiment
-from mddpg_cli.envs import EnvError, make_env, resolve_env_id
+from mddpg_cli.envs import EnvError, make_env, versioned_id
 from mddpg_cli.settings import SETTINGS_DIR
 
 runner = CliRunner()
@@ -236,7 +236,7 @@ def test_settings_file_loads_for_every_method_and_names_its_registered_env(
     for algo in Algo:
         config = build_config(load_experiment(path, algo.value))
         assert config.env == env_id and config.hidden == 64
-    assert resolve_env_id(env_id) == env_id
+    assert versioned_id(env_id) == env_id
     compare = tomllib.loads(path.read_text())["compare"]
     assert set(compare) == {
         "threshold",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import re
@@ -23,7 +24,7 @@ from mddpg_cli import study as studies
 from mddpg_cli import tuning, verdicts
 from mddpg_cli.cli import app
 from mddpg_cli.commands import grid_run
-from mddpg_cli.config import TrainConfig, build_config
+from mddpg_cli.config import TrainConfig
 
 runner = CliRunner()
 PAPER = Path(__file__).resolve().parents[1] / "experiments" / "paper"
@@ -194,18 +195,17 @@ def test_settings_come_from_defaults_env_file_study_file_then_cli_in_that_order(
 ) -> None:
     text = SMALL.replace("hidden = 16", "hidden = 16\ncritic_layer_norm = true\nsigma0 = 0.05")
     study = studies.load(_write(tmp_path, text))
-    cell = studies.cell_settings(study, "Pendulum-v1", "multi-n2", 0, {"ou_dt": 1.0})
-    config = build_config(cell)
+    config = studies.cell(study, "Pendulum-v1", "multi-n2", 0, {"ou_dt": 1.0}).config
     assert config.critic_layer_norm is True  # a TOML bool stays a bool
     assert config.sigma0 == 0.05  # the study file over the env file's 0.1
     assert config.eval_every == 200  # the study's env table over the env file's 2000
-    inverted = build_config(studies.cell_settings(study, "InvertedPendulum-v5", "ddpg", 0, {}))
+    inverted = studies.cell(study, "InvertedPendulum-v5", "ddpg", 0, {}).config
     assert inverted.actor_lr == 1e-4 != TrainConfig().actor_lr  # the env file's, over 1e-3
     assert config.agents == 2 and config.ou_dt == 1.0  # the method's entry, then tuned
-    over = studies.cell_settings(study, "Pendulum-v1", "multi-n2", 0, {}, extra={"sigma0": 0.2})
-    assert over["sigma0"] == 0.2  # the CLI over everything
-    plain = studies.cell_settings(study, "Pendulum-v1", "ddpg", 0, {})
-    assert build_config(plain).resolved().agents == 1  # agents = 2 is multi-n2's alone
+    over = studies.cell(study, "Pendulum-v1", "multi-n2", 0, {}, extra={"sigma0": 0.2})
+    assert over.config.sigma0 == 0.2  # the CLI over everything
+    plain = studies.cell(study, "Pendulum-v1", "ddpg", 0, {})
+    assert plain.config.agents == 1  # agents = 2 is multi-n2's alone
 
 
 TUNE_SPACE = "[tune.space.ddpg]\nou_dt = [0.01, 1.0]"
@@ -268,7 +268,6 @@ def test_run_dry_run_plans_every_cell_and_creates_nothing(tmp_path: Path) -> Non
 def _stored_cells(path: Path, cells: list[tuple[str, int, dict[str, Any]]]) -> Path:
     """Pendulum-v1's database of the small study with a finished run for each (method,
     seed, settings changed from the cell's) in its group, as `study run` would store it."""
-    from mddpg_cli.runner import resolve
     from mddpg_cli.store import Store
 
     study = studies.load(path)
@@ -276,7 +275,7 @@ def _stored_cells(path: Path, cells: list[tuple[str, int, dict[str, Any]]]) -> P
     store = Store(str(db))
     for method, seed, changed in cells:
         (job,) = studies.jobs_for(study, "Pendulum-v1", [method], (seed,), {})
-        config = resolve({**job.settings, **changed}).to_dict()
+        config = dataclasses.replace(job.config, **changed).to_dict()
         run_id = store.create_run(config, device="cpu", group="small-pendulum", name=job.label)
         store.sink(run_id).end("finished", None)
     store.engine.dispose()

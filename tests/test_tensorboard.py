@@ -287,6 +287,7 @@ def test_a_run_trained_on_continues_its_curve(tmp_path: Path) -> None:
 
 def test_a_run_resumed_after_a_hard_stop_drops_what_it_writes_again(tmp_path: Path) -> None:
     from mddpg_cli import runner as training
+    from mddpg_cli.config import build_config
 
     db, out = tmp_path / "runs.db", tmp_path / "tb"
     settings = {
@@ -300,7 +301,7 @@ def test_a_run_resumed_after_a_hard_stop_drops_what_it_writes_again(tmp_path: Pa
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        training.execute(training.resolve(settings), str(db), progress=hard_stop, tensorboard=out)
+        training.execute(build_config(settings), str(db), progress=hard_stop, tensorboard=out)
     folder = out / "Pendulum-v1/multi/seed0-run1"
     before = _both(folder)
     assert _query(db, "select status, checkpoint_env_steps from runs") == [("interrupted", 800)]

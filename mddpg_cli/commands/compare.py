@@ -13,7 +13,6 @@ from rich.console import Console
 from mddpg_cli.commands.formats import FormatOption, OutputFormat, print_records
 from mddpg_cli.commands.grid_run import (
     Backend,
-    check_envs,
     cores,
     estimate_line,
     fit_grid_threads,
@@ -195,7 +194,6 @@ def compare(
     )
     if backend is Backend.local and not dry_run:
         grid.warm_workers(grid.compiles_any(job_list))
-    check_envs(env_ids, job_list)
     if dry_run:
         _dry_run(db, group if resume else None, job_list, pack_size, jobs)
         return

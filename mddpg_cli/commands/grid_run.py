@@ -1,5 +1,5 @@
 """Running a grid from the command line, shared by `compare` and `study run`: the --set,
---pack and --backend options, the env check, the --dry-run plan, and the packs trained
+--pack and --backend options, the --dry-run plan, and the packs trained
 under a live progress table (`train` reads its --set here too).
 """
 
@@ -77,7 +77,7 @@ def fit_grid_threads(
     at_once = min(workers, len(jobs)) or 1
     fitted, said = [], set()
     for job in jobs:
-        asked = job.settings.get("threads", 1)
+        asked = job.config.threads
         fit = threads_that_fit(asked, at_once, cores, busy)
         if job.resume_id is not None or fit >= (asked or cores):
             fitted.append(job)
@@ -86,7 +86,7 @@ def fit_grid_threads(
             line = fewer_threads(f"--set threads={asked}", asked, fit, at_once, cores, busy)
             err.print(line)
             said.add(asked)
-        fitted.append(dataclasses.replace(job, settings={**job.settings, "threads": fit}))
+        fitted.append(dataclasses.replace(job, config=dataclasses.replace(job.config, threads=fit)))
     return fitted
 
 
@@ -187,7 +187,7 @@ class ProgressLog:
         self.ended = {r.id for r in before.values() if r.status in ENDED}
         self.runs = sum(len(pack) for pack in packs)
         self.steps = sum(
-            (before[j.resume_id].budget if j.resume_id in before else j.settings["steps"])
+            (before[j.resume_id].budget if j.resume_id in before else j.config.steps)
             - self.start.get(j.resume_id, 0)
             for pack in packs
             for j in pack
@@ -283,14 +283,13 @@ def _planned(
     """Each pack's run configs, and the env steps each run has done: a resumed run
     continues on its stored settings (and its stored path) from its checkpoint."""
     from mddpg_cli.config import stored_config
-    from mddpg_cli.runner import resolve
 
     configs, done = [], []
     for pack in packs:
         rows = [_row(store, job) for job in pack]
         configs.append(
             [
-                stored_config(row.config) if row else resolve(job.settings)
+                stored_config(row.config) if row else job.config
                 for job, row in zip(pack, rows, strict=True)
             ]
         )
@@ -385,18 +384,6 @@ def runs_per_pack(text: str) -> int | None:
 
 def cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def check_envs(env_ids: list[str], jobs: list[Any]) -> None:
-    """Every env id must make a drivable env before any worker starts."""
-    from mddpg_cli.envs import make_env
-    from mddpg_cli.runner import resolve
-
-    for env_id in env_ids:
-        env, _ = make_env(env_id)
-        env.close()
-    for job in jobs:
-        resolve(job.settings)  # every cell's config is valid
 
 
 def progress_table(

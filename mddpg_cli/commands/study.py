@@ -12,7 +12,6 @@ from rich.console import Console
 
 from mddpg_cli.commands.grid_run import (
     Backend,
-    check_envs,
     cores,
     estimate_line,
     fit_grid_threads,
@@ -95,7 +94,6 @@ def tune(
     if study.tune is None:
         raise MddpgError(f"{file}: has no [tune] table; add one to tune (see docs/study-file.md).")
     chosen_envs = _envs(study, envs)
-    check_envs(chosen_envs, [])  # the cells are checked by `load`
     workers = parallel or study.tune.parallel or cores()
     err = Console(stderr=True)
     err.print(
@@ -192,7 +190,6 @@ def run(
     _check_tuned(study, file, dry_run)
     pack_size = runs_per_pack(pack)
     events = None if tensorboard is None or dry_run else prepare(tensorboard)
-    check_envs(chosen_envs, [])  # the cells are checked by `load`
     tuned = studies.read_tuned(study)
     cells_of = {
         env: studies.jobs_for(

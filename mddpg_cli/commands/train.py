@@ -251,16 +251,15 @@ def _config(
 ) -> tuple[TrainConfig, str]:
     """The run's config, and where its settings came from (for the start line): the
     resumed run's own (with --steps), or defaults < env file < config file < options."""
-    from mddpg_cli import runner
     from mddpg_cli.config import stored_config
-    from mddpg_cli.settings import train_settings
+    from mddpg_cli.settings import resolve
     from mddpg_cli.store import Store
 
     if resume is not None:
         stored = Store(db, create=False).get_run(resume).config
         return stored_config({**stored, **settings}), ""  # settings: only --steps
-    chosen = train_settings(settings, config_file, env_settings=env_settings)
-    return runner.resolve(chosen.values), f", settings: {chosen.sources()}"
+    chosen = resolve(settings, config_file=config_file, env_settings=env_settings)
+    return chosen.config, f", settings: {chosen.sources}"
 
 
 def _fit_threads(config: TrainConfig, err: Console) -> TrainConfig:

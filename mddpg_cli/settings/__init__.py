@@ -3,8 +3,9 @@
 One file per paper env and per sparse-reward task, with its budget, settings and the
 return threshold that `compare` reports "env steps to reach". As in rl-baselines3-zoo,
 `train` applies the env's file by default, and `compare` and `study` apply it to every
-run of the env. Precedence, in one function (`resolve_settings`): field defaults < the
-env's settings file < `--config FILE` or a study file < CLI options.
+run of the env. `resolve` turns a run's settings into its config, in one place for every
+command: field defaults < the env's settings file < `--config FILE` or a study file's
+tables < CLI options.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mddpg_cli.config import FIELDS, PAPER_ENVS, load_experiment
+from mddpg_cli.config import FIELDS, PAPER_ENVS, TrainConfig, build_config, load_experiment
 from mddpg_cli.errors import MddpgError
 
 SETTINGS_DIR = Path(__file__).parent
@@ -82,73 +83,64 @@ def score_range(env_id: str) -> tuple[float, float] | None:
 
 
 @dataclass(frozen=True)
-class TrainSettings:
-    """The settings of one `train` run and the files they came from."""
+class Resolved:
+    """A run's config as `resolve` made it, and where its settings came from."""
 
-    values: dict[str, Any]  # by field name, the env's id resolved and versioned
-    env_file: Path | None  # the env's settings file, if applied
-    config_file: Path | None  # --config FILE, if given
-
-    def sources(self) -> str:
-        """For the start line: which files set the run's settings, lowest first."""
-        files = []
-        if self.env_file is not None:
-            files.append(f"{self.env_file.name} (the env's)")
-        if self.config_file is not None:
-            files.append(str(self.config_file))
-        return ", ".join(files) if files else "defaults"
-
-
-def train_settings(
-    settings: dict[str, Any], config_file: Path | None = None, *, env_settings: bool = True
-) -> TrainSettings:
-    """`train`'s settings: `resolve_settings` with `--config FILE` as the file layer."""
-    from_file: dict[str, Any] = {}
-    if config_file is not None:
-        config_file = config_path(config_file)
-        from_file = load_experiment(config_file, settings.get("algo"))
-    return resolve_settings(settings, from_file, env_settings=env_settings, layer_file=config_file)
+    config: TrainConfig  # typed, checked, automatic values filled: what a pack trains
+    sources: str  # for the start line: the files that set the settings, lowest first
 
 
 @functools.lru_cache(maxsize=256)
 def _versioned(env_id: str) -> str:
-    from mddpg_cli.envs import resolve_env_id  # gymnasium loads only here
+    from mddpg_cli.envs import versioned_id  # gymnasium loads only here
 
-    return resolve_env_id(env_id)
+    return versioned_id(env_id)
 
 
-def resolve_settings(
+def resolve(
     cli: dict[str, Any],
-    layer: dict[str, Any] | None = None,
-    *,
+    *layers: dict[str, Any],
+    config_file: Path | None = None,
     env_settings: bool = True,
-    layer_file: Path | None = None,
-) -> TrainSettings:
-    """The one precedence of every command: defaults < the env's settings file < `layer`
-    (a `--config` file's or a study file's settings, already read) < `cli`.
+) -> Resolved:
+    """One run's settings into the config it trains with, in one place for every command:
+    field defaults < the env's settings file (unless `env_settings` is off) < `--config
+    FILE` < `layers`, lowest first (a grid's or a study file's tables, tuned values) <
+    `cli`. Values stay typed (no KEY=VALUE text).
 
-    `train`, `compare` and `study` all call it; values stay typed (no KEY=VALUE text).
-    The env id (from `cli`, else `layer`, else the default) is resolved to the
-    registered, versioned id first (`HalfCheetah` -> `HalfCheetah-v5`): it picks the
-    env's settings file and is the id stored with the run, so filters by it find it.
-    The method (same order) picks the `[per_algo.NAME]` table of the env's file.
+    The env id (from `cli`, else the highest layer or file that names one, else the
+    default) becomes the registered, versioned id first (`HalfCheetah` -> `HalfCheetah-v5`):
+    it picks the env's settings file and is the id stored with the run, so filters by it
+    find it. The method, found the same way, picks the `[per_algo.NAME]` table of each
+    file. The result is checked and its automatic values filled (`build_config`), so
+    nothing downstream resolves again.
     """
-    layer = layer or {}
-    algo = cli.get("algo", layer.get("algo", FIELDS["algo"].default))
-    env = cli.get("env", layer.get("env", FIELDS["env"].default))
+    if config_file is not None:
+        config_file = config_path(config_file)
+    highest_first = [cli, *reversed(layers)]
+    asked = {
+        name: next((t[name] for t in highest_first if name in t), None) for name in ("algo", "env")
+    }
+    from_file = load_experiment(config_file, asked["algo"]) if config_file is not None else {}
+    algo, env = (
+        asked[name] if asked[name] is not None else from_file.get(name, FIELDS[name].default)
+        for name in ("algo", "env")
+    )
     if isinstance(env, str) and env.strip():  # other values fail the config's own checks
         env = _versioned(env)
     env_file = experiment_file(env) if env_settings and isinstance(env, str) else None
     if (
         env_file is not None
-        and layer_file is not None
-        and env_file.resolve() == layer_file.resolve()
+        and config_file is not None
+        and env_file.resolve() == config_file.resolve()
     ):
         env_file = None  # --config is the env's own file: name it once
     values: dict[str, Any] = {}
     if env_file is not None:
         values.update(load_experiment(env_file, algo if isinstance(algo, str) else None))
-    values.update(layer)
-    values.update(cli)
+    for layer in (from_file, *layers, cli):
+        values.update(layer)
     values["env"] = env
-    return TrainSettings(values, env_file, layer_file)
+    files = [f"{env_file.name} (the env's)"] if env_file is not None else []
+    files += [str(config_file)] if config_file is not None else []
+    return Resolved(build_config(values), ", ".join(files) or "defaults")

@@ -10,7 +10,7 @@ only; the parent polls it for the live view, so both backends look the same from
 One planner (`plan`) matches a grid's cells to the stored runs of its group by their
 settings, for `compare --resume`, `study run` and `study tune` alike: a finished run is
 kept, an interrupted one resumed, a missing one started; one `PackWorker` trains a pack
-in a worker process for each of them.
+in a worker process for each of them, at most so many at once (`Pool`).
 """
 
 from __future__ import annotations
@@ -362,12 +362,39 @@ class PackWorker:
         return self.process.exitcode
 
 
-def stop_all(workers: list[PackWorker]) -> None:
-    """Stop every worker, then wait for each: their runs save checkpoints side by side."""
-    for worker in workers:
-        worker.stop()
-    for worker in workers:
-        worker.wait()
+class Pool:
+    """At most `size` packs training at once, each in a `PackWorker`: the one pool of
+    `compare`, `study run` and `study tune`."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.workers: list[PackWorker] = []
+
+    @property
+    def full(self) -> bool:
+        return len(self.workers) >= self.size
+
+    def start(
+        self, jobs: PackJobs, db: str, group: str, tensorboard: Path | None = None
+    ) -> PackWorker:
+        worker = PackWorker(jobs, db, group, tensorboard)
+        self.workers.append(worker)
+        return worker
+
+    def ended(self) -> list[tuple[PackWorker, int]]:
+        """The workers that have ended since the last call, each with its exit code."""
+        done = [w for w in self.workers if not w.alive]
+        self.workers = [w for w in self.workers if w not in done]
+        return [(w, w.wait()) for w in done]
+
+    def stop(self) -> None:
+        """Stop every worker, then wait for each: their runs save checkpoints side by
+        side, and are marked interrupted."""
+        for worker in self.workers:
+            worker.stop()
+        for worker in self.workers:
+            worker.wait()
+        self.workers = []
 
 
 def compiles_any(jobs: list[Job]) -> bool:
@@ -403,24 +430,22 @@ def run_local(
     """
     previous = signal.signal(signal.SIGTERM, raise_interrupt)  # `kill` stops the grid too
     waiting = list(packs)
-    running: list[PackWorker] = []
+    pool = Pool(workers)
     errors: list[str] = []
     polled = 0.0  # the progress table reads the database: once per POLL_S is enough
     try:
-        while waiting or running:
-            while waiting and len(running) < workers:
-                running.append(PackWorker(waiting.pop(0), db, group, tensorboard))
+        while waiting or pool.workers:
+            while waiting and not pool.full:
+                pool.start(waiting.pop(0), db, group, tensorboard)
             time.sleep(POLL_S / 4)
-            for worker in [w for w in running if not w.alive]:
-                running.remove(worker)
-                code = worker.wait()
+            for worker, code in pool.ended():
                 if code != 0:
                     errors.append(f"{pack_label(worker.jobs)}: the worker exited with code {code}")
             if time.monotonic() - polled >= POLL_S:
                 poll()
                 polled = time.monotonic()
     except KeyboardInterrupt:
-        stop_all(running)
+        pool.stop()
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from mddpg_cli.grid import PackWorker, matches, plan, raise_interrupt, stop_all, warm_workers
+from mddpg_cli.grid import Pool, matches, plan, raise_interrupt, warm_workers
 from mddpg_cli.study import jobs_for
 from mddpg_cli.study_file import Param, Study, short
 
@@ -121,6 +121,7 @@ class _Running:
         trial: Any,
         result: TrialResult,
         jobs: list[Any],
+        pool: Pool,
         db: str,
         reported: int,
         store: Any,
@@ -137,7 +138,7 @@ class _Running:
             self.resumed
         )  # the group's runs before it started (kept seeds)
         self.steps = sum(job.config.steps for job in jobs) - self.start  # to train
-        self.worker = PackWorker(jobs, db, result.group)
+        self.worker = pool.start(jobs, db, result.group)
 
 
 PROGRESS_EVERY_S = 60.0  # a progress line at least this often while trials train
@@ -233,7 +234,7 @@ def tune(
     study.tune.db.parent.mkdir(parents=True, exist_ok=True)
     store = Store(str(study.tune.db))
     store.mark_gone_runs()
-    tuner = _Tuner(study, store, say)
+    tuner = _Tuner(study, store, say, Pool(parallel))
     storage = optuna.storages.RDBStorage(optuna_storage_url(study))
     for env in envs:
         for method in study.methods:
@@ -242,7 +243,7 @@ def tune(
     tuner.announce(price)
     previous = signal.signal(signal.SIGTERM, raise_interrupt)  # `kill` stops it like Ctrl-C
     try:
-        tuner.run(parallel)
+        tuner.run()
     except KeyboardInterrupt:
         tuner.stop()
         raise
@@ -258,7 +259,7 @@ class _Tuner:
     """One `study tune`: each env and method's Optuna study and the trials it has left,
     the trials training (one pack each, in a worker process), and every trial's result."""
 
-    def __init__(self, study: Study, store: Any, say: Callable[[str], None]) -> None:
+    def __init__(self, study: Study, store: Any, say: Callable[[str], None], pool: Pool) -> None:
         from mddpg_cli.database import database_url
 
         assert study.tune is not None
@@ -267,6 +268,7 @@ class _Tuner:
         self.results: list[TrialResult] = []
         self.sources: list[tuple[str, str, Any, int]] = []  # env, method, study, trials left
         self.resumed: list[Waiting] = []  # trials left running by an earlier tuning
+        self.pool = pool  # the workers of the trials training
         self.running: list[_Running] = []
         self.deferred: list[Waiting] = []  # trials whose twin is training
         self.progress = _Progress(0, 0)
@@ -345,11 +347,11 @@ class _Tuner:
         every = fresh + [(env, method) for env, method, *_ in self.resumed]
         self.progress = _Progress(len(every), sum(self.planned(e, m) for e, m in every))
 
-    def run(self, workers: int) -> None:
-        """Start trials while fewer than `workers` train, poll them, until none is left."""
+    def run(self) -> None:
+        """Start trials while the pool has room, poll them, until none is left."""
         queue = list(self.resumed)
         while True:
-            while len(self.running) < workers:
+            while not self.pool.full:
                 waiting = queue.pop(0) if queue else self._ask()
                 if waiting is None:
                     break
@@ -366,6 +368,7 @@ class _Tuner:
                     self.results.append(job.result)
                     queue += self.deferred  # a twin of a trial that ended is read, not trained
                     self.deferred.clear()
+            self.pool.ended()  # the trials' own polls have read their exit codes
             line = self.progress.line(self.running, self.store)
             if line is not None:
                 self.say(line)
@@ -396,7 +399,7 @@ class _Tuner:
             self._read(opt, trial, result, [run for _, run in laid.kept])
             self.progress.started(self.planned(env, method), None)
             return None
-        job = _Running(opt, trial, result, laid.todo, self.url, reported, self.store)
+        job = _Running(opt, trial, result, laid.todo, self.pool, self.url, reported, self.store)
         self.progress.started(self.planned(env, method), job)
         self.say(f"trial {group}: {self._start_line(env, job, len(laid.todo))}")
         return job
@@ -430,7 +433,7 @@ class _Tuner:
 
     def stop(self) -> None:
         """Ctrl-C or kill: each training trial's runs save a checkpoint and end."""
-        stop_all([job.worker for job in self.running])
+        self.pool.stop()
         self.store.mark_gone_runs()
 
 

@@ -664,7 +664,29 @@ def test_a_resume_with_other_settings_is_refused_and_trains_nothing(tmp_path: Pa
     same = runner.invoke(app, ["compare", *grid, "--resume"])  # as it started: all kept
     assert same.exit_code == 0, same.output
     assert "2 kept, 0 resumed" in " ".join(same.stderr.split())
+    assert "finished in" not in same.stderr  # nothing to train: no empty progress table
     assert _statuses(str(db), "g") == before
+
+
+def test_a_pool_trains_at_most_its_size_at_once_and_hands_back_each_worker_that_ended(
+    tmp_path: Path,
+) -> None:
+    from mddpg_cli.database import database_url
+    from mddpg_cli.store import Store
+
+    db = database_url(str(tmp_path / "pool.db"))
+    Store(db)  # the schema, before the workers
+    tiny = {"hidden": 16, "batch_size": 8, "learning_starts": 100, "eval_every": 0}
+    jobs = grid.build_grid(["Pendulum-v1"], ["ddpg"], 2, 200, {**tiny, "eval_episodes": 1})
+    pool = grid.Pool(1)
+    first = pool.start(jobs[:1], db, "pool")
+    assert pool.full and pool.workers == [first]
+    ended: list[tuple[grid.PackWorker, int]] = []
+    while not ended:  # until the worker has ended
+        first.process.join(timeout=1.0)
+        ended = pool.ended()
+    assert ended == [(first, 0)] and not pool.full and pool.workers == []
+    assert _statuses(db, "pool") == [("ddpg", "finished", 200)]
 
 
 def test_report_csv_has_one_row_per_env_and_method(grid_db: tuple[Path, str, Any]) -> None:

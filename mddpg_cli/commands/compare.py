@@ -13,14 +13,12 @@ from rich.console import Console
 from mddpg_cli.commands.formats import FormatOption, OutputFormat, print_records
 from mddpg_cli.commands.grid_run import (
     Backend,
+    Training,
     cores,
-    estimate_line,
-    fit_grid_threads,
-    grid_estimate,
     parse_sets,
-    print_plan,
     runs_per_pack,
-    train_packs,
+    show_plan,
+    train_grid,
 )
 from mddpg_cli.commands.options import (
     DEFAULT_DB,
@@ -192,34 +190,29 @@ def compare(
     job_list = grid.build_grid(
         env_ids, algo_names, seeds, steps, parse_sets(overrides or []), first_seed=first_seed
     )
-    if backend is Backend.local and not dry_run:
-        grid.warm_workers(grid.compiles_any(job_list))
-    if dry_run:
-        _dry_run(db, group if resume else None, job_list, pack_size, jobs)
-        return
-    events = None if tensorboard is None else tensorboard_dir(tensorboard)
-    store = Store(db, create=not resume)  # only now: a refused grid leaves no new file
-    group, job_list, kept = _group_jobs(store, group, job_list, resume)
-    workers = jobs or cores()
-    notes: list[str] = []
-    err = Console(stderr=True)
-    if backend is Backend.local:  # before packing: a wide pack is measured as it will train
-        job_list = fit_grid_threads(job_list, workers, err)
-    packs = grid.into_packs(job_list, pack_size, workers, notes, err.print)
-    resumed = sum(job.resume_id is not None for job in job_list)
-    err.print(
-        f"group {group}: {len(job_list)} runs to do ({len(env_ids)} env(s) x "
-        f"{len(algo_names)} method(s) x {seeds} seed(s)"
-        + (f"; {kept} kept, {resumed} resumed" if resume else "")
-        + f") in {len(packs)} pack(s), {workers} at once, {backend.value} backend -> {db}"
-    )
-    for note in notes:
-        err.print(note)
-    err.print(estimate_line(grid_estimate(packs, store, workers), workers, len(packs)))
-    errors = train_packs(
-        store, url, group, packs, len(job_list) + kept, workers, backend, address, err,
-        tensorboard=events,
+    how = Training(
+        workers=jobs or cores(), pack_size=pack_size, backend=backend,
+        address=address, err=Console(stderr=True),
+        tensorboard=None if tensorboard is None or dry_run else tensorboard_dir(tensorboard),
     )  # fmt: skip
+    if dry_run:
+        _dry_run(db, group if resume else None, job_list, how)
+        return
+    if backend is Backend.local:
+        grid.warm_workers(grid.compiles_any(job_list))
+    store = Store(db, create=not resume)  # only now: a refused grid leaves no new file
+    group, todo, kept = _group_jobs(store, group, job_list, resume)
+
+    def head(packs: int) -> str:
+        resumed = sum(job.resume_id is not None for job in todo)
+        return (
+            f"group {group}: {len(todo)} runs to do ({len(env_ids)} env(s) x "
+            f"{len(algo_names)} method(s) x {seeds} seed(s)"
+            + (f"; {kept} kept, {resumed} resumed" if resume else "")
+            + f") in {packs} pack(s), {how.workers} at once, {backend.value} backend -> {db}"
+        )
+
+    errors = train_grid(store, url, group, todo, len(job_list), how, head)
     _report(store, group, out, fmt, x, at)
     if errors:
         raise MddpgError(
@@ -257,21 +250,14 @@ def _check_backend(backend: Backend, address: str | None, db: str) -> str:
     return url
 
 
-def _dry_run(
-    db: str, resumed: str | None, job_list: list[Any], pack_size: int | None, jobs: int | None
-) -> None:
+def _dry_run(db: str, resumed: str | None, job_list: list[Any], how: Training) -> None:
     """Print the packs and their time estimate; nothing is trained or created. `resumed`:
     the group a resume would continue."""
-    from mddpg_cli import grid
-
     existing = Path(db).exists() if "://" not in db else True
     plan_store = Store(db, create=False) if existing else None
     if resumed is not None and plan_store is not None:
         job_list, _ = _resumed(plan_store, resumed, job_list)
-    notes: list[str] = []
-    say = Console(stderr=True).print
-    packs = grid.into_packs(job_list, pack_size, jobs or cores(), notes, say, False)
-    print_plan(packs, plan_store, jobs, notes=notes)
+    show_plan(job_list, plan_store, how)
 
 
 def _resumed(store: Store, group: str, job_list: list[Any]) -> tuple[list[Any], int]:

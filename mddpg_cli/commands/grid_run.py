@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
@@ -88,6 +90,78 @@ def fit_grid_threads(
             said.add(asked)
         fitted.append(dataclasses.replace(job, config=dataclasses.replace(job.config, threads=fit)))
     return fitted
+
+
+@dataclass(frozen=True, kw_only=True)
+class Training:
+    """How a command trains its grids (`compare`'s one, each env's of `study run`)."""
+
+    workers: int  # packs at once
+    pack_size: int | None  # `--pack`: None auto, else runs per pack
+    backend: Backend
+    address: str | None  # a Ray cluster's, with the ray backend
+    err: Console
+    load: tuple[int, float] | None = None  # cores and load average (None: now)
+    tensorboard: Path | None = None  # where the runs' curves are written too
+
+
+def train_grid(
+    store: Store,
+    url: str,
+    group: str,
+    todo: list[Any],
+    total: int,
+    how: Training,
+    head: Callable[[int], str],
+    *,
+    also: Store | None = None,
+    again: str | None = None,
+    methods: dict[str, str] | None = None,
+) -> list[str]:
+    """The one way a grid trains, `compare`'s and `study run`'s alike: the cells left to
+    train (`grid.plan` has matched the rest to stored runs) fitted to the free cores,
+    packed, said (`head` of the number of packs, what packing chose, the time estimate
+    from the finished runs of `store` and `also`) and trained under the live view;
+    returns one line per failed pack. `total`: the group's cells, kept ones too."""
+    from mddpg_cli import grid
+
+    if how.backend is Backend.local:  # before packing: a wide pack is measured as it will train
+        todo = fit_grid_threads(todo, how.workers, how.err, how.load)
+    notes: list[str] = []
+    packs = grid.into_packs(todo, how.pack_size, how.workers, notes, how.err.print)
+    how.err.print(head(len(packs)), markup=False, highlight=False)
+    for note in notes:
+        how.err.print(note)
+    if not packs:
+        return []
+    found = grid_estimate(packs, store, how.workers, also)
+    how.err.print(estimate_line(found, how.workers, len(packs)))
+    return train_packs(
+        store, url, group, packs, total, how.workers, how.backend, how.address, how.err,
+        again=again, methods=methods, tensorboard=how.tensorboard,
+    )  # fmt: skip
+
+
+def show_plan(
+    todo: list[Any],
+    store: Store | None,
+    how: Training,
+    *,
+    head: Callable[[int], str] | None = None,
+    also: Store | None = None,
+) -> None:
+    """`--dry-run`, on stdout: `head` of the number of packs, then the packs the cells
+    left to train make, each with its runs and time, and the grid's time from the
+    finished runs of `store` and `also`. Nothing is trained or created, and a wide shape
+    never measured on this machine is planned packed, not measured now."""
+    from mddpg_cli import grid
+
+    notes: list[str] = []
+    packs = grid.into_packs(todo, how.pack_size, how.workers, notes, how.err.print, False)
+    if head is not None:
+        stdout_console().print(head(len(packs)), markup=False, highlight=False)
+    if packs:
+        print_plan(packs, store, how.workers, also, notes)
 
 
 def train_packs(

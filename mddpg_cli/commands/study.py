@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -12,15 +11,15 @@ from rich.console import Console
 
 from mddpg_cli.commands.grid_run import (
     Backend,
+    Training,
     cores,
     estimate_line,
-    fit_grid_threads,
     grid_estimate,
     machine_load,
     parse_sets,
-    print_plan,
     runs_per_pack,
-    train_packs,
+    show_plan,
+    train_grid,
 )
 from mddpg_cli.commands.options import TensorboardOption, stdout_console
 from mddpg_cli.errors import MddpgError
@@ -188,8 +187,12 @@ def run(
             "--set ALGO.KEY=VALUE is compare's; in a study, set it in the method's entry."
         )
     _check_tuned(study, file, dry_run)
-    pack_size = runs_per_pack(pack)
-    events = None if tensorboard is None or dry_run else prepare(tensorboard)
+    how = Training(
+        workers=jobs or study.jobs or cores(), pack_size=runs_per_pack(pack), backend=backend,
+        address=address, err=Console(stderr=True),
+        load=machine_load(),  # once: a later env's grid must not read the earlier one's load
+        tensorboard=None if tensorboard is None or dry_run else prepare(tensorboard),
+    )  # fmt: skip
     tuned = studies.read_tuned(study)
     cells_of = {
         env: studies.jobs_for(
@@ -199,14 +202,9 @@ def run(
     }
     if backend is Backend.local and not dry_run:
         grid.warm_workers(grid.compiles_any([job for jobs in cells_of.values() for job in jobs]))
-    runner = _StudyGrid(
-        study=study, file=file, db=db, backend=backend, address=address,
-        workers=jobs or study.jobs or cores(), pack_size=pack_size, dry_run=dry_run,
-        events=events, err=Console(stderr=True), tuning=_tuning_store(study),
-        load=machine_load(),  # once: a later env's grid must not read the earlier one's load
-    )  # fmt: skip
+    tuning = _tuning_store(study)  # its finished trials scale the estimate
     for env in chosen_envs:
-        runner.env(env, cells_of[env])
+        _run_env(study, file, env, cells_of[env], db, how, tuning, dry_run)
 
 
 def _check_tuned(study: Any, file: Path, dry_run: bool) -> None:
@@ -224,69 +222,49 @@ def _check_tuned(study: Any, file: Path, dry_run: bool) -> None:
     )
 
 
-@dataclass
-class _StudyGrid:
-    """What every env of one `study run` shares: where and how its packs train."""
+def _run_env(
+    study: Any,
+    file: Path,
+    env: str,
+    cells: list[Any],
+    db: str | None,
+    how: Training,
+    tuning: Any,
+    dry_run: bool,
+) -> None:
+    """Plan the env's cells against its stored group, then print the plan (a dry run)
+    or train what is left."""
+    from mddpg_cli import grid
+    from mddpg_cli.database import database_url
+    from mddpg_cli.store import Store
 
-    study: Any
-    file: Path
-    db: str | None
-    backend: Backend
-    address: str | None
-    workers: int
-    pack_size: int | None
-    dry_run: bool
-    events: Path | None
-    err: Console
-    tuning: Any  # the tuning database, whose finished trials scale the estimate
-    load: tuple[int, float]  # the machine's load when the study started
+    path, group = study.db_path(env, db), study.group_name(env)
+    exists = "://" in path or Path(path).exists()
+    store = Store(path, create=False) if exists else None
+    if store is not None:
+        store.mark_gone_runs()
+    laid = grid.plan(store, group, cells)
 
-    def env(self, env: str, cells: list[Any]) -> None:
-        """Plan the env's cells against its stored group, then print the plan (a dry run)
-        or train what is left."""
-        from mddpg_cli import grid
-        from mddpg_cli.database import database_url
-        from mddpg_cli.store import Store
+    def head(packs: int) -> str:
+        return _plan_head(env, group, path, cells, laid, packs)
 
-        path, group = self.study.db_path(env, self.db), self.study.group_name(env)
-        exists = "://" in path or Path(path).exists()
-        store = Store(path, create=False) if exists else None
-        if store is not None:
-            store.mark_gone_runs()
-        laid = grid.plan(store, group, cells)
-        notes: list[str] = []
-        todo = laid.todo
-        if self.backend is Backend.local and not self.dry_run:  # before packing, as compare
-            todo = fit_grid_threads(todo, self.workers, self.err, self.load)
-        packs = grid.into_packs(
-            todo, self.pack_size, self.workers, notes, self.err.print, not self.dry_run
+    if dry_run:
+        show_plan(laid.todo, store, how, head=head, also=tuning)
+        return
+    if not laid.todo:
+        how.err.print(head(0), markup=False, highlight=False)
+        return
+    if store is None and "://" not in path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+    errors = train_grid(
+        store or Store(path), database_url(path), group, laid.todo, len(cells), how, head,
+        also=tuning, again=f"`mddpg study run {file}`",
+        methods={j.label: j.method for j in cells},
+    )  # fmt: skip
+    if errors:
+        raise MddpgError(
+            f"{len(errors)} run(s) of {group} failed; see `mddpg runs --db {path} --group {group}`."
         )
-        head = _plan_head(env, group, path, cells, laid, len(packs))
-        if self.dry_run:
-            stdout_console().print(head, markup=False)
-            if packs:  # each pack, and the time from the rates of finished runs in its db
-                print_plan(packs, store, self.workers, self.tuning, notes)
-            return
-        self.err.print(head, markup=False)
-        for note in notes:
-            self.err.print(note)
-        if not laid.todo:
-            return
-        found = grid_estimate(packs, store, self.workers, self.tuning)
-        self.err.print(estimate_line(found, self.workers, len(packs)))
-        if store is None and "://" not in path:
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-        store = store or Store(path)
-        errors = train_packs(
-            store, database_url(path), group, packs, len(cells), self.workers, self.backend,
-            self.address, self.err, again=f"`mddpg study run {self.file}`",
-            methods={j.label: j.method for j in cells}, tensorboard=self.events,
-        )  # fmt: skip
-        if errors:
-            raise MddpgError(
-                f"{len(errors)} run(s) of {group} failed; see `mddpg runs --db {path} "
-                f"--group {group}`."
-            )
 
 
 def _plan_head(env: str, group: str, path: str, cells: list[Any], laid: Any, packs: int) -> str:

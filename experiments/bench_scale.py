@@ -76,14 +76,14 @@ def update_flops(obs: int, act: int, hidden: int) -> float:
 
 
 def configs(env: str, runs: int, hidden: int) -> list[Any]:
-    from mddpg_cli.config import TrainConfig
+    from mddpg_cli.config import build_config
 
     return [
-        TrainConfig(
+        build_config(dict(
             algo="ddpg", env=env, seed=seed, hidden=hidden, steps=10**9, buffer_size=20_000,
             learning_starts=1, eval_every=0, eval_episodes=EVAL_EPISODES, compile="on",
             threads=1, checkpoint_every=0,
-        )
+        ))
         for seed in range(runs)
     ]  # fmt: skip
 

@@ -35,7 +35,8 @@ POLL_S = 1.0
 
 @dataclass(frozen=True)
 class Job:
-    """One cell of a grid: the run's config, resolved where the grid was built."""
+    """One cell of a grid: the run's config, resolved where the grid was built (a job
+    that resumes a stored run trains that run's stored config)."""
 
     config: TrainConfig
     resume_id: int | None = None  # an interrupted run of the group to continue instead

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from mddpg_cli.config import TrainConfig, build_config, stored_config
+from mddpg_cli.config import TrainConfig, stored_config
 from mddpg_cli.errors import DivergedError, MddpgError, still_running
 from mddpg_cli.records import MetricsSink, Progress, TrainResult
 from mddpg_cli.run import Run
@@ -131,7 +131,6 @@ def resume_pack(
     for row in rows:
         if row.status == "running":
             raise still_running(row)
-        config = stored_config(row.config)
         if row.status == "finished" and row.checkpoint_path is None:
             raise MddpgError(
                 f"run {row.id} already finished and kept no final checkpoint, so it cannot "
@@ -143,7 +142,6 @@ def resume_pack(
                     f"--steps {steps} is not beyond run {row.id}'s {row.env_steps} env "
                     "steps; give a larger budget."
                 )
-            config = build_config({"steps": steps}, base=config)
         elif row.status == "finished":
             raise MddpgError(
                 f"run {row.id} already finished; continue it to a larger budget with "
@@ -157,7 +155,7 @@ def resume_pack(
                 "budget that ends at an episode's end (every episode of an env without "
                 "early ends, e.g. a multiple of 200 on Pendulum-v1)."
             )
-        configs.append(config)
+        configs.append(stored_config({**row.config, **({} if steps is None else {"steps": steps})}))
     pack = Pack(configs)
     try:
         purges: list[Purge | None] = []

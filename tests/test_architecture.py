@@ -172,6 +172,23 @@ def test_the_settings_of_train_visit_each_module_once_on_their_way_to_the_pack(
     ]
 
 
+def test_a_resumed_run_s_settings_go_from_its_row_to_the_pack_through_each_module_once(
+    tmp_path: Path,
+) -> None:
+    db = str(tmp_path / "runs.db")
+    settings = {"env": "Pendulum-v1", "algo": "ddpg", "steps": 200, "learning_starts": 100,
+                "hidden": 16, "batch_size": 8, "eval_every": 0, "eval_episodes": 1,
+                "keep_checkpoint": True}  # fmt: skip
+    run_id = run_train(settings, db=db)
+    trail, back = settings_trail(lambda: run_train({"steps": 400}, db=db, resume=run_id))
+    assert back == []
+    assert trail == [
+        "mddpg_cli.commands.train",  # the command: --steps alone
+        "mddpg_cli.config",  # the stored settings, typed, with the larger budget
+        "mddpg_cli.trainer",  # the pack
+    ]
+
+
 def test_the_trail_finder_sees_settings_go_back_to_a_module() -> None:
     cli = {"env": "Pendulum-v1", "hidden": 16}
     trail, back = settings_trail(lambda: (resolve(cli), build_config(cli)))

@@ -668,7 +668,7 @@ def test_a_resume_with_other_settings_is_refused_and_trains_nothing(tmp_path: Pa
     assert _statuses(str(db), "g") == before
 
 
-def test_a_pool_trains_at_most_its_size_at_once_and_hands_back_each_worker_that_ended(
+def test_a_pool_is_full_at_its_size_and_hands_back_each_worker_that_ended(
     tmp_path: Path,
 ) -> None:
     from mddpg_cli.database import database_url
@@ -681,11 +681,9 @@ def test_a_pool_trains_at_most_its_size_at_once_and_hands_back_each_worker_that_
     pool = grid.Pool(1)
     first = pool.start(jobs[:1], db, "pool")
     assert pool.full and pool.workers == [first]
-    ended: list[tuple[grid.PackWorker, int]] = []
-    while not ended:  # until the worker has ended
-        first.process.join(timeout=1.0)
-        ended = pool.ended()
-    assert ended == [(first, 0)] and not pool.full and pool.workers == []
+    first.wait()  # until its pack has trained
+    assert pool.ended() == [(first, 0)] and not pool.full and pool.workers == []
+    assert pool.ended() == []  # each ended worker is handed back once
     assert _statuses(db, "pool") == [("ddpg", "finished", 200)]
 
 

@@ -160,7 +160,7 @@ def show_plan(
     packs = grid.into_packs(todo, how.pack_size, how.workers, notes, how.err.print, False)
     if head is not None:
         stdout_console().print(head(len(packs)), markup=False, highlight=False)
-    if packs:
+    if packs or head is None:  # without a head, "0 run(s)" says there is nothing to train
         print_plan(packs, store, how.workers, also, notes)
 
 

@@ -203,24 +203,27 @@ def run_train(
     `config_file` < `settings`. With `tensorboard`, the run's curves go there too.
     """
     from mddpg_cli import runner  # torch and gymnasium load only here
+    from mddpg_cli.settings import resolve
     from mddpg_cli.store import Store
     from mddpg_cli.tensorboard import prepare
 
     events = prepare(tensorboard) if tensorboard is not None else None
-    config, sources = _config(settings, config_file, env_settings, db, resume)
     err = Console(stderr=True)
-    if resume is None:  # a resumed run keeps its own threads (its bits depend on them)
-        config = _fit_threads(config, err)
-    bar = _TrainBar(config, err, resumed=resume is not None, sources=sources, db=db, events=events)
-    if config.compile == "on":
-        err.print("compiling the update for this run's shapes (--compile off trains eager)...")
+    bar = _TrainBar(err, resumed=resume is not None, db=db, events=events)
     try:
-        if resume is not None:
+        if resume is not None:  # its stored settings, threads too (its bits depend on them)
+            if Store(db, create=False).get_run(resume).config.get("compile") == "on":
+                err.print(COMPILING)
             run_id, result = runner.resume(
                 resume, db, steps=settings.get("steps"), progress=bar.show,
                 on_start=bar.started, tensorboard=events,
             )  # fmt: skip
         else:
+            chosen = resolve(settings, config_file=config_file, env_settings=env_settings)
+            bar.sources = f", settings: {chosen.sources}"
+            config = _fit_threads(chosen.config, err)
+            if config.compile == "on":
+                err.print(COMPILING)
             run_id, result = runner.execute(
                 config, db, name=name, progress=bar.show, on_start=bar.started,
                 tensorboard=events,
@@ -237,29 +240,12 @@ def run_train(
     finally:
         bar.stop()
     # wall time and rate as the run's row holds them, so `show` says the same
-    wall = Store(db, create=False).get_run(run_id).wall_s
-    _print_summary(run_id, config.algo, config.env, result, wall)
+    row = Store(db, create=False).get_run(run_id)
+    _print_summary(run_id, row.algo, row.env_id, result, row.wall_s)
     return run_id
 
 
-def _config(
-    settings: dict[str, Any],
-    config_file: Path | None,
-    env_settings: bool,
-    db: str,
-    resume: int | None,
-) -> tuple[TrainConfig, str]:
-    """The run's config, and where its settings came from (for the start line): the
-    resumed run's own (with --steps), or defaults < env file < config file < options."""
-    from mddpg_cli.config import stored_config
-    from mddpg_cli.settings import resolve
-    from mddpg_cli.store import Store
-
-    if resume is not None:
-        stored = Store(db, create=False).get_run(resume).config
-        return stored_config({**stored, **settings}), ""  # settings: only --steps
-    chosen = resolve(settings, config_file=config_file, env_settings=env_settings)
-    return chosen.config, f", settings: {chosen.sources}"
+COMPILING = "compiling the update for this run's shapes (--compile off trains eager)..."
 
 
 def _fit_threads(config: TrainConfig, err: Console) -> TrainConfig:
@@ -275,18 +261,9 @@ def _fit_threads(config: TrainConfig, err: Console) -> TrainConfig:
 class _TrainBar:
     """`train`'s progress on stderr: the start line once the run exists, then a bar."""
 
-    def __init__(
-        self,
-        config: TrainConfig,
-        err: Console,
-        *,
-        resumed: bool,
-        sources: str,  # where the settings came from, for the start line
-        db: str,
-        events: Path | None,
-    ) -> None:
-        self.config, self.err, self.resumed = config, err, resumed
-        self.sources, self.db, self.events = sources, db, events
+    def __init__(self, err: Console, *, resumed: bool, db: str, events: Path | None) -> None:
+        self.err, self.resumed, self.db, self.events = err, resumed, db, events
+        self.sources = ""  # where the settings came from, for the start line
         columns = (
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -299,14 +276,14 @@ class _TrainBar:
         )
         self.bar = Progress(*columns, console=err)  # shown once the run exists
         self.task = self.bar.add_task(
-            "env steps", total=config.steps, episodes=0, ret="-", sigma="-", sps="-"
+            "env steps", total=None, episodes=0, ret="-", sigma="-", sps="-"
         )
         self.run_ids: list[int] = []
 
     def started(self, run_id: int, run: Run) -> None:
         from mddpg_cli.population import native_bf16
 
-        c = self.config
+        c = run.config
         self.run_ids.append(run_id)
         verb = f"resuming at env step {run.env_steps}" if self.resumed else "training"
         device = str(run.pack.device)
@@ -323,7 +300,7 @@ class _TrainBar:
             + " (Ctrl-C stops at the episode's end and saves a checkpoint)"
         )
         self.bar.start()
-        self.bar.update(self.task, completed=run.env_steps)
+        self.bar.update(self.task, total=c.steps, completed=run.env_steps)
 
     def show(self, p: Progress_) -> None:
         self.bar.update(

@@ -380,6 +380,25 @@ def test_a_study_page_names_its_methods_and_tables_them_as_the_report_does(
         )
 
 
+def test_a_study_database_made_after_the_dashboard_started_is_shown_at_the_next_load(
+    small_study: Path, tmp_path: Path
+) -> None:
+    from mddpg_cli import study
+
+    for file in small_study.parent.glob("*.toml"):  # the study file and its tuned settings
+        (tmp_path / file.name).write_text(file.read_text())
+    client = _client(studies=(study.load(tmp_path / small_study.name),))
+    before = client.get("/api/runs").json()
+    assert before["databases"] == [] and before["runs"] == []  # no `study run` yet
+    _copy(small_study.parent / "pendulum.db", tmp_path / "pendulum.db")  # as its run makes it
+    after = client.get("/api/runs", params={"since": before["version"]}).json()
+    assert after["databases"] == [{"key": "0", "label": "pendulum.db"}]
+    assert len(after["runs"]) == 6 and [g["name"] for g in after["groups"]] == ["dash-pendulum"]
+    assert client.get("/api/db/0/group", params={"name": "dash-pendulum"}).status_code == 200
+    (panel,) = client.get("/api/study/0", params={"x": "env_steps"}).json()["panels"]
+    assert [line["label"] for line in panel["lines"]] == ["ddpg", "multi"]
+
+
 def test_the_tuning_page_scores_each_trial_and_marks_the_chosen_one(small_study: Path) -> None:
     import tomllib
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import ipaddress
 import socket
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
@@ -61,18 +61,14 @@ def dashboard(
 
     loaded = [study_module.load(p) for p in study or []]
     targets = db if db else ([] if loaded else [DEFAULT_DB])
-    for s in loaded:  # a study's databases that exist are shown with their runs too
-        targets += [s.db_path(env) for env in s.envs if _exists(s.db_path(env))]
     stores: dict[str, Store] = {}
     for target in targets:
         key = str(Path(target).resolve()) if "://" not in target else target
         if key not in stores:
             stores[key] = Store(target, create=False, read_only=True)
     dbs = [Database(str(k), label_of(s), s) for k, s in enumerate(stores.values())]
-    studies = [
-        StudySource(str(k), s, {p: stores[str(Path(p).resolve())] for p in _paths(s)})
-        for k, s in enumerate(loaded)
-    ]
+    # A study's databases are shown with their runs too, once they exist (the app finds them).
+    studies = [StudySource(str(k), s) for k, s in enumerate(loaded)]
     sock = _listen(host, port)
     if not _loopback(host):
         typer.secho(
@@ -85,19 +81,6 @@ def dashboard(
     bound = sock.getsockname()[1]
     typer.echo(f"dashboard of {shown} at http://{_url_host(host)}:{bound}/ (Ctrl-C stops it)")
     _serve(create_app(dbs, studies, poll_ms=int(refresh * 1000)), sock)
-
-
-def _exists(target: str) -> bool:
-    return "://" in target or Path(target).exists()
-
-
-def _paths(study: Any) -> list[str]:
-    """The study's run databases that are files and exist (servers are opened on use)."""
-    return [
-        study.db_path(e)
-        for e in study.envs
-        if "://" not in study.db_path(e) and _exists(study.db_path(e))
-    ]
 
 
 def _listen(host: str, port: int) -> socket.socket:

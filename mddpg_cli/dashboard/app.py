@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import threading
 from collections.abc import AsyncIterator, Awaitable, Callable
 from importlib import resources
 from pathlib import Path
@@ -52,12 +53,35 @@ class Dashboard:
 
     def __init__(self, dbs: list[Database], studies: list[StudySource], poll_ms: int) -> None:
         self.dbs = {db.key: db for db in dbs}
+        self.places = {_place(db.store.target): db for db in dbs}  # file path or URL -> db
         self.studies = {s.key: s for s in studies}
         self.poll_ms = poll_ms
         self.cache = Cache()
         self.strips: dict[tuple[str, int, str], bytes] = {}  # frames.png, by run
+        self.finding = threading.Lock()
+        self.find_study_databases()
+
+    def find_study_databases(self) -> None:
+        """Show each study's run databases that exist, among the databases (a database
+        given by --db too is one database): those that the study's first `study run`
+        creates after the dashboard started appear at the next load of a page."""
+        with self.finding:
+            for src in self.studies.values():
+                for env in src.study.envs:
+                    path = src.study.db_path(env)
+                    if "://" not in path and not Path(path).exists():
+                        continue
+                    place = _place(path)
+                    if place in self.places:
+                        src.stores.setdefault(path, self.places[place].store)
+                        continue
+                    store = src.store(path)
+                    db = Database(str(len(self.dbs)), views.label_of(store), store)
+                    self.dbs[db.key] = self.places[place] = db
 
     def db(self, key: str) -> Database:
+        if key not in self.dbs:
+            self.find_study_databases()
         if key not in self.dbs:
             raise NotFound(f"no database {key!r} here; the runs page lists the databases.")
         return self.dbs[key]
@@ -68,7 +92,8 @@ class Dashboard:
         return self.studies[key]
 
     def runs_version(self) -> str:
-        parts = [views.fingerprint(db.store) for db in self.dbs.values()]
+        self.find_study_databases()
+        parts = [views.fingerprint(db.store) for db in list(self.dbs.values())]
         return views.hash_of(parts)
 
     def close(self) -> None:
@@ -93,6 +118,11 @@ class Dashboard:
         for db in self.dbs.values():
             for group in sorted({r.group_name for r in db.store.runs() if r.group_name}):
                 views.group_page(db, group, "env_steps", self.cache)
+
+
+def _place(target: str) -> str:
+    """Where a database is: its file's absolute path, or its URL."""
+    return target if "://" in target else str(Path(target).resolve())
 
 
 def _clock(request: Request) -> str:
@@ -121,8 +151,9 @@ class Pages(Dashboard):
     data, as (version, compute) so that an unchanged page is not computed."""
 
     def runs(self, request: Request) -> Data:
+        version = self.runs_version()  # first: it shows a study database that appeared
         dbs, studies = list(self.dbs.values()), list(self.studies.values())
-        return self.runs_version(), lambda: views.runs_page(dbs, studies)
+        return version, lambda: views.runs_page(dbs, studies)
 
     def run(self, request: Request) -> Data:
         db, run_id = self.check_run(request)

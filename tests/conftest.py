@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sqlite3
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -22,6 +24,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ["MDDPG_CACHE_DIR"] = tempfile.mkdtemp(prefix="mddpg-cache-")
 # A compiled update that ran out of recompiles would quietly run eager: fail instead.
 torch._dynamo.config.fail_on_recompile_limit_hit = True
+
+
+@contextlib.contextmanager
+def connected(path: Path | str) -> Iterator[sqlite3.Connection]:
+    """An SQLite connection of the block: what it did is committed at the end (as
+    sqlite3's own `with` does) and it is closed (which sqlite3's own `with` leaves to
+    the garbage collector)."""
+    with contextlib.closing(sqlite3.connect(path)) as con, con:
+        yield con
+
 
 # Small networks and budgets: real envs, real updates, seconds per run.
 TINY: dict[str, Any] = {

@@ -17,7 +17,7 @@ from mddpg_cli.cli import app
 from mddpg_cli.commands import grid_run
 from mddpg_cli.settings import SETTINGS_DIR
 from mddpg_cli.store import Store
-from tests.conftest import TINY_CLI
+from tests.conftest import TINY_CLI, connected
 
 runner = CliRunner()
 TINY_ARGS = TINY_CLI
@@ -32,7 +32,7 @@ def train(db: Path, *args: str) -> tuple[int, int]:
 
 
 def rows(db: Path, sql: str) -> list[tuple]:
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         return con.execute(sql).fetchall()
 
 
@@ -401,7 +401,7 @@ def _integrity(db: Path) -> str:
 def test_a_read_only_database_is_refused_for_writing_and_left_as_it_was(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
     assert train(db, "--algo", "ddpg", "--steps", "200")[0] == 0
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     before = db.read_bytes()
     read_only = f"sqlite:///file:{db}?mode=ro&uri=true"
@@ -458,7 +458,7 @@ def test_a_full_disk_is_one_line_and_leaves_the_database_sound(small_disk: Path)
 
 # ------------------------------------------------------------ output formats
 def _stored_runs(db: Path) -> list[dict[str, Any]]:
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         con.row_factory = sqlite3.Row
         return [dict(r) for r in con.execute("select * from runs order by id")]
 
@@ -771,7 +771,7 @@ def test_train_s_summary_and_show_give_the_same_wall_time_and_rate(tmp_path: Pat
 
 def _damage(db: Path, table: str | None) -> None:
     """Overwrite the root page of `table` (None: every page but the first) with junk."""
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         size = con.execute("pragma page_size").fetchone()[0]
         pages = con.execute("pragma page_count").fetchone()[0]
         found = con.execute("select rootpage from sqlite_master where name = ?", (table,))

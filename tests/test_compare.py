@@ -6,7 +6,6 @@ import dataclasses
 import json
 import os
 import re
-import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -17,14 +16,14 @@ from mddpg_cli import cost, grid
 from mddpg_cli.cli import app
 from mddpg_cli.commands import grid_run
 from mddpg_cli.stats import iqm, mean_ci, probability_of_improvement
-from tests.conftest import GRID_ARGS
+from tests.conftest import GRID_ARGS, connected
 
 runner = CliRunner()
 
 
 def test_every_run_of_the_grid_completes_into_one_file(grid_db: tuple[Path, str, Any]) -> None:
     db, group, result = grid_db
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         runs = con.execute(
             "select env_id, algo, seed, status, env_steps, group_name from runs order by id"
         ).fetchall()
@@ -102,7 +101,7 @@ def test_the_grid_trains_as_packs_of_runs_that_share_their_update_settings(
     grid_db: tuple[Path, str, Any],
 ) -> None:
     db, _, result = grid_db
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         packs = con.execute(
             "select env_id, pack, count(*) from runs group by env_id, pack order by env_id"
         ).fetchall()
@@ -131,7 +130,7 @@ def test_dry_run_prints_the_packs_and_an_estimate_and_creates_nothing(
     assert known.exit_code == 0, known.output
     assert "900 env steps each" in known.stdout
     assert "to 2 finished pack(s) of its shapes in the database" in known.stdout
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         assert con.execute("select count(*) from runs").fetchone()[0] == 12  # nothing new
 
 
@@ -221,7 +220,7 @@ def test_a_grid_takes_no_more_threads_than_the_free_cores_share_out(
     fit = max(1, cores // 2)
     said = f"--set threads=0 asks for {2 * cores} cores and {cores} of {cores} are free now"
     assert said in result.stderr.replace("\n", " ")
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         stored = [json.loads(c)["threads"] for (c,) in con.execute("select config from runs")]
     assert stored == [fit, fit]
 
@@ -237,7 +236,7 @@ def test_per_method_settings_and_first_seed_reach_only_their_runs(tmp_path: Path
         ],
     )  # fmt: skip
     assert result.exit_code == 0, result.output
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         rows = con.execute("select algo, seed, config from runs order by algo").fetchall()
     assert [(algo, seed) for algo, seed, _ in rows] == [("ddpg", 100), ("multi", 100)]
     dts = {algo: json.loads(config)["ou_dt"] for algo, _, config in rows}
@@ -507,7 +506,7 @@ def test_a_tiny_grid_runs_into_postgresql(postgres_url: str, tmp_path: Path) -> 
 # ------------------------------------------------------------- report formats
 def _final_scores(db: Path, group: str) -> dict[tuple[str, str], list[float]]:
     """Each finished run's last evaluation, straight from SQL, by (env, algo)."""
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         found = con.execute(
             "select r.env_id, r.algo, e.mean_return from runs r join evaluations e"
             " on e.run_id = r.id where r.group_name = ? and r.status = 'finished' and"
@@ -574,7 +573,7 @@ def test_the_agent_steps_view_compares_every_run_at_multi_s_experience_per_agent
     result = _report(db, group, "--format", "json", "--x", "agent_steps")
     assert result.exit_code == 0, result.output
     records = json.loads(result.stdout)
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         curves = con.execute(
             "select r.env_id, r.algo, r.id, 1.0 * e.env_steps / r.agents, e.mean_return "
             "from runs r join evaluations e on e.run_id = r.id where r.group_name = ? "

@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +17,7 @@ from mddpg_cli.cost import Member, Work
 from mddpg_cli.runner import execute
 from mddpg_cli.store import Store
 from mddpg_cli.trainer import Pack
-from tests.conftest import ListSink, tiny_config
+from tests.conftest import ListSink, connected, tiny_config
 
 DDPG = Member(
     agents=1, steps=100, learning_starts=10, eval_every=50, eval_episodes=2, eval_length=20
@@ -208,7 +207,7 @@ def test_stored_packs_scale_the_estimate_at_the_rates_of_their_own_mix_of_method
     for config in (ddpg, multi):  # one finished pack of both, 100 s on the clock
         run_id = store.create_run(config.to_dict(), device="cpu", pack="p1")
         store.finish_run(run_id, "finished")
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         con.execute("update runs set wall_s = 100.0")
     con.close()
     found = cost.estimate([[multi, multi]], workers=1, stores=[Store(str(db), create=False)])

@@ -3,7 +3,6 @@ create nothing; no command ever writes to a file that is not an SQLite database.
 
 from __future__ import annotations
 
-import sqlite3
 from pathlib import Path
 
 import pytest
@@ -11,7 +10,7 @@ from typer.testing import CliRunner
 
 from mddpg_cli.cli import app
 from mddpg_cli.database import sqlite_file
-from tests.conftest import TINY_CLI
+from tests.conftest import TINY_CLI, connected
 
 runner = CliRunner()
 
@@ -81,7 +80,7 @@ def test_reading_an_empty_database_is_refused_and_leaves_it_empty(
 
 def test_a_database_of_another_program_is_refused_and_left_alone(tmp_path: Path) -> None:
     other = tmp_path / "shop.db"
-    with sqlite3.connect(other) as con:
+    with connected(other) as con:
         con.execute("create table customers (id integer primary key, name text)")
     before = other.read_bytes()
     result = runner.invoke(app, ["train", *TINY_CLI, "--steps", "200", "--db", str(other)])

@@ -5,7 +5,6 @@ the CPU that re-simulated them."""
 
 from __future__ import annotations
 
-import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ from mddpg_cli import runner as training
 from mddpg_cli.cli import app
 from mddpg_cli.cost import cpu
 from mddpg_cli.store import Store
-from tests.conftest import tiny_config
+from tests.conftest import connected, tiny_config
 
 cli = CliRunner()
 
@@ -52,7 +51,7 @@ def test_a_halfcheetah_evaluation_records_the_share_of_steps_on_its_back(tmp_pat
 
 def _forget_episodes(db: Path) -> None:
     """The database as a run trained before revision 3 left it: no evaluation episodes."""
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         con.execute("delete from eval_episodes")
 
 

@@ -4,7 +4,6 @@ runtime) runs where mddpg cannot be imported, giving the stored policy's env act
 from __future__ import annotations
 
 import json
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +17,7 @@ from mddpg_cli.cli import app
 from mddpg_cli.envs import make_env
 from mddpg_cli.playback import actor_from_policy
 from mddpg_cli.store import Store
-from tests.conftest import TINY_CLI
+from tests.conftest import TINY_CLI, connected
 
 runner = CliRunner()
 ENV = "InvertedPendulum-v5"  # action bounds [-3, 3]: the rescaling shows
@@ -137,9 +136,9 @@ def test_exported_actions_lie_in_the_envs_bounds_not_in_tanh_units(
     # A tiny run's actor is far from saturated (and LayerNorm undoes any scaling of the
     # observations): scaled by 100, the stored weights drive the tanh to +-1 for sure.
     db = tmp_path / "saturated.db"
-    with sqlite3.connect(trained) as source, sqlite3.connect(db) as copy:
+    with connected(trained) as source, connected(db) as copy:
         source.backup(copy)  # with the rows still in the WAL file, unlike a file copy
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         (row,) = con.execute("select params from policies where kind = 'final'").fetchone()
         params = np.frombuffer(row, dtype=np.float32) * np.float32(100.0)
         con.execute("update policies set params = ? where kind = 'final'", (params.tobytes(),))

@@ -21,7 +21,7 @@ from mddpg_cli.cli import app
 from mddpg_cli.database import SCHEMA_REVISION, database_url
 from mddpg_cli.models import Base
 from mddpg_cli.store import Store, read_frame
-from tests.conftest import TINY_CLI
+from tests.conftest import TINY_CLI, connected
 
 runner = CliRunner()
 SAMPLE = Path(__file__).parent / "data" / "release-1.db"  # runs.db.sample of the first release
@@ -43,7 +43,7 @@ def _files(folder: Path) -> dict[str, bytes]:
 def _sqlite_rows(db: Path) -> dict[str, list[dict[str, Any]]]:
     """Every row of every table as plain sqlite3 reads it, with JSON and dates decoded."""
     tables: dict[str, list[dict[str, Any]]] = {}
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         con.row_factory = sqlite3.Row
         for name in ("runs", "episodes", "agent_episodes", "evaluations", "policies"):
             order = KEYS.get(name, "run_id, idx" if name == "evaluations" else "run_id, kind")
@@ -143,7 +143,7 @@ def test_upgrade_adds_the_later_columns_and_tables_empty(release_1_db: Path) -> 
     assert {run.pack for run in store.runs()} == {None}  # revision 2
     assert {e.complete for e in store.episodes(19)} == {None}
     assert store.runs_with_eval_episodes() == set()  # revision 3
-    with sqlite3.connect(release_1_db) as con:
+    with connected(release_1_db) as con:
         assert con.execute("select version_num from alembic_version").fetchall() == [("3",)]
         assert con.execute("select value from meta").fetchall() == [("3",)]
 
@@ -178,14 +178,14 @@ def test_upgrading_twice_changes_nothing_the_second_time(release_1_db: Path) -> 
 
 
 def test_a_failed_upgrade_leaves_the_database_at_its_revision(release_1_db: Path) -> None:
-    with sqlite3.connect(release_1_db) as con:  # revision 2 cannot add this column again
+    with connected(release_1_db) as con:  # revision 2 cannot add this column again
         con.execute("alter table runs add column pack varchar(64)")
     before = _sqlite_rows(release_1_db)
     result = runner.invoke(app, ["db", "upgrade", "--db", str(release_1_db)])
     assert result.exit_code == 1, result.output
     assert "failed" in result.stderr and "left at revision 1" in result.stderr
     assert result.stderr.count("\n") == 1
-    with sqlite3.connect(release_1_db) as con:
+    with connected(release_1_db) as con:
         tables = {name for (name,) in con.execute("select name from sqlite_master")}
         episode_columns = {row[1] for row in con.execute("pragma table_info(episodes)")}
     assert "alembic_version" not in tables and "complete" not in episode_columns

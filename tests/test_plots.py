@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sqlite3
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from mddpg_cli.plots import COLOURS, DELTA_COLOUR, THRESHOLD_COLOUR
 from mddpg_cli.report import compare_runs
 from mddpg_cli.settings import threshold
 from mddpg_cli.store import RunFilter, Store
-from tests.conftest import TINY_CLI
+from tests.conftest import TINY_CLI, connected
 
 runner = CliRunner()
 
@@ -99,7 +98,7 @@ def test_a_single_multi_run_draws_every_agent_as_a_thin_line(
     grid_db: tuple[Path, str, Any], tmp_path: Path
 ) -> None:
     db, _, _ = grid_db
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         (run_id,) = con.execute(
             "select id from runs where algo = 'multi' order by episodes desc limit 1"
         ).fetchone()
@@ -135,11 +134,13 @@ def test_bad_plot_input_is_one_line(
     grid_db: tuple[Path, str, Any], tmp_path: Path, args: list[str], message: str
 ) -> None:
     db, _, _ = grid_db
-    before = db.stat().st_size, sqlite3.connect(db).execute("select count(*) from runs").fetchone()
+    with connected(db) as con:
+        before = db.stat().st_size, con.execute("select count(*) from runs").fetchone()
     result = runner.invoke(app, ["plot", "--db", str(db), *args])
     assert result.exit_code == 1, result.output
     assert message in result.stderr and result.stderr.count("\n") == 1, result.stderr
-    assert sqlite3.connect(db).execute("select count(*) from runs").fetchone() == before[1]
+    with connected(db) as con:
+        assert con.execute("select count(*) from runs").fetchone() == before[1]
 
 
 @pytest.mark.parametrize("table", ["runs", "episodes", "agents", "evals"])
@@ -155,7 +156,7 @@ def test_export_round_trips_through_pandas(
     assert result.exit_code == 0, result.output
     frame = pd.read_csv(out) if suffix == ".csv" else pd.read_parquet(out)
     sql_table = {"agents": "agent_episodes", "evals": "evaluations"}.get(table, table)
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         expected = pd.read_sql(f"select * from {sql_table}", con)
     assert len(frame) == len(expected) > 0
     numeric = "mean_return" if table == "evals" else "env_steps"
@@ -197,7 +198,7 @@ def settings_db(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[st
 
 def _evals(db: Path, run_id: int, x: str = "env_steps") -> tuple[np.ndarray, np.ndarray]:
     """A run's evaluations straight from SQL: x (env_steps or wall_s) and mean return."""
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         rows = con.execute(
             f"select {x}, mean_return from evaluations where run_id = ? order by idx",
             (run_id,),
@@ -373,13 +374,13 @@ def test_a_run_stops_counting_after_its_last_evaluation_on_any_clock(
 ) -> None:
     source, ids = settings_db
     db = tmp_path / "runs.db"
-    with sqlite3.connect(source) as src, sqlite3.connect(db) as dst:
+    with connected(source) as src, connected(db) as dst:
         src.backup(dst)
     wall_a, returns_a = _evals(db, ids["a"], "wall_s")
     # The short run's only evaluation between run a's first and last ones on the wall
     # clock, by construction (a loaded machine can make a short run's seconds anything).
     wall_short = float(wall_a[0] + wall_a[-1]) / 2
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         con.execute(
             "update evaluations set wall_s = ? where run_id = ?", (wall_short, ids["short"])
         )
@@ -549,7 +550,7 @@ def test_export_rows_name_their_run(
     )
     assert result.exit_code == 0, result.output
     frame = pd.read_csv(out, keep_default_na=False)
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         runs = pd.read_sql("select id, env_id, algo, seed, group_name, name from runs", con)
     identity = frame[["run_id", "env_id", "algo", "seed", "group_name", "name"]].drop_duplicates()
     expected = runs.rename(columns={"id": "run_id"}).fillna("")
@@ -707,7 +708,7 @@ def test_plot_without_out_writes_beside_the_database_named_by_group_and_axes(
 ) -> None:
     db = tmp_path / "here" / "runs.db"
     db.parent.mkdir()
-    with sqlite3.connect(grid_db[0]) as source, sqlite3.connect(db) as copy:
+    with connected(grid_db[0]) as source, connected(db) as copy:
         source.backup(copy)  # the grid's database as it stands, its WAL included
     for extra, name in (([], "tiny.png"), (["--y", "sigma"], "tiny-sigma-env_steps.png")):
         result = runner.invoke(app, ["plot", "--group", "tiny", *extra, "--db", str(db)])

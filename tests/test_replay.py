@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -12,12 +11,13 @@ import pytest
 from typer.testing import CliRunner
 
 from mddpg_cli.cli import app
+from tests.conftest import connected
 
 runner = CliRunner()
 
 
 def _run(db: Path, env: str, algo: str = "multi") -> int:
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         (run_id,) = con.execute(
             "select id from runs where env_id = ? and algo = ? limit 1", (env, algo)
         ).fetchone()

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from mddpg_cli.trainer import StopRequested
-from tests.conftest import TINY_CLI, ListSink, solo
+from tests.conftest import TINY_CLI, ListSink, connected, solo
 
 SETTINGS = dict(algo="multi", env="Pendulum-v1", steps=2400, eval_every=500, checkpoint_every=600)
 
@@ -75,7 +75,7 @@ CLI = [
 
 
 def _episode_returns(db: Path, run_id: int) -> list[tuple[int, int, float]]:
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         return con.execute(
             "select episode, agent, episode_return from agent_episodes where "
             "run_id = ? order by episode, agent",
@@ -84,12 +84,12 @@ def _episode_returns(db: Path, run_id: int) -> list[tuple[int, int, float]]:
 
 
 def _status(db: Path, run_id: int) -> str:
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         return con.execute("select status from runs where id = ?", (run_id,)).fetchone()[0]
 
 
 def _integrity(db: Path) -> str:
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         return con.execute("PRAGMA integrity_check").fetchone()[0]
 
 
@@ -121,7 +121,7 @@ def _wait_for_episodes(db: Path, count: int, proc: subprocess.Popen[str]) -> Non
     while proc.poll() is None:
         if db.exists():
             try:
-                with sqlite3.connect(db) as con:
+                with connected(db) as con:
                     done = con.execute("select count(*) from episodes").fetchone()[0]
                 if done >= count:
                     return
@@ -179,7 +179,7 @@ def test_kill_9_leaves_a_sound_database_and_the_run_resumes_exactly(
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)
     assert _integrity(db) == "ok"
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         written = con.execute("select count(*) from episodes").fetchone()[0]
     assert written >= 1 + trial and _status(db, 1) == "running"
     listed = subprocess.run(
@@ -253,7 +253,7 @@ def test_a_finished_run_with_its_kept_checkpoint_trains_on_to_a_larger_budget(
     assert list((tmp_path / "runs.db.checkpoints").glob("run-1/checkpoint.pt"))
     longer = _train_cli("--resume", "1", "--steps", "1000", "--db", str(db))
     assert longer.returncode == 0, longer.stderr
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         status, budget, steps = con.execute(
             "select status, budget, env_steps from runs where id = 1"
         ).fetchone()
@@ -267,7 +267,7 @@ def test_a_finished_run_with_its_kept_checkpoint_trains_on_to_a_larger_budget(
     # Trained on in one go, the same run gives the same episodes.
     again = _train_cli(*args, "--steps", "1000", "--db", str(tmp_path / "again.db"))
     assert again.returncode == 0, again.stderr
-    with sqlite3.connect(db) as a, sqlite3.connect(tmp_path / "again.db") as b:
+    with connected(db) as a, connected(tmp_path / "again.db") as b:
         query = "select episode_return from episodes order by idx"
         assert a.execute(query).fetchall() == b.execute(query).fetchall()
 
@@ -286,7 +286,7 @@ def test_trained_on_from_an_episode_end_it_is_as_if_trained_in_one_go(tmp_path: 
         "select evaluation, episode, episode_return, length from eval_episodes order by 1, 2",
         "select kind, env_steps, eval_return, params from policies order by kind",
     ]
-    with sqlite3.connect(split) as a, sqlite3.connect(whole) as b:
+    with connected(split) as a, connected(whole) as b:
         for query in queries:
             assert a.execute(query).fetchall() == b.execute(query).fetchall(), query
         assert [e for (_, e, _) in a.execute(queries[1])] == [400, 800, 1200, 1600]
@@ -301,7 +301,7 @@ def test_training_on_a_run_whose_budget_cut_an_episode_is_refused(tmp_path: Path
     on = _train_cli("--resume", "1", "--steps", "1000", "--db", str(db))
     assert on.returncode == 1 and len(on.stderr.strip().splitlines()) == 1, on.stderr
     assert "cut its last episode short" in on.stderr and "--steps 1000" in on.stderr
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         assert con.execute("select status, env_steps from runs").fetchall() == [("finished", 700)]
 
 
@@ -338,7 +338,7 @@ GRID = [
 
 
 def _group_returns(db: Path) -> list[tuple[str, int, int, int, float]]:
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         return con.execute(
             "select r.algo, r.seed, a.episode, a.agent, a.episode_return from agent_episodes a "
             "join runs r on r.id = a.run_id order by r.algo, r.seed, a.episode, a.agent"
@@ -366,7 +366,7 @@ def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path
     while proc.poll() is None:  # until some runs of the pack are done, the others under way
         time.sleep(0.1)
         try:
-            with sqlite3.connect(db) as con:
+            with connected(db) as con:
                 statuses = {s for (s,) in con.execute("select status from runs")}
         except sqlite3.OperationalError:
             continue
@@ -375,7 +375,7 @@ def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path
     os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the parent and its workers
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         ended = con.execute("select algo, status, pack from runs order by id").fetchall()
     assert [(algo, status) for algo, status, _ in ended] == [
         ("ddpg", "interrupted"),
@@ -395,7 +395,7 @@ def test_an_interrupted_compare_group_resumes_to_the_same_results(tmp_path: Path
     for run_id in (1, 2):  # each says from where
         assert re.search(rf"resuming run {run_id} \(Pendulum-v1 ddpg seed \d\) from its "
                          r"checkpoint at [\d,]+ of 1,800 env steps", said), said  # fmt: skip
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         assert [s for (s,) in con.execute("select status from runs")] == ["finished"] * 4
     assert _group_returns(db) == _group_returns(reference)
 
@@ -420,7 +420,7 @@ def test_concurrent_writers_and_readers_never_see_a_locked_database(tmp_path: Pa
                 assert "locked" not in result.output
                 reads += 1
             for run in Store(str(db)).runs():  # a run's totals never run ahead of its rows
-                with sqlite3.connect(db) as con:
+                with connected(db) as con:
                     (count,) = con.execute(
                         "select count(*) from episodes where run_id = ?", (run.id,)
                     ).fetchone()

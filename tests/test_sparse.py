@@ -5,7 +5,6 @@ starts and time limits, a random policy's return, the shipped settings files, an
 from __future__ import annotations
 
 import math
-import sqlite3
 import tomllib
 import warnings
 from collections.abc import Callable
@@ -22,6 +21,7 @@ from mddpg_cli.cli import app
 from mddpg_cli.config import Algo, build_config, load_experiment
 from mddpg_cli.envs import EnvError, make_env, versioned_id
 from mddpg_cli.settings import SETTINGS_DIR
+from tests.conftest import connected
 
 runner = CliRunner()
 
@@ -257,6 +257,6 @@ def test_train_runs_on_a_sparse_task_and_stores_its_mddpg_id(tmp_path: Path) -> 
     args += ["--no-env-settings", "--eval-every", "0", "--learning-starts", "200"]
     result = runner.invoke(app, ["train", *args, "--hidden", "16"])
     assert result.exit_code == 0, result.output
-    with sqlite3.connect(db) as con:
+    with connected(db) as con:
         rows = con.execute("select env_id, status, env_steps from runs").fetchall()
     assert rows == [(SPARSE_PENDULUM, "finished", 600)]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sqlite3
 import time
 from pathlib import Path
 
@@ -14,7 +13,7 @@ from mddpg_cli.errors import MddpgError
 from mddpg_cli.models import Base
 from mddpg_cli.records import EpisodeRecord, EvalRecord, PolicySnapshot
 from mddpg_cli.store import RunFilter, Store, read_frame
-from tests.conftest import tiny_config
+from tests.conftest import connected, tiny_config
 
 
 def _store(db_url: str) -> tuple[Store, int]:
@@ -140,7 +139,7 @@ def test_a_new_database_is_made_by_the_migrations_and_matches_the_models(db_url:
 
 def test_a_database_of_a_newer_revision_is_refused(tmp_path: Path) -> None:
     _store(str(tmp_path / "runs.db"))
-    with sqlite3.connect(tmp_path / "runs.db") as con:
+    with connected(tmp_path / "runs.db") as con:
         con.execute("update alembic_version set version_num = '99'")
     with pytest.raises(MddpgError, match="revision 99, newer than this mddpg"):
         Store(str(tmp_path / "runs.db"))

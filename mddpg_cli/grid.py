@@ -72,10 +72,10 @@ def cell(
     """One cell of a grid, `compare`'s and a study's alike: its run's settings resolved
     (`settings.resolve`): one torch thread < `layers` (lowest first) < the env, method,
     seed and budget (None: the env file's) < `given` (the command line's --set)."""
-    cli: dict[str, Any] = {"algo": algo, "env": env, "seed": seed}
+    own: dict[str, Any] = {"algo": algo, "env": env, "seed": seed}
     if steps is not None:
-        cli["steps"] = steps
-    return Job(resolve({**cli, **(given or {})}, {"threads": 1}, *layers).config, method=method)
+        own["steps"] = steps
+    return Job(resolve(given or {}, {"threads": 1}, *layers, own).config, method=method)
 
 
 PackJobs = list[Job]  # the cells one worker trains together as one pack

@@ -55,17 +55,16 @@ def dashboard(
 ) -> None:
     """Serve the dashboard until Ctrl-C."""
     from mddpg_cli import study as study_module
-    from mddpg_cli.dashboard.app import create_app
+    from mddpg_cli.dashboard.app import create_app, place
     from mddpg_cli.dashboard.views import Database, StudySource, label_of
     from mddpg_cli.store import Store
 
     loaded = [study_module.load(p) for p in study or []]
     targets = db if db else ([] if loaded else [DEFAULT_DB])
     stores: dict[str, Store] = {}
-    for target in targets:
-        key = str(Path(target).resolve()) if "://" not in target else target
-        if key not in stores:
-            stores[key] = Store(target, create=False, read_only=True)
+    for target in targets:  # a database given twice is shown once
+        if place(target) not in stores:
+            stores[place(target)] = Store(target, create=False, read_only=True)
     dbs = [Database(str(k), label_of(s), s) for k, s in enumerate(stores.values())]
     # A study's databases are shown with their runs too, once they exist (the app finds them).
     studies = [StudySource(str(k), s) for k, s in enumerate(loaded)]

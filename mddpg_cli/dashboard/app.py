@@ -53,7 +53,7 @@ class Dashboard:
 
     def __init__(self, dbs: list[Database], studies: list[StudySource], poll_ms: int) -> None:
         self.dbs = {db.key: db for db in dbs}
-        self.places = {_place(db.store.target): db for db in dbs}  # file path or URL -> db
+        self.places = {place(db.store.target): db for db in dbs}  # file path or URL -> db
         self.studies = {s.key: s for s in studies}
         self.poll_ms = poll_ms
         self.cache = Cache()
@@ -71,13 +71,13 @@ class Dashboard:
                     path = src.study.db_path(env)
                     if "://" not in path and not Path(path).exists():
                         continue
-                    place = _place(path)
-                    if place in self.places:
-                        src.stores.setdefault(path, self.places[place].store)
+                    where = place(path)
+                    if where in self.places:
+                        src.stores.setdefault(path, self.places[where].store)
                         continue
                     store = src.store(path)
                     db = Database(str(len(self.dbs)), views.label_of(store), store)
-                    self.dbs[db.key] = self.places[place] = db
+                    self.dbs[db.key] = self.places[where] = db
 
     def db(self, key: str) -> Database:
         if key not in self.dbs:
@@ -120,7 +120,7 @@ class Dashboard:
                 views.group_page(db, group, "env_steps", self.cache)
 
 
-def _place(target: str) -> str:
+def place(target: str) -> str:
     """Where a database is: its file's absolute path, or its URL."""
     return target if "://" in target else str(Path(target).resolve())
 

@@ -11,7 +11,7 @@ STAMP := $(VENV)/.installed-stamp
 # the dashboard's browser test runs.
 SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql g++ chromium chromium-driver
 
-.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 check-bf16-parts check-reports sample paper paper-report paper-adapt tune bench study-rates bench-update bench-grid bench-scale bench-install clean
+.PHONY: install system-deps run test lint docs docs-build check-learning check-halfcheetah check-bf16 check-bf16-parts check-reports sample paper paper-report paper-adapt tune bench study-rates bench-update bench-bf16 bench-grid bench-scale bench-install clean
 
 install: system-deps $(STAMP)
 
@@ -119,6 +119,10 @@ study-rates: install
 
 bench-update: install
 	$(BIN)/python experiments/bench_update.py
+
+# bf16 products computed in fp32 (CPUs without bf16 kernels) against torch's bf16 kernels.
+bench-bf16: install
+	$(BIN)/python experiments/bench_bf16.py
 
 # One pack of K = 3 ... 96 runs: env steps/s of the pack and per run, laps, % of matmul peak.
 bench-scale: install

@@ -89,7 +89,8 @@ class TrainConfig:
         "Matrix products of the updates: fp32, or bf16 for the hidden layers of both "
         "networks, of the actor alone (bf16-actor) or of the critic alone (bf16-critic); "
         "weights, Adam, the output layers and the TD target stay fp32. Fast on CPUs with "
-        "AVX512-BF16 or AMX.",
+        "AVX512-BF16 or AMX; a CPU without bf16 kernels computes the same bf16 products "
+        "in fp32.",
         choices=("fp32", "bf16", "bf16-actor", "bf16-critic"),
     )
 

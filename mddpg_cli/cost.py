@@ -369,8 +369,9 @@ def machine() -> str:
     return f"{model} [{units}] x{os.cpu_count()}, torch {torch.__version__}, mddpg {__version__}"
 
 
-# Kept rates measured another way (a change to `measure`) are not reused: bump this.
-MEASURE_VERSION = 4
+# Kept rates measured another way (a change to `measure`), or of code whose speed changed,
+# are not reused: bump this (5: bf16 products in fp32 on CPUs without bf16 kernels).
+MEASURE_VERSION = 5
 
 
 def _rates_key(configs: list[TrainConfig]) -> str:

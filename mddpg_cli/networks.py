@@ -283,6 +283,21 @@ class Tape:
     output: Tensor = field(default_factory=lambda: torch.empty(0))
 
 
+# Whether torch multiplies bf16 matrices on this CPU with oneDNN's kernels (CPUs with
+# AVX-512 or AMX). Without them (AVX2 only) its bf16 GEMMs are 8-90x slower than fp32
+# ones (measured on an AMD EPYC, 256-wide layers), so there a bf16 product is computed
+# as the fp32 product of the same bf16 operands, rounded to bf16 once: the arithmetic of
+# bf16 units (bf16 operands, fp32 sums, a bf16 result) at about fp32 speed. It differs
+# from torch's own slow kernels in about 1 entry of 10,000, by a rounding step or two
+# (fp32 sums in another order), tested.
+CPU_BF16_KERNELS = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def emulated(x: Tensor) -> bool:
+    """Whether `x`'s bf16 products are computed in fp32 (see `CPU_BF16_KERNELS`)."""
+    return x.dtype == torch.bfloat16 and x.device.type == "cpu" and not CPU_BF16_KERNELS
+
+
 def linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     """`x @ weight + bias` for every member: `[E, B, in] @ [E, in, out] + [E, 1, out]`.
 
@@ -295,6 +310,8 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     split unevenly over the threads (E = 3 on 2) go one `addmm` each, every one using
     all threads.
     """
+    if emulated(x):
+        return linear(x.float(), weight.float(), bias.float()).to(x.dtype)
     if weight.shape[-1] == 1:  # a dot product per row; GEMM kernels for it vary with E
         return (x * weight.transpose(1, 2)).sum(-1, keepdim=True) + bias
     if weight.shape[-1] <= SKINNY and x.shape[1] >= SKINNY_ROWS:
@@ -311,6 +328,11 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
 
 def linear_weight_grad(x: Tensor, grad: Tensor, out: Tensor) -> None:
     """dL/d(weight) = x^T grad `[E, in, out]`, written into `out`."""
+    if emulated(x):
+        out32 = torch.empty_like(out, dtype=torch.float32)
+        linear_weight_grad(x.float(), grad.float(), out32)
+        out.copy_(out32)
+        return
     if out.shape[-1] <= SKINNY:  # as its transpose grad^T x, like the forward pass
         out.copy_(torch.bmm(grad.transpose(1, 2).contiguous(), x).transpose(1, 2))
     elif _per_member(x, out):
@@ -322,6 +344,8 @@ def linear_weight_grad(x: Tensor, grad: Tensor, out: Tensor) -> None:
 
 def linear_input_grad(grad: Tensor, weight: Tensor) -> Tensor:
     """dL/d(x) = grad weight^T `[E, B, in]`."""
+    if emulated(grad):
+        return linear_input_grad(grad.float(), weight.float()).to(grad.dtype)
     if weight.shape[-1] == 1:  # an outer product
         return grad * weight.transpose(1, 2)
     if _per_member(grad, weight):

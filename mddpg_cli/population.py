@@ -32,7 +32,7 @@ from torch import Tensor
 
 from mddpg_cli.buffer import Batch
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.networks import StackedMLP, Tape, threads_constant
+from mddpg_cli.networks import CPU_BF16_KERNELS, StackedMLP, Tape, threads_constant
 
 F32, BF16 = torch.float32, torch.bfloat16
 # The `precision` setting: the (actor, critic) precision of the hidden layers' products.
@@ -72,8 +72,9 @@ AGENT_TENSORS = (
 
 
 def native_bf16(device: torch.device) -> bool:
-    """Whether bf16 matrix products run on dedicated units (CUDA, AVX512-BF16 or AMX CPUs)."""
-    return device.type == "cuda" or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    """Whether bf16 matrix products run on torch's bf16 kernels (CUDA, or a CPU with
+    AVX-512 or AMX); elsewhere they are computed in fp32 (`networks.emulated`)."""
+    return device.type == "cuda" or CPU_BF16_KERNELS
 
 
 @dataclass(frozen=True)

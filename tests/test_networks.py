@@ -8,6 +8,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
+from mddpg_cli import networks
 from mddpg_cli.networks import StackedMLP, Tape
 from tests.reference import flat_from_mlp, mlp_from_stack
 
@@ -118,3 +119,57 @@ def test_backward_equals_autograd_through_nn_linear_layers(threads: int, layer_n
         assert xe.grad is not None
         torch.testing.assert_close(_rows(stack, grads)[e], _gradient_row(stack, module))
         torch.testing.assert_close(dx[e], xe.grad[64:, 2:])
+
+
+def _bf16_products(x: Tensor, weight: Tensor, bias: Tensor, grad: Tensor) -> list[Tensor]:
+    """A layer's three products in bf16: forward, weight gradient, input gradient."""
+    weight_grad = torch.empty_like(weight)
+    networks.linear_weight_grad(x, grad, weight_grad)
+    return [networks.linear(x, weight, bias), weight_grad, networks.linear_input_grad(grad, weight)]
+
+
+@pytest.mark.parametrize(
+    ("members", "rows", "fan_in", "fan_out"),
+    [(3, 256, 256, 256), (2, 64, 17, 64), (3, 256, 256, 6), (1, 8, 64, 256)],  # acting: 8 rows
+)
+def test_bf16_products_computed_in_fp32_agree_with_torchs_bf16_kernels(
+    monkeypatch: pytest.MonkeyPatch, members: int, rows: int, fan_in: int, fan_out: int
+) -> None:
+    g = torch.Generator().manual_seed(0)
+
+    def bf16(*shape: int) -> Tensor:
+        return torch.randn(*shape, generator=g).to(torch.bfloat16)
+
+    x, weight, bias = (
+        bf16(members, rows, fan_in),
+        bf16(members, fan_in, fan_out),
+        bf16(members, 1, fan_out),
+    )
+    grad = bf16(members, rows, fan_out)
+    monkeypatch.setattr(networks, "CPU_BF16_KERNELS", False)
+    assert networks.emulated(x)
+    in_fp32 = _bf16_products(x, weight, bias, grad)
+    monkeypatch.setattr(networks, "CPU_BF16_KERNELS", True)
+    assert not networks.emulated(x)
+    kernels = _bf16_products(x, weight, bias, grad)
+    for ours, theirs in zip(in_fp32, kernels, strict=True):
+        assert ours.dtype == theirs.dtype == torch.bfloat16
+        assert float((ours != theirs).float().mean()) < 0.002  # a few entries differ,
+        assert float(_bf16_steps(ours, theirs).max()) <= 2.0  # by a rounding step or two
+
+
+def _bf16_steps(a: Tensor, b: Tensor) -> Tensor:
+    """|a - b| in bf16 rounding steps (8 bits of precision) of the larger of the two."""
+    a, b = a.double(), b.double()
+    exponent = torch.frexp(torch.maximum(a.abs(), b.abs())).exponent
+    return (a - b).abs() / torch.pow(2.0, (exponent - 8).double())
+
+
+def test_only_bf16_tensors_on_a_cpu_without_bf16_kernels_compute_in_fp32(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(networks, "CPU_BF16_KERNELS", False)
+    assert networks.emulated(torch.ones(2, dtype=torch.bfloat16))
+    assert not networks.emulated(torch.ones(2))
+    monkeypatch.setattr(networks, "CPU_BF16_KERNELS", True)
+    assert not networks.emulated(torch.ones(2, dtype=torch.bfloat16))

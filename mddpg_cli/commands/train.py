@@ -290,7 +290,7 @@ class _TrainBar:
         if c.precision != "fp32":
             device += f", {c.precision} matmuls"
             if not native_bf16(run.pack.device):
-                device += " (this CPU has no bf16 units: expect them slower than fp32)"
+                device += " (computed in fp32 on bf16 operands: this CPU has no bf16 kernels)"
         if run.pack.compile_s:
             device += f", update compiled in {run.pack.compile_s:.1f} s"
         self.err.print(

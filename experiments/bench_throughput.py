@@ -56,17 +56,20 @@ def update_flops(obs: int, act: int, hidden: int = HIDDEN, batch: int = BATCH) -
 
 
 def matmul_peak(threads: int, precision: str, seconds: float = 1.5) -> float:
-    """Best GFLOP/s of torch matmuls at this benchmark's sizes, in fp32 or bf16."""
+    """Best GFLOP/s of matmuls at this benchmark's sizes, in fp32 or bf16 (bf16 as the
+    update computes it: in fp32 on a CPU without bf16 kernels)."""
+    from mddpg_cli.networks import linear_input_grad
+
     torch.set_num_threads(threads)
     dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[precision]
     best = 0.0
     for shape in ((1, 256, 256, 256), (3, 256, 256, 256), (6, 256, 256, 256)):
         e, m, k, n = shape
-        a, b = torch.randn(e, m, k, dtype=dtype), torch.randn(e, k, n, dtype=dtype)
-        torch.bmm(a, b)
+        a, b = torch.randn(e, m, k, dtype=dtype), torch.randn(e, n, k, dtype=dtype)
+        linear_input_grad(a, b)  # a @ b^T
         count, start = 0, time.perf_counter()
         while time.perf_counter() - start < seconds / 3:
-            torch.bmm(a, b)
+            linear_input_grad(a, b)
             count += 1
         best = max(best, 2 * e * m * k * n * count / (time.perf_counter() - start) / 1e9)
     return best

@@ -96,6 +96,7 @@ def resume(
     steps: int | None = None,
     progress: Callable[[Progress], None] | None = None,
     on_start: OnStart | None = None,
+    on_compile: Callable[[], None] | None = None,
     tensorboard: Path | None = None,
 ) -> tuple[int, TrainResult]:
     """Continue an interrupted run to its budget from its last checkpoint, same run id;
@@ -107,6 +108,7 @@ def resume(
         steps=steps,
         progress=None if progress is None else lambda _k, p: progress(p),
         on_start=on_start,
+        on_compile=on_compile,
         tensorboard=tensorboard,
     )
     return run_id, _single(run_id, result)
@@ -119,12 +121,14 @@ def resume_pack(
     steps: int | None = None,
     progress: Callable[[int, Progress], None] | None = None,
     on_start: OnStart | None = None,
+    on_compile: Callable[[], None] | None = None,
     tensorboard: Path | None = None,
 ) -> list[tuple[int, TrainResult]]:
     """Continue interrupted runs, trained as one pack, each from its last checkpoint
     (with `steps`: to that budget, finished runs too, from their kept final checkpoint).
     With `tensorboard`, each run's curves there continue from its checkpoint: what it
-    wrote after it is dropped (see `tensorboard.purge_after`)."""
+    wrote after it is dropped (see `tensorboard.purge_after`). `on_compile` is called
+    once every run is found resumable, before a compiled update compiles."""
     store = Store(db, create=False)  # marks runs whose process is gone as interrupted
     rows = [store.get_run(run_id) for run_id in run_ids]
     configs = []
@@ -156,6 +160,8 @@ def resume_pack(
                 "early ends, e.g. a multiple of 200 on Pendulum-v1)."
             )
         configs.append(stored_config({**row.config, **({} if steps is None else {"steps": steps})}))
+    if on_compile is not None and any(c.compile == "on" for c in configs):
+        on_compile()
     pack = Pack(configs)
     try:
         purges: list[Purge | None] = []

@@ -236,11 +236,17 @@ def test_a_finished_run_with_a_checkpoint_says_how_to_train_on_and_checks_the_bu
 ) -> None:
     db = tmp_path / "runs.db"
     args = ["--algo", "ddpg", "--env", "Pendulum-v1", *TINY_CLI, "--eval-every", "200"]
-    assert _train_cli(*args, "--steps", "300", "--keep-checkpoint", "--db", str(db)).returncode == 0
+    first = _train_cli(
+        *args, "--steps", "300", "--keep-checkpoint", "--compile", "on", "--db", str(db)
+    )
+    assert first.returncode == 0, first.stderr
     done = _resume(db)
     assert done.returncode == 1 and "already finished" in done.stderr and "--steps N" in done.stderr
     smaller = _train_cli("--resume", "1", "--steps", "10", "--db", str(db))
-    assert smaller.returncode == 1 and "not beyond run 1's 300 env steps" in smaller.stderr
+    assert smaller.returncode == 1  # one line: nothing said of compiling what will not train
+    assert smaller.stderr.splitlines() == [
+        "error: --steps 10 is not beyond run 1's 300 env steps; give a larger budget."
+    ]
 
 
 def test_a_finished_run_with_its_kept_checkpoint_trains_on_to_a_larger_budget(

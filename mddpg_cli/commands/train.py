@@ -212,11 +212,10 @@ def run_train(
     bar = _TrainBar(err, resumed=resume is not None, db=db, events=events)
     try:
         if resume is not None:  # its stored settings, threads too (its bits depend on them)
-            if Store(db, create=False).get_run(resume).config.get("compile") == "on":
-                err.print(COMPILING)
             run_id, result = runner.resume(
                 resume, db, steps=settings.get("steps"), progress=bar.show,
-                on_start=bar.started, tensorboard=events,
+                on_start=bar.started, on_compile=lambda: err.print(COMPILING),
+                tensorboard=events,
             )  # fmt: skip
         else:
             chosen = resolve(settings, config_file=config_file, env_settings=env_settings)

@@ -28,6 +28,7 @@ STUDIES = [
     HERE / "sparse" / "sparse.toml",
     HERE / "paper" / "adapt_every.toml",
     HERE / "halfcheetah_256.toml",
+    HERE / "bf16.toml",
     HERE / "bf16_parts.toml",
     HERE / "learning.toml",
 ]

@@ -285,11 +285,13 @@ class Tape:
 
 # Whether torch multiplies bf16 matrices on this CPU with oneDNN's kernels (CPUs with
 # AVX-512 or AMX). Without them (AVX2 only) its bf16 GEMMs are 8-90x slower than fp32
-# ones (measured on an AMD EPYC, 256-wide layers), so there a bf16 product is computed
-# as the fp32 product of the same bf16 operands, rounded to bf16 once: the arithmetic of
-# bf16 units (bf16 operands, fp32 sums, a bf16 result) at about fp32 speed. It differs
-# from torch's own slow kernels in about 1 entry of 10,000, by a rounding step or two
-# (fp32 sums in another order), tested.
+# ones (measured on an AMD EPYC, 256-wide layers; a whole update 8-25x, bench_bf16.py),
+# so there a bf16 product is computed as the fp32 product of the same bf16 operands,
+# rounded to bf16 once: the arithmetic of bf16 units (bf16 operands, fp32 sums, a bf16
+# result) at about fp32 speed (compiled: see `population._compile`). It differs
+# from torch's own slow GEMMs in about 1 entry of 10,000, by a rounding step or two
+# (fp32 sums in another order), tested. (A one-output product, only ever fp32 here,
+# would differ more: torch's bf16 path rounds each of its terms.)
 CPU_BF16_KERNELS = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 

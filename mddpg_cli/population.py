@@ -30,9 +30,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from mddpg_cli import networks
 from mddpg_cli.buffer import Batch
 from mddpg_cli.errors import MddpgError
-from mddpg_cli.networks import CPU_BF16_KERNELS, StackedMLP, Tape, threads_constant
+from mddpg_cli.networks import StackedMLP, Tape, threads_constant
 
 F32, BF16 = torch.float32, torch.bfloat16
 # The `precision` setting: the (actor, critic) precision of the hidden layers' products.
@@ -74,7 +75,7 @@ AGENT_TENSORS = (
 def native_bf16(device: torch.device) -> bool:
     """Whether bf16 matrix products run on torch's bf16 kernels (CUDA, or a CPU with
     AVX-512 or AMX); elsewhere they are computed in fp32 (`networks.emulated`)."""
-    return device.type == "cuda" or CPU_BF16_KERNELS
+    return device.type == "cuda" or networks.CPU_BF16_KERNELS
 
 
 @dataclass(frozen=True)
@@ -518,7 +519,11 @@ def _compile(function: Callable[..., Any]) -> Callable[..., Any]:
     # torch would run the eager code instead, silently: a process that plans a grid
     # measures many sizes.
     torch._dynamo.config.recompile_limit = 256
-    return torch.compile(function, dynamic=False)
+    # Where bf16 products are computed in fp32 (`networks.emulated`), inductor would drop
+    # the round trip to bf16 of each product's operands (it keeps fp32 between the ops it
+    # fuses); told to round where the code does, the compiled update stays bf16 arithmetic.
+    rounding = not networks.CPU_BF16_KERNELS
+    return torch.compile(function, dynamic=False, options={"emulate_precision_casts": rounding})
 
 
 @functools.cache

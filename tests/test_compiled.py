@@ -13,6 +13,7 @@ import torch
 from mddpg_cli import trainer
 from mddpg_cli.buffer import Batch
 from mddpg_cli.config import COMPILE_FROM, stored_config
+from mddpg_cli.networks import CPU_BF16_KERNELS
 from mddpg_cli.population import PRECISIONS, Hyper, Population
 from mddpg_cli.trainer import Pack
 from tests.conftest import ListSink, resumed, stopped_at, tiny_config
@@ -53,20 +54,26 @@ def test_the_compiled_update_computes_the_eager_update() -> None:
 
 def test_the_compiled_bf16_update_computes_the_eager_bf16_update() -> None:
     eager, compiled = _population(3, False, "bf16"), _population(3, True, "bf16")
-    before = {name: getattr(eager, name).clone() for name in ("actor", "critic")}
     for k in range(5):
         losses = eager.update(_batch(3, k)), compiled.update(_batch(3, k))
         torch.testing.assert_close(losses[0], losses[1], rtol=0.02, atol=1e-3)
-    # Inductor keeps fp32 between the element-wise ops it fuses, where the eager update
-    # rounds to bf16, and Adam moves a weight by up to lr a step however small its
-    # gradient: a weight whose gradient is near zero may go either way. The weights as a
-    # whole move alike.
-    for name, start in before.items():
-        moved_eager, moved_compiled = getattr(eager, name) - start, getattr(compiled, name) - start
-        cosine = torch.nn.functional.cosine_similarity(moved_eager, moved_compiled, dim=0)
-        assert float(cosine) > 0.995, name
-        apart = (moved_eager - moved_compiled).abs() > 1e-3  # a fifth of the largest move
-        assert float(apart.float().mean()) < 0.01, name
+    for name in ("actor", "critic"):
+        torch.testing.assert_close(
+            getattr(eager, name), getattr(compiled, name), rtol=0.01, atol=1e-3
+        )
+
+
+@pytest.mark.skipif(CPU_BF16_KERNELS, reason="this CPU multiplies bf16 with torch's kernels")
+def test_compiled_bf16_products_computed_in_fp32_round_their_operands_as_eager_ones_do() -> None:
+    # Had inductor dropped the round trip of each product's operands through bf16, the
+    # weights would be 2e-3 apart after these steps (as far as bf16 is from fp32).
+    eager, compiled = _population(3, False, "bf16"), _population(3, True, "bf16")
+    for k in range(5):
+        eager.update(_batch(3, k)), compiled.update(_batch(3, k))
+    for name in ("actor", "critic"):
+        torch.testing.assert_close(
+            getattr(eager, name), getattr(compiled, name), rtol=1e-3, atol=1e-4
+        )
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "bf16-actor", "bf16-critic"])

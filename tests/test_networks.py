@@ -122,7 +122,8 @@ def test_backward_equals_autograd_through_nn_linear_layers(threads: int, layer_n
 
 
 def _bf16_products(x: Tensor, weight: Tensor, bias: Tensor, grad: Tensor) -> list[Tensor]:
-    """A layer's three products in bf16: forward, weight gradient, input gradient."""
+    """A layer's three products (in the operands' precision): forward, weight gradient,
+    input gradient."""
     weight_grad = torch.empty_like(weight)
     networks.linear_weight_grad(x, grad, weight_grad)
     return [networks.linear(x, weight, bias), weight_grad, networks.linear_input_grad(grad, weight)]
@@ -133,7 +134,12 @@ def _bf16_products(x: Tensor, weight: Tensor, bias: Tensor, grad: Tensor) -> lis
     [(3, 256, 256, 256), (2, 64, 17, 64), (3, 256, 256, 6), (1, 8, 64, 256)],  # acting: 8 rows
 )
 def test_bf16_products_computed_in_fp32_agree_with_torchs_bf16_kernels(
-    monkeypatch: pytest.MonkeyPatch, members: int, rows: int, fan_in: int, fan_out: int
+    monkeypatch: pytest.MonkeyPatch,
+    threads: int,
+    members: int,
+    rows: int,
+    fan_in: int,
+    fan_out: int,
 ) -> None:
     g = torch.Generator().manual_seed(0)
 
@@ -149,6 +155,13 @@ def test_bf16_products_computed_in_fp32_agree_with_torchs_bf16_kernels(
     monkeypatch.setattr(networks, "CPU_BF16_KERNELS", False)
     assert networks.emulated(x)
     in_fp32 = _bf16_products(x, weight, bias, grad)
+    # each the fp32 product of the same operands, rounded to bf16 once
+    rounded = [
+        p.to(torch.bfloat16)
+        for p in _bf16_products(x.float(), weight.float(), bias.float(), grad.float())
+    ]
+    for ours, once in zip(in_fp32, rounded, strict=True):
+        assert torch.equal(ours, once)
     monkeypatch.setattr(networks, "CPU_BF16_KERNELS", True)
     assert not networks.emulated(x)
     kernels = _bf16_products(x, weight, bias, grad)
@@ -171,5 +184,6 @@ def test_only_bf16_tensors_on_a_cpu_without_bf16_kernels_compute_in_fp32(
     monkeypatch.setattr(networks, "CPU_BF16_KERNELS", False)
     assert networks.emulated(torch.ones(2, dtype=torch.bfloat16))
     assert not networks.emulated(torch.ones(2))
+    assert not networks.emulated(torch.ones(2, dtype=torch.bfloat16, device="meta"))  # not a CPU
     monkeypatch.setattr(networks, "CPU_BF16_KERNELS", True)
     assert not networks.emulated(torch.ones(2, dtype=torch.bfloat16))

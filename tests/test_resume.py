@@ -237,7 +237,7 @@ def test_a_finished_run_with_a_checkpoint_says_how_to_train_on_and_checks_the_bu
     db = tmp_path / "runs.db"
     args = ["--algo", "ddpg", "--env", "Pendulum-v1", *TINY_CLI, "--eval-every", "200"]
     first = _train_cli(
-        *args, "--steps", "300", "--keep-checkpoint", "--compile", "on", "--db", str(db)
+        *args, "--steps", "400", "--keep-checkpoint", "--compile", "on", "--db", str(db)
     )
     assert first.returncode == 0, first.stderr
     done = _resume(db)
@@ -245,8 +245,11 @@ def test_a_finished_run_with_a_checkpoint_says_how_to_train_on_and_checks_the_bu
     smaller = _train_cli("--resume", "1", "--steps", "10", "--db", str(db))
     assert smaller.returncode == 1  # one line: nothing said of compiling what will not train
     assert smaller.stderr.splitlines() == [
-        "error: --steps 10 is not beyond run 1's 300 env steps; give a larger budget."
+        "error: --steps 10 is not beyond run 1's 400 env steps; give a larger budget."
     ]
+    longer = _train_cli("--resume", "1", "--steps", "600", "--db", str(db))
+    assert longer.returncode == 0, longer.stderr
+    assert longer.stderr.startswith("compiling the update")  # before the compile's wait
 
 
 def test_a_finished_run_with_its_kept_checkpoint_trains_on_to_a_larger_budget(

@@ -25,6 +25,8 @@ from bench_update import SHAPES, batch, per_update, population
 from machine import cpu
 
 from mddpg_cli import networks
+from mddpg_cli.buffer import Batch
+from mddpg_cli.population import Population
 
 # name -> (compiled, precision, bf16 products in fp32)
 PATHS = {
@@ -36,7 +38,9 @@ PATHS = {
 }
 
 
-def timed(pop, b, updates: int, in_fp32: bool | None) -> float:
+def timed(pop: Population, b: Batch, updates: int, in_fp32: bool | None) -> float:
+    """Seconds per update of `pop`, its bf16 products in fp32 (True), on torch's kernels
+    (False) or on this CPU's own path (None)."""
     native = networks.CPU_BF16_KERNELS
     if in_fp32 is not None:
         networks.CPU_BF16_KERNELS = not in_fp32

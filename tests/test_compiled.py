@@ -57,23 +57,12 @@ def test_the_compiled_bf16_update_computes_the_eager_bf16_update() -> None:
     for k in range(5):
         losses = eager.update(_batch(3, k)), compiled.update(_batch(3, k))
         torch.testing.assert_close(losses[0], losses[1], rtol=0.02, atol=1e-3)
-    for name in ("actor", "critic"):
-        torch.testing.assert_close(
-            getattr(eager, name), getattr(compiled, name), rtol=0.01, atol=1e-3
-        )
-
-
-@pytest.mark.skipif(CPU_BF16_KERNELS, reason="this CPU multiplies bf16 with torch's kernels")
-def test_compiled_bf16_products_computed_in_fp32_round_their_operands_as_eager_ones_do() -> None:
-    # Had inductor dropped the round trip of each product's operands through bf16, the
+    # Where bf16 products are computed in fp32, the compiled update rounds their operands
+    # as the eager one does: had inductor dropped that round trip through bf16, the
     # weights would be 2e-3 apart after these steps (as far as bf16 is from fp32).
-    eager, compiled = _population(3, False, "bf16"), _population(3, True, "bf16")
-    for k in range(5):
-        eager.update(_batch(3, k)), compiled.update(_batch(3, k))
+    close = {"rtol": 0.01, "atol": 1e-3} if CPU_BF16_KERNELS else {"rtol": 1e-3, "atol": 1e-4}
     for name in ("actor", "critic"):
-        torch.testing.assert_close(
-            getattr(eager, name), getattr(compiled, name), rtol=1e-3, atol=1e-4
-        )
+        torch.testing.assert_close(getattr(eager, name), getattr(compiled, name), **close)
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "bf16-actor", "bf16-critic"])

@@ -295,9 +295,15 @@ class Tape:
 CPU_BF16_KERNELS = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether bf16 matrix products on `device` run on torch's bf16 kernels (any device
+    but a CPU, or a CPU with AVX-512 or AMX); elsewhere they are computed in fp32."""
+    return device.type != "cpu" or CPU_BF16_KERNELS
+
+
 def emulated(x: Tensor) -> bool:
     """Whether `x`'s bf16 products are computed in fp32 (see `CPU_BF16_KERNELS`)."""
-    return x.dtype == torch.bfloat16 and x.device.type == "cpu" and not CPU_BF16_KERNELS
+    return x.dtype == torch.bfloat16 and not native_bf16(x.device)
 
 
 def linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:

@@ -72,12 +72,6 @@ AGENT_TENSORS = (
 )
 
 
-def native_bf16(device: torch.device) -> bool:
-    """Whether bf16 matrix products run on torch's bf16 kernels (CUDA, or a CPU with
-    AVX-512 or AMX); elsewhere they are computed in fp32 (`networks.emulated`)."""
-    return device.type == "cuda" or networks.CPU_BF16_KERNELS
-
-
 @dataclass(frozen=True)
 class Hyper:
     gamma: float

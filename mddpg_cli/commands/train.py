@@ -280,7 +280,7 @@ class _TrainBar:
         self.run_ids: list[int] = []
 
     def started(self, run_id: int, run: Run) -> None:
-        from mddpg_cli.population import native_bf16
+        from mddpg_cli.networks import native_bf16
 
         c = run.config
         self.run_ids.append(run_id)
